@@ -1,0 +1,79 @@
+"""The ``vinejax`` command: a thin layer over the library.
+
+Each subcommand lives in ``vinejax.commands.<name>`` and exposes
+``add_arguments(parser)`` and ``run(args) -> int``. Those modules import the
+heavy parts of the library (JAX, matplotlib) inside ``run`` so that ``vinejax
+--help`` stays fast and a broken optional dependency only affects its command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: subcommand name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": (
+        "vinejax.commands.demo",
+        "simulate the paper's circular array, localize (no files)",
+    ),
+    "localize": ("vinejax.commands.localize", "localize every frame of a multichannel WAV file"),
+    "geometry": (
+        "vinejax.commands.geometry",
+        "print or plot the mic positions of a preset",
+    ),
+    "reproduce": ("vinejax.commands.reproduce", "rerun the paper's experiments in simulation"),
+    "design": ("vinejax.commands.design", "optimize a vine path for expected localization error"),
+    "evaluate-geometries": (
+        "vinejax.commands.evaluate_geometries",
+        "batch-evaluate many array geometries on a scenario set",
+    ),
+    "emulate": ("vinejax.commands.emulate", "run the Teensy device emulator and print its port"),
+    "record": ("vinejax.commands.record", "record a Teensy stream to WAV + JSON sidecar"),
+    "evaluate": ("vinejax.commands.evaluate", "evaluate a recording against ground truth"),
+    "live": ("vinejax.commands.live", "real-time localization from a Teensy or the emulator"),
+}
+
+
+class CommandError(Exception):
+    """A user-facing error: printed as one line, exit status 2, no traceback."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vinejax",
+        description="Acoustic localization with vine-robot microphone arrays.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (modname, help_text) in COMMANDS.items():
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError as exc:
+            if exc.name == modname:
+                continue  # command not built in this installation
+            raise
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except CommandError as exc:
+        print(f"vinejax {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vinejax {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``vinejax`` CLI (one module per command)."""

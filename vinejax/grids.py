@@ -1,0 +1,154 @@
+"""Candidate grids for SRP-PHAT: near-field Cartesian points and far-field directions.
+
+Every grid is a plain ``(G, D)`` float32 array so it can be passed to the SRP
+functions, traced, vmapped or sliced. Near-field grids hold positions in metres;
+far-field grids hold unit vectors pointing from the array towards the source.
+Azimuth is measured from +x counter-clockwise (the paper's convention), elevation
+from the xy-plane towards +z.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = [
+    "near_grid_2d",
+    "near_grid_3d",
+    "azimuth_grid",
+    "sphere_grid",
+    "direction",
+    "azimuth_of",
+    "elevation_of",
+    "grid_resolution",
+]
+
+
+def _as_extent(extent: float | Sequence[float], dim: int, name: str = "extent") -> np.ndarray:
+    ext = np.broadcast_to(np.asarray(extent, dtype=np.float64), (dim,)).copy()
+    if not np.all(np.isfinite(ext)) or np.any(ext <= 0):
+        raise ValueError(f"{name} must be positive and finite (metres), got {extent!r}")
+    return ext
+
+
+def _cartesian(extent, resolution: float, center, dim: int) -> np.ndarray:
+    ext = _as_extent(extent, dim)
+    if not np.isfinite(resolution) or resolution <= 0:
+        raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
+    ctr = np.zeros(dim) if center is None else np.asarray(center, dtype=np.float64)
+    if ctr.shape != (dim,) or not np.all(np.isfinite(ctr)):
+        raise ValueError(f"center must be {dim} finite coordinates, got {center!r}")
+    counts = np.maximum(1, np.round(ext / resolution).astype(int))
+    axes = [
+        ctr[d] + (np.arange(counts[d]) - (counts[d] - 1) / 2.0) * resolution for d in range(dim)
+    ]
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return np.stack([m.ravel() for m in mesh], axis=-1).astype(np.float32)
+
+
+def near_grid_2d(
+    extent: float | Sequence[float] = 3.0,
+    resolution: float = 0.05,
+    center: Sequence[float] | None = None,
+) -> np.ndarray:
+    """Cell centres of a planar Cartesian grid.
+
+    The paper's default (3 m x 3 m at 5 cm, centred on the array) gives 60 x 60 =
+    3600 points.
+
+    Args:
+      extent: side length in metres, a scalar or ``(wx, wy)``.
+      resolution: cell size in metres.
+      center: ``(2,)`` centre of the grid in metres (default origin).
+
+    Returns:
+      ``(G, 2)`` float32 positions, x-major order (``G = nx * ny``).
+    """
+    return _cartesian(extent, resolution, center, 2)
+
+
+def near_grid_3d(
+    extent: float | Sequence[float] = 3.0,
+    resolution: float = 0.05,
+    center: Sequence[float] | None = None,
+) -> np.ndarray:
+    """Cell centres of a volumetric Cartesian grid, ``(G, 3)`` float32 (x-major order)."""
+    return _cartesian(extent, resolution, center, 3)
+
+
+def direction(azimuth, elevation=None) -> np.ndarray:
+    """Unit vector(s) for azimuth (and elevation), radians.
+
+    Args:
+      azimuth: ``(...)`` radians from +x, counter-clockwise.
+      elevation: ``(...)`` radians above the xy-plane, or None for 2D vectors.
+
+    Returns:
+      ``(..., 2)`` if ``elevation`` is None, else ``(..., 3)``.
+    """
+    az = np.asarray(azimuth, dtype=np.float64)
+    if elevation is None:
+        return np.stack([np.cos(az), np.sin(az)], axis=-1)
+    el = np.asarray(elevation, dtype=np.float64)
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+
+
+def azimuth_grid(step_deg: float = 1.0) -> np.ndarray:
+    """Far-field azimuth circle: ``(G, 2)`` float32 unit vectors at 0, step, ... < 360 degrees."""
+    if not np.isfinite(step_deg) or step_deg <= 0 or step_deg > 180:
+        raise ValueError(f"step_deg must be in (0, 180] degrees, got {step_deg!r}")
+    n = int(round(360.0 / step_deg))
+    az = np.arange(n) * (2 * np.pi / n)
+    return direction(az).astype(np.float32)
+
+
+def sphere_grid(n: int = 2000, *, hemisphere: bool = False) -> np.ndarray:
+    """Quasi-uniform directions on the unit sphere (Fibonacci lattice).
+
+    Args:
+      n: number of directions (on the whole sphere; half of them if ``hemisphere``).
+      hemisphere: keep only directions with elevation >= 0.
+
+    Returns:
+      ``(G, 3)`` float32 unit vectors. Mean nearest-neighbour spacing is about
+      ``sqrt(4 pi / n)`` radians.
+    """
+    if int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    n = int(n)
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    golden = np.pi * (3.0 - np.sqrt(5.0))
+    phi = golden * i
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    u = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+    if hemisphere:
+        u = u[u[:, 2] >= 0]
+    return u.astype(np.float32)
+
+
+def azimuth_of(u) -> np.ndarray:
+    """Azimuth in radians, in (-pi, pi], of vectors ``(..., 2|3)``."""
+    u = np.asarray(u)
+    return np.arctan2(u[..., 1], u[..., 0])
+
+
+def elevation_of(u) -> np.ndarray:
+    """Elevation in radians of 3D vectors ``(..., 3)``."""
+    u = np.asarray(u, dtype=np.float64)
+    return np.arctan2(u[..., 2], np.hypot(u[..., 0], u[..., 1]))
+
+
+def grid_resolution(grid) -> float:
+    """Median nearest-neighbour spacing of a grid (metres, or radians for unit vectors).
+
+    Used for defaults such as the local soft-argmax radius. ``O(G log G)`` via a k-d tree.
+    """
+    from scipy.spatial import cKDTree
+
+    g = np.asarray(grid, dtype=np.float64)
+    if g.ndim != 2 or g.shape[0] < 2:
+        raise ValueError(f"grid must be (G, D) with G >= 2, got shape {g.shape}")
+    d, _ = cKDTree(g).query(g, k=2)
+    return float(np.median(d[:, 1]))

@@ -1,0 +1,603 @@
+"""GCC-PHAT and SRP-PHAT maps, vectorized and jit-compiled.
+
+The SRP-PHAT functional of the paper (eqs. 1-3) for a frame ``n`` and a candidate
+``x`` is the sum over the ``P = M (M - 1) / 2`` microphone pairs of the PHAT-weighted
+generalized cross-correlation evaluated at the pair's theoretical TDOA::
+
+    P'(x) = sum_{k<l} R_kl(tau_kl(x)),
+    R_kl(tau) = (1/K) sum_{f in band} Re{ Psi_kl(f) exp(j 2 pi f tau) },
+    Psi_kl(f) = X_k(f) X_l*(f) / |X_k(f) X_l(f)|,
+
+with ``tau_kl(x) = tau_k(x) - tau_l(x)`` from eq. (2) (near field, ``tau_m =
+||x - r_m|| / c``) or eq. (5) (far field, ``tau_m = -r_m . u / c``). ``K`` is the
+number of rfft bins in the band, so an ideal pair contributes 1 and maps lie in
+``[-P, P]``. The DC and Nyquist bins are never used (they carry no delay
+information); ``band=(fmin, fmax)`` restricts the bins further.
+
+Two evaluation methods compute the same functional:
+
+* ``"fast"``: GCC-PHAT by zero-padded inverse FFT (``interp`` times oversampled)
+  and linear interpolation of each pair's GCC at the candidate lag. The lag
+  table can be precomputed for a fixed geometry (:func:`make_localizer`): this is
+  the real-time path.
+* ``"exact"``: frequency-domain steering, evaluated through the beamformer
+  identity ``sum_f |sum_m Xt_m(f) e^{j w tau_m}|^2 = diag + 2 P'(x)`` in
+  ``O(G M K)`` instead of ``O(G P K)``. It is smooth in the microphone positions,
+  so use it for gradients (array design).
+
+Shapes: ``frames (..., M, N)`` real samples, ``mics (M, D)`` metres, ``grid (G,
+D)`` positions (near field) or unit vectors towards the source (far field).
+Leading axes of ``frames`` are batch axes; every function is pure in its array
+arguments, so ``jax.vmap`` over geometries works.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax import peaks as _peaks
+
+__all__ = [
+    "SPEED_OF_SOUND",
+    "STATUS_MESSAGES",
+    "Estimate",
+    "pair_indices",
+    "band_bins",
+    "near_delays",
+    "far_delays",
+    "spectra",
+    "phat",
+    "gcc_phat",
+    "srp_map",
+    "srp_map_from_spectra",
+    "localize_frames",
+    "make_localizer",
+    "frame_status",
+]
+
+SPEED_OF_SOUND = 343.0
+FIELDS = ("near", "far")
+METHODS = ("fast", "exact")
+
+#: Meaning of ``Estimate.status`` codes.
+STATUS_MESSAGES = {
+    0: "ok",
+    1: "non-finite samples (NaN or inf) in the frame",
+    2: "silent frame: fewer than two microphones carry signal",
+}
+
+
+class Estimate(NamedTuple):
+    """Per-frame localization result (all leading axes are the frames' batch axes).
+
+    Attributes:
+      estimate: ``(..., D)`` position in metres (near field) or unit direction
+        vector (far field); refined below the grid spacing when requested.
+        Zero where ``valid`` is False.
+      index: ``(...,)`` int32 grid index of the map maximum.
+      power: ``(...,)`` map value at the maximum, in pair units (``[-P, P]``).
+      valid: ``(...,)`` bool, False when the frame could not be localized.
+      status: ``(...,)`` int32 code, see :data:`STATUS_MESSAGES`.
+      map: ``(..., G)`` SRP map, or None when not requested.
+    """
+
+    estimate: jax.Array
+    index: jax.Array
+    power: jax.Array
+    valid: jax.Array
+    status: jax.Array
+    map: jax.Array | None = None
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def pair_indices(num_mics: int) -> np.ndarray:
+    """All microphone pairs ``(k, l)`` with ``k < l``: ``(P, 2)`` int array."""
+    if int(num_mics) != num_mics or num_mics < 2:
+        raise ValueError(f"need at least 2 microphones to form a pair, got M={num_mics!r}")
+    k, l = np.triu_indices(int(num_mics), 1)
+    return np.stack([k, l], axis=-1)
+
+
+def band_bins(nfft: int, fs: float, band: tuple[float, float] | None = None) -> np.ndarray:
+    """Indices of the rfft bins used by the SRP (DC and Nyquist always excluded).
+
+    Args:
+      nfft: FFT length in samples.
+      fs: sample rate in Hz.
+      band: optional ``(fmin, fmax)`` in Hz; bins with ``fmin <= f <= fmax`` are kept.
+
+    Returns:
+      ``(K,)`` int array of bin indices, ``K >= 1``.
+    """
+    _check_fs(fs)
+    freqs = np.arange(nfft // 2 + 1) * (fs / nfft)
+    keep = (freqs > 0) & (np.arange(nfft // 2 + 1) < nfft / 2)
+    if band is not None:
+        try:
+            fmin, fmax = (float(b) for b in band)
+        except (TypeError, ValueError):
+            raise ValueError(f"band must be a pair (fmin, fmax) in Hz, got {band!r}") from None
+        if not (np.isfinite(fmin) and np.isfinite(fmax)) or fmin < 0 or fmax <= fmin:
+            raise ValueError(f"band must satisfy 0 <= fmin < fmax (Hz), got {band!r}")
+        keep &= (freqs >= fmin) & (freqs <= fmax)
+    bins = np.nonzero(keep)[0]
+    if bins.size == 0:
+        raise ValueError(
+            f"band {band!r} contains no rfft bin between DC and Nyquist for nfft={nfft}, fs={fs}:"
+            " widen the band"
+        )
+    return bins
+
+
+def _check_fs(fs) -> None:
+    if isinstance(fs, jax.core.Tracer):
+        raise ValueError("fs must be a concrete Python number (it fixes the frequency axis)")
+    if not np.isscalar(fs) or not np.isfinite(fs) or fs <= 0:
+        raise ValueError(f"fs must be a positive sample rate in Hz, got {fs!r}")
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_geometry(mics, grid, field: str, *, num_channels: int | None = None) -> None:
+    if field not in FIELDS:
+        raise ValueError(f"field must be 'near' or 'far', got {field!r}")
+    if mics.ndim != 2 or mics.shape[1] not in (2, 3):
+        raise ValueError(f"mics must have shape (M, 2) or (M, 3) in metres, got {mics.shape}")
+    if mics.shape[0] < 2:
+        raise ValueError(f"mics must hold at least 2 microphones, got M={mics.shape[0]}")
+    if grid.ndim != 2 or grid.shape[1] != mics.shape[1]:
+        raise ValueError(
+            f"grid must have shape (G, {mics.shape[1]}) to match mics (M, {mics.shape[1]}),"
+            f" got {grid.shape}"
+        )
+    if grid.shape[0] == 0:
+        raise ValueError("grid is empty (G = 0): give at least one candidate point or direction")
+    if num_channels is not None and num_channels != mics.shape[0]:
+        raise ValueError(
+            f"frames have {num_channels} channels but mics lists {mics.shape[0]} microphones:"
+            " channel k must be microphone k"
+        )
+    for name, arr in (("mics", mics), ("grid", grid)):
+        if _is_concrete(arr) and not bool(np.all(np.isfinite(np.asarray(arr)))):
+            raise ValueError(f"{name} contains NaN or inf")
+
+
+def _check_frames(frames) -> None:
+    if frames.ndim < 2:
+        raise ValueError(f"frames must have shape (..., M, N), got {frames.shape}")
+    if frames.shape[-1] < 4:
+        raise ValueError(
+            f"frames must hold at least 4 samples per channel, got N={frames.shape[-1]}"
+        )
+    if jnp.iscomplexobj(frames):
+        raise ValueError("frames must be real samples; pass spectra to srp_map_from_spectra")
+
+
+def near_delays(mics: jax.Array, points: jax.Array, c: float = SPEED_OF_SOUND) -> jax.Array:
+    """Propagation delays from candidate points to microphones, eq. (2) terms.
+
+    Args:
+      mics: ``(M, D)`` microphone positions (m).
+      points: ``(G, D)`` candidate source positions (m).
+      c: speed of sound (m/s).
+
+    Returns:
+      ``(G, M)`` delays ``||x_g - r_m|| / c`` in seconds (differentiable, also
+      where a candidate coincides with a microphone).
+    """
+    diff = points[:, None, :] - mics[None, :, :]
+    return jnp.sqrt(jnp.sum(diff * diff, axis=-1) + 1e-12) / c
+
+
+def far_delays(mics: jax.Array, directions: jax.Array, c: float = SPEED_OF_SOUND) -> jax.Array:
+    """Plane-wave delays, eq. (5) terms: ``(G, M)`` seconds ``-r_m . u_g / c``.
+
+    ``directions`` are ``(G, D)`` unit vectors pointing from the array to the
+    source, so a microphone further along ``u`` hears the wave earlier.
+    """
+    return -(directions @ mics.T) / c
+
+
+def _delays(mics, grid, field: str, c: float):
+    return near_delays(mics, grid, c) if field == "near" else far_delays(mics, grid, c)
+
+
+def spectra(frames: jax.Array, nfft: int | None = None) -> jax.Array:
+    """rfft of each channel: ``(..., M, N) -> (..., M, nfft // 2 + 1)`` complex64."""
+    return jnp.fft.rfft(frames, n=nfft, axis=-1)
+
+
+def phat(spec: jax.Array) -> jax.Array:
+    """PHAT whitening ``X / |X|``, safe at zero magnitude (no NaN, finite gradients).
+
+    Uses ``X * rsqrt(|X|^2 + eps^2)`` with ``eps`` tied (without gradient) to the
+    channel's mean power, so a silent bin maps to 0 instead of NaN.
+    """
+    p = spec.real**2 + spec.imag**2
+    scale = jax.lax.stop_gradient(jnp.mean(p, axis=-1, keepdims=True))
+    eps2 = 1e-12 * scale + 1e-30
+    return spec * jax.lax.rsqrt(p + eps2)
+
+
+def frame_status(frames: jax.Array) -> jax.Array:
+    """Status code per frame (``(..., M, N) -> (...,)`` int32): 0 ok, 1 non-finite, 2 silent."""
+    finite = jnp.all(jnp.isfinite(frames), axis=(-1, -2))
+    clean = jnp.where(jnp.isfinite(frames), frames, 0.0)
+    energy = jnp.sum(clean * clean, axis=-1)
+    active = jnp.sum(energy > 1e-30 * frames.shape[-1], axis=-1)
+    return jnp.where(~finite, 1, jnp.where(active < 2, 2, 0)).astype(jnp.int32)
+
+
+def _sanitize(frames):
+    return jnp.where(jnp.isfinite(frames), frames, 0.0)
+
+
+# --------------------------------------------------------------------------- exact method
+
+
+def _exact_map(spec, mics, grid, fs, nfft, bins, field, c, chunk):
+    """Exact steering map from spectra ``(..., M, F)``: ``(..., G)``."""
+    xt = phat(spec)[..., jnp.asarray(bins)]  # (..., M, K)
+    k = bins.size
+    omega = jnp.asarray(2 * np.pi * bins * fs / nfft, dtype=jnp.float32)  # (K,)
+    diag = jnp.sum(xt.real**2 + xt.imag**2, axis=(-1, -2)) / k  # (...)
+
+    def block(g):
+        tau = _delays(mics, g, field, c)  # (g, M)
+        ph = tau[:, :, None] * omega  # (g, M, K)
+        steer = jax.lax.complex(jnp.cos(ph), jnp.sin(ph))
+        b = jnp.einsum("...mk,gmk->...gk", xt, steer)
+        return jnp.sum(b.real**2 + b.imag**2, axis=-1)  # (..., g)
+
+    num = grid.shape[0]
+    if chunk is None or chunk >= num:
+        power = block(grid)
+    else:
+        pad = (-num) % chunk
+        g = jnp.concatenate([grid, jnp.broadcast_to(grid[:1], (pad, grid.shape[1]))], axis=0)
+        blocks = jax.lax.map(block, g.reshape(-1, chunk, grid.shape[1]))  # (nb, ..., chunk)
+        power = jnp.moveaxis(blocks, 0, -2).reshape(*blocks.shape[1:-1], -1)[..., :num]
+    return 0.5 * (power / k - diag[..., None])
+
+
+# --------------------------------------------------------------------------- fast method
+
+
+def gcc_phat(
+    frames: jax.Array,
+    fs: float,
+    *,
+    band: tuple[float, float] | None = None,
+    interp: int = 1,
+) -> jax.Array:
+    """GCC-PHAT of every microphone pair, eq. (1), oversampled ``interp`` times.
+
+    Args:
+      frames: ``(..., M, N)`` samples.
+      fs: sample rate (Hz).
+      band: optional ``(fmin, fmax)`` (Hz).
+      interp: lag oversampling factor; lag ``i`` is ``i / (interp fs)`` seconds,
+        negative lags wrap around to the end.
+
+    Returns:
+      ``(..., P, interp * N)`` float32, normalised so an ideal pair peaks at 1.
+    """
+    _check_frames(frames)
+    n = frames.shape[-1]
+    bins = band_bins(n, fs, band)
+    return _gcc(spectra(frames), pair_indices(frames.shape[-2]), bins, n, int(interp))
+
+
+def _gcc(spec, pairs, bins, nfft, interp):
+    xt = phat(spec)
+    mask = np.zeros(nfft // 2 + 1, np.float32)
+    mask[bins] = 1.0
+    cross = xt[..., pairs[:, 0], :] * jnp.conj(xt[..., pairs[:, 1], :]) * mask
+    n_out = interp * nfft
+    # irfft(Y, n) = (1/n) sum_k w_k Re{Y_k e^{...}}, w_k = 2 inside the band: rescale to 1/K.
+    return jnp.fft.irfft(cross, n=n_out, axis=-1) * (n_out / (2.0 * bins.size))
+
+
+def _lag_table(tdoa, fs, interp, n_out):
+    """Flat gather indices and weights for linear lag interpolation: ``(G, P)`` each."""
+    pos = tdoa * (fs * interp)
+    i0 = jnp.floor(pos)
+    frac = pos - i0
+    i0 = i0.astype(jnp.int32)
+    p = tdoa.shape[-1]
+    base = (jnp.arange(p, dtype=jnp.int32) * n_out)[None, :]
+    idx0 = base + jnp.mod(i0, n_out)
+    idx1 = base + jnp.mod(i0 + 1, n_out)
+    return idx0, idx1, frac.astype(jnp.float32)
+
+
+def _lookup(gcc, idx0, idx1, frac):
+    flat = gcc.reshape(*gcc.shape[:-2], -1)
+    r0 = jnp.take(flat, idx0, axis=-1)
+    r1 = jnp.take(flat, idx1, axis=-1)
+    return jnp.sum(r0 + frac * (r1 - r0), axis=-1)
+
+
+def _tdoa(mics, grid, field, c, pairs):
+    tau = _delays(mics, grid, field, c)
+    return tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]
+
+
+def _fast_map(spec, mics, grid, fs, nfft, bins, field, c, interp):
+    pairs = pair_indices(mics.shape[0])
+    gcc = _gcc(spec, pairs, bins, nfft, interp)
+    idx0, idx1, frac = _lag_table(_tdoa(mics, grid, field, c, pairs), fs, interp, interp * nfft)
+    return _lookup(gcc, idx0, idx1, frac)
+
+
+# --------------------------------------------------------------------------- public maps
+
+
+@functools.partial(
+    jax.jit, static_argnames=("fs", "field", "method", "band", "c", "interp", "chunk")
+)
+def _srp_map_jit(frames, mics, grid, *, fs, field, method, band, c, interp, chunk):
+    n = frames.shape[-1]
+    bins = band_bins(n, fs, band)
+    spec = spectra(_sanitize(frames).astype(jnp.float32))
+    if method == "exact":
+        return _exact_map(spec, mics, grid, fs, n, bins, field, c, chunk)
+    return _fast_map(spec, mics, grid, fs, n, bins, field, c, interp)
+
+
+def _prep(frames, mics, grid, fs, field, method, band, interp):
+    frames = jnp.asarray(frames)
+    mics = jnp.asarray(mics, dtype=jnp.float32)
+    grid = jnp.asarray(grid, dtype=jnp.float32)
+    _check_frames(frames)
+    _check_fs(fs)
+    _check_geometry(mics, grid, field, num_channels=frames.shape[-2])
+    if method not in METHODS:
+        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
+    if int(interp) != interp or interp < 1:
+        raise ValueError(f"interp must be a positive integer, got {interp!r}")
+    band = None if band is None else tuple(float(b) for b in band)
+    band_bins(frames.shape[-1], fs, band)  # validates the band early
+    return frames, mics, grid, float(fs), band, int(interp)
+
+
+def srp_map(
+    frames: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    fs: float,
+    *,
+    field: str = "near",
+    method: str = "fast",
+    band: tuple[float, float] | None = None,
+    c: float = SPEED_OF_SOUND,
+    interp: int = 1,
+    chunk: int | None = 1024,
+) -> jax.Array:
+    """SRP-PHAT map of each frame, eq. (3).
+
+    Args:
+      frames: ``(..., M, N)`` real samples (any scale); channel k is microphone k.
+      mics: ``(M, D)`` microphone positions in metres, ``D`` in {2, 3}.
+      grid: ``(G, D)`` candidate positions (near field, metres) or unit direction
+        vectors (far field).
+      fs: sample rate in Hz (static).
+      field: ``"near"`` (eq. 2 delays) or ``"far"`` (eq. 5 delays).
+      method: ``"fast"`` (GCC lookup) or ``"exact"`` (frequency-domain steering).
+      band: optional ``(fmin, fmax)`` in Hz.
+      c: speed of sound in m/s.
+      interp: lag oversampling of the fast method.
+      chunk: grid points per block of the exact method (bounds memory).
+
+    Returns:
+      ``(..., G)`` float32 map in pair units (``[-P, P]``). Non-finite samples are
+      treated as zeros here; use :func:`localize_frames` to get them flagged.
+    """
+    frames, mics, grid, fs, band, interp = _prep(
+        frames, mics, grid, fs, field, method, band, interp
+    )
+    return _srp_map_jit(
+        frames,
+        mics,
+        grid,
+        fs=fs,
+        field=field,
+        method=method,
+        band=band,
+        c=float(c),
+        interp=interp,
+        chunk=chunk,
+    )
+
+
+def srp_map_from_spectra(
+    spec: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    fs: float,
+    nfft: int,
+    *,
+    field: str = "near",
+    band: tuple[float, float] | None = None,
+    c: float = SPEED_OF_SOUND,
+    chunk: int | None = None,
+    mic_weights: jax.Array | None = None,
+) -> jax.Array:
+    """Exact-method SRP-PHAT map from rfft spectra (differentiable in everything).
+
+    Args:
+      spec: ``(..., M, nfft // 2 + 1)`` complex rfft spectra.
+      mics, grid, fs, field, band, c, chunk: as in :func:`srp_map`.
+      nfft: FFT length the spectra came from.
+      mic_weights: optional ``(M,)`` weights in [0, 1] multiplying each channel
+        (a 0/1 deployment mask drops microphones without recompiling).
+
+    Returns:
+      ``(..., G)`` map; with a 0/1 mask it equals the map of the kept microphones.
+
+    Not jitted itself: call it inside your own ``jax.jit`` (``fs``, ``nfft``,
+    ``field``, ``band`` must be static there).
+    """
+    if spec.shape[-1] != nfft // 2 + 1:
+        raise ValueError(f"spec has {spec.shape[-1]} bins but nfft={nfft} implies {nfft // 2 + 1}")
+    _check_geometry(mics, grid, field, num_channels=spec.shape[-2])
+    bins = band_bins(nfft, fs, band)
+    if mic_weights is not None:
+        spec = spec * jnp.asarray(mic_weights)[:, None]
+    return _exact_map(spec, mics, grid, fs, nfft, bins, field, c, chunk)
+
+
+# --------------------------------------------------------------------------- localization
+
+
+def _finish(m, grid, status, field, neighbors, refine_radius, with_map):
+    est, idx = _peaks.argmax(m, grid)
+    if neighbors is not None:
+        est = _peaks.quadratic_refine(
+            m, grid, idx, neighbors, refine_radius, directions=(field == "far")
+        )
+    power = jnp.take_along_axis(m, idx[..., None], axis=-1)[..., 0]
+    valid = status == 0
+    est = jnp.where(valid[..., None], est, 0.0)
+    return Estimate(est, idx, jnp.where(valid, power, 0.0), valid, status, m if with_map else None)
+
+
+def _refinement(grid, field: str, refine: bool):
+    """Neighbour table and maximum shift for the quadratic sub-grid refinement."""
+    from vinejax.grids import grid_resolution
+
+    g = np.asarray(grid)
+    d_local = g.shape[1] - (1 if field == "far" else 0)
+    if not refine or g.shape[0] < 1 + 2 * d_local + d_local * (d_local - 1) // 2 + 1:
+        return None, 0.0
+    return jnp.asarray(_peaks.neighbor_table(g, directions=(field == "far"))), grid_resolution(g)
+
+
+def localize_frames(
+    frames: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    fs: float,
+    *,
+    field: str = "near",
+    method: str = "fast",
+    band: tuple[float, float] | None = None,
+    c: float = SPEED_OF_SOUND,
+    interp: int = 1,
+    refine: bool = True,
+    return_map: bool = False,
+) -> Estimate:
+    """SRP map + peak for every frame (eq. 4), with invalid frames flagged.
+
+    Args: as :func:`srp_map`, plus ``refine`` (quadratic fit around the grid
+    maximum, shift of at most one grid spacing) and ``return_map``.
+
+    Returns:
+      :class:`Estimate` with leading axes equal to the frames' batch axes.
+    """
+    return make_localizer(
+        mics,
+        grid,
+        fs,
+        field=field,
+        method=method,
+        band=band,
+        c=c,
+        interp=interp,
+        refine=refine,
+        return_map=return_map,
+        frame_len=jnp.shape(frames)[-1],
+    )(frames)
+
+
+def make_localizer(
+    mics,
+    grid,
+    fs: float,
+    *,
+    frame_len: int = 2048,
+    field: str = "near",
+    method: str = "fast",
+    band: tuple[float, float] | None = None,
+    c: float = SPEED_OF_SOUND,
+    interp: int = 1,
+    refine: bool = True,
+    return_map: bool = False,
+) -> Callable[[jax.Array], Estimate]:
+    """Build a jitted localizer for a fixed geometry (the real-time path).
+
+    The lag table (fast method) is computed once here, so each call does only
+    the FFTs, the cross-spectra, one gather and the peak search.
+
+    Args:
+      mics: ``(M, D)`` microphone positions (m).
+      grid: ``(G, D)`` candidates.
+      fs: sample rate (Hz).
+      frame_len: samples per frame ``N`` the localizer will be called with.
+      field, method, band, c, interp, refine, return_map: see :func:`localize_frames`.
+
+    Returns:
+      ``f(frames (..., M, N)) -> Estimate``. Frames with NaN/inf samples or
+      fewer than two active channels come back with ``valid=False``.
+    """
+    mics = jnp.asarray(mics, dtype=jnp.float32)
+    grid = jnp.asarray(grid, dtype=jnp.float32)
+    _check_fs(fs)
+    _check_geometry(mics, grid, field)
+    if method not in METHODS:
+        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
+    if int(frame_len) != frame_len or frame_len < 4:
+        raise ValueError(f"frame_len must be an integer >= 4, got {frame_len!r}")
+    if int(interp) != interp or interp < 1:
+        raise ValueError(f"interp must be a positive integer, got {interp!r}")
+    n = int(frame_len)
+    fs = float(fs)
+    c = float(c)
+    interp = int(interp)
+    band = None if band is None else tuple(float(b) for b in band)
+    bins = band_bins(n, fs, band)
+    pairs = pair_indices(mics.shape[0])
+    neighbors, radius = _refinement(grid, field, refine)
+    m_count = mics.shape[0]
+    if method == "fast":
+        table = jax.jit(_lag_table, static_argnums=(1, 2, 3))(
+            _tdoa(mics, grid, field, c, pairs), fs, interp, interp * n
+        )
+
+    @jax.jit
+    def run(frames):
+        status = frame_status(frames)
+        spec = spectra(_sanitize(frames).astype(jnp.float32))
+        if method == "fast":
+            m = _lookup(_gcc(spec, pairs, bins, n, interp), *table)
+        else:
+            m = _exact_map(spec, mics, grid, fs, n, bins, field, c, 1024)
+        return _finish(m, grid, status, field, neighbors, radius, return_map)
+
+    def localizer(frames) -> Estimate:
+        frames = jnp.asarray(frames)
+        _check_frames(frames)
+        if frames.shape[-2] != m_count:
+            raise ValueError(
+                f"frames have {frames.shape[-2]} channels but the localizer was built for"
+                f" {m_count} microphones"
+            )
+        if frames.shape[-1] != n:
+            raise ValueError(
+                f"frames have {frames.shape[-1]} samples but the localizer was built for"
+                f" frame_len={n}"
+            )
+        return run(frames)
+
+    localizer.jitted = run  # the raw jitted function, for benchmarks
+    return localizer
