@@ -35,7 +35,7 @@ import enum
 import json
 import struct
 import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -123,6 +123,8 @@ class Packet:
     n_channels: int
     sample_format: int
     payload: bytes
+    #: host ``time.monotonic()`` when the chunk holding the packet's last byte was read
+    host_time: float = field(default=0.0, compare=False)
 
     @property
     def is_audio(self) -> bool:
@@ -416,12 +418,16 @@ class PacketParser:
         if not keep_stats:
             self.stats = ParserStats()
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Packet]:
-        """Append ``data`` and return every complete, intact, in-order packet."""
+    def feed(self, data: bytes | bytearray | memoryview, host_time: float = 0.0) -> list[Packet]:
+        """Append ``data`` and return every complete, intact, in-order packet.
+
+        ``host_time`` (e.g. ``time.monotonic()`` of the read) is stamped on the
+        packets completed by this chunk.
+        """
         if data:
             self._buf += data
             self.stats.bytes_in += len(data)
-        return self._scan(final=False)
+        return self._scan(final=False, host_time=host_time)
 
     def close(self) -> list[Packet]:
         """End of stream: give up on incomplete candidates, recover what follows them."""
@@ -431,7 +437,7 @@ class PacketParser:
         return out
 
     # -- internals ---------------------------------------------------------
-    def _scan(self, *, final: bool) -> list[Packet]:
+    def _scan(self, *, final: bool, host_time: float = 0.0) -> list[Packet]:
         buf = self._buf
         out: list[Packet] = []
         pos = 0
@@ -491,7 +497,7 @@ class PacketParser:
                 self.stats.bytes_skipped += 1
                 pos = i + 1
                 continue
-            pkt = Packet(mtype, flags, seq, sidx, t_us, fs, ns, nch, fmt, payload)
+            pkt = Packet(mtype, flags, seq, sidx, t_us, fs, ns, nch, fmt, payload, host_time)
             self.stats.bytes_packets += total
             pos = i + total
             if self._accept(pkt):

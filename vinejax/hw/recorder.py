@@ -1,0 +1,532 @@
+"""Lossless recording of a TMAP stream: multichannel WAV + JSON sidecar.
+
+Layout of a recording directory::
+
+    DIR/audio.wav        RIFF/WAVE, PCM int16 (S16 stream) or int32 (S24/S32 stream,
+                         24-bit data left-justified, low byte 0) or IEEE float32 (F32)
+    DIR/recording.json   sidecar: sample rate, channel map, geometry, start time,
+                         contiguous segments, gaps, eversion events, link statistics
+
+Both are written incrementally. The WAV's RIFF and data sizes are rewritten
+after every flush (data first, then sizes), so a process killed at any moment
+leaves a valid file holding everything up to the last flush; the sidecar is
+rewritten atomically (temporary file + ``os.replace``) after the WAV.
+
+Gaps are not zero-filled: the WAV holds exactly the samples received, and
+``segments`` maps WAV positions to device sample indices (a gap is where two
+segments meet). Float values read back (:func:`read_recording`) equal the
+protocol's conversion exactly: int16 / 2**15, int32 / 2**31.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import struct
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vinejax.hw import protocol as P
+
+WAV_NAME = "audio.wav"
+SIDECAR_NAME = "recording.json"
+SIDECAR_FORMAT = "vinejax-recording"
+SIDECAR_VERSION = 1
+
+_PCM, _FLOAT = 1, 3
+
+
+def wav_encoding(sample_format: int) -> tuple[int, int]:
+    """(WAV format tag, bits per sample) used to store a TMAP sample format."""
+    fmt = P._check_format(sample_format)
+    if fmt == P.SampleFormat.S16:
+        return _PCM, 16
+    if fmt == P.SampleFormat.F32:
+        return _FLOAT, 32
+    return _PCM, 32
+
+
+def raw_to_wav(raw: np.ndarray, sample_format: int) -> np.ndarray:
+    """Protocol codes (n, M) -> the WAV sample values stored for them."""
+    fmt = P._check_format(sample_format)
+    if fmt == P.SampleFormat.S16:
+        return np.asarray(raw, dtype="<i2")
+    if fmt == P.SampleFormat.S32:
+        return ((np.asarray(raw, dtype=np.int32) >> 8) << 8).astype("<i4")
+    if fmt == P.SampleFormat.S24:
+        return (np.asarray(raw, dtype=np.int32) << 8).astype("<i4")
+    return np.asarray(raw, dtype="<f4")
+
+
+class WavWriter:
+    """Append-only RIFF/WAVE writer whose header is kept valid at every flush.
+
+    Args:
+        path: output file (created or truncated).
+        n_channels: channels per frame.
+        sample_rate: Hz.
+        format_tag: 1 (PCM int) or 3 (IEEE float).
+        bits: 16 or 32.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike, n_channels: int, sample_rate: int, format_tag: int, bits: int
+    ) -> None:
+        if format_tag not in (_PCM, _FLOAT) or bits not in (16, 32):
+            raise ValueError(
+                f"format_tag/bits must be PCM 16/32 or float 32, got {format_tag}/{bits}"
+            )
+        if format_tag == _FLOAT and bits != 32:
+            raise ValueError("float WAV must be 32-bit")
+        if not 1 <= n_channels <= 65535:
+            raise ValueError(f"n_channels must be in 1..65535, got {n_channels}")
+        self.path = Path(path)
+        self.n_channels = int(n_channels)
+        self.sample_rate = int(sample_rate)
+        self.format_tag = format_tag
+        self.bits = bits
+        self.block_align = n_channels * bits // 8
+        self.frames_written = 0  # appended (maybe not yet flushed)
+        self.frames_flushed = 0  # covered by the header on disk
+        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._f.write(self._header(0))
+        self._f.flush()
+
+    def _header(self, frames: int) -> bytes:
+        data = frames * self.block_align
+        return (
+            b"RIFF"
+            + struct.pack("<I", 36 + data)
+            + b"WAVEfmt "
+            + struct.pack(
+                "<IHHIIHH",
+                16,
+                self.format_tag,
+                self.n_channels,
+                self.sample_rate,
+                self.sample_rate * self.block_align,
+                self.block_align,
+                self.bits,
+            )
+            + b"data"
+            + struct.pack("<I", data)
+        )
+
+    def write(self, samples: np.ndarray) -> None:
+        """Append (n_frames, n_channels) samples already in the WAV dtype."""
+        if samples.ndim != 2 or samples.shape[1] != self.n_channels:
+            raise ValueError(
+                f"samples must be (n_frames, {self.n_channels}), got shape {samples.shape}"
+            )
+        if samples.dtype.itemsize * 8 != self.bits:
+            raise ValueError(f"samples must be {self.bits}-bit, got dtype {samples.dtype}")
+        self._f.write(np.ascontiguousarray(samples).tobytes())
+        self.frames_written += samples.shape[0]
+
+    def flush(self, fsync: bool = False) -> None:
+        """Push the data to the OS, then rewrite the sizes to cover it."""
+        f = self._f
+        f.flush()
+        if fsync:
+            os.fsync(f.fileno())
+        if self.frames_flushed != self.frames_written:
+            if 36 + self.frames_written * self.block_align >= 2**32:
+                raise OverflowError("WAV data exceeds 4 GiB; start a new recording")
+            end = f.tell()
+            f.seek(0)
+            f.write(self._header(self.frames_written))
+            f.seek(end)
+            f.flush()
+            if fsync:
+                os.fsync(f.fileno())
+            self.frames_flushed = self.frames_written
+
+    def close(self) -> None:
+        if not self._f.closed:
+            self.flush()
+            self._f.close()
+
+
+def _atomic_write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.flush()
+    os.replace(tmp, path)
+
+
+class Recorder:
+    """Write AUDIO packets to ``out_dir`` as WAV + sidecar (see module docstring).
+
+    Args:
+        out_dir: directory (created; an existing recording there is refused).
+        mics: (M, D) microphone positions in metres to store, or None.
+        channel_map: label of each channel (default "mic0".."mic{M-1}").
+        flush_interval: seconds between flushes (bounds what a crash can lose).
+        metadata: extra JSON-able fields for the sidecar.
+        fsync: also fsync at each flush (survives power loss, costs latency).
+
+    The stream format (rate, channels, sample format) is taken from the first
+    AUDIO packet; a later change raises ``ValueError``.
+    """
+
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        *,
+        mics: np.ndarray | list | None = None,
+        channel_map: list[str] | None = None,
+        flush_interval: float = 0.25,
+        metadata: dict | None = None,
+        fsync: bool = False,
+        overwrite: bool = False,
+    ) -> None:
+        if flush_interval <= 0:
+            raise ValueError(f"flush_interval must be > 0 seconds, got {flush_interval}")
+        self.dir = Path(out_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        if (self.dir / SIDECAR_NAME).exists() and not overwrite:
+            raise FileExistsError(
+                f"{self.dir} already holds a recording ({SIDECAR_NAME}); choose another --out "
+                "directory or pass overwrite=True"
+            )
+        self.flush_interval = float(flush_interval)
+        self.fsync = fsync
+        self.wav: WavWriter | None = None
+        self._key: tuple[int, int, int] | None = None
+        self._next_index: int | None = None
+        self._last_host_time: float | None = None
+        self._pending_reason: str | None = None
+        self._last_flush = time.monotonic()
+        self._t0_mono = time.monotonic()
+        t0 = time.time()
+        mics_list = None if mics is None else np.asarray(mics, dtype=float).tolist()
+        self.meta: dict = {
+            "format": SIDECAR_FORMAT,
+            "version": SIDECAR_VERSION,
+            "complete": False,
+            "wav": WAV_NAME,
+            "sample_rate": None,
+            "n_channels": None,
+            "sample_format": None,
+            "wav_format_tag": None,
+            "wav_bits": None,
+            "channel_map": channel_map,
+            "mics": mics_list,
+            "start_time_unix": t0,
+            "start_time_iso": _dt.datetime.fromtimestamp(t0, _dt.UTC).isoformat(),
+            "frames": 0,
+            "segments": [],
+            "gaps": [],
+            "eversion_events": [],
+            "link_events": [],
+            "device_info": {},
+            "parser_stats": {},
+            "reader_stats": {},
+            **(metadata or {}),
+        }
+        self._write_sidecar()
+
+    # -- input ----------------------------------------------------------------
+    @property
+    def frames(self) -> int:
+        """Samples per channel written so far."""
+        return 0 if self.wav is None else self.wav.frames_written
+
+    def elapsed(self) -> float:
+        """Host seconds since the recorder was created."""
+        return time.monotonic() - self._t0_mono
+
+    def write_packet(self, pkt: P.Packet) -> None:
+        """Append one packet (INFO packets update ``device_info``; LOG packets are ignored)."""
+        if pkt.msg_type == P.MsgType.INFO:
+            info = pkt.info()
+            if info:
+                self.meta["device_info"] = info
+            return
+        if not pkt.is_audio:
+            return
+        key = (pkt.sample_rate, pkt.n_channels, pkt.sample_format)
+        if self.wav is None:
+            self._begin(key)
+        elif key != self._key:
+            raise ValueError(
+                f"stream format changed from (fs, channels, format)={self._key} to {key}; "
+                "record each configuration into its own directory"
+            )
+        host_t = (pkt.host_time or time.monotonic()) - self._t0_mono
+        if self._next_index is None or pkt.sample_index != self._next_index:
+            self._new_segment(pkt, host_t)
+        assert self.wav is not None
+        self.wav.write(raw_to_wav(pkt.raw(), pkt.sample_format))
+        self.meta["segments"][-1]["n"] += pkt.n_samples
+        self._next_index = pkt.end_index
+        self._last_host_time = host_t
+        if time.monotonic() - self._last_flush >= self.flush_interval:
+            self.flush()
+
+    def note_link_event(self, kind: str, detail: str = "") -> None:
+        """Record a link event (e.g. a reader's disconnect/reconnect)."""
+        self.meta["link_events"].append(
+            {
+                "kind": kind,
+                "time_s": round(self.elapsed(), 6),
+                "wav_sample": self.frames,
+                "detail": detail,
+            }
+        )
+        if kind in ("disconnected", "reconnected"):
+            self._pending_reason = "disconnect"
+
+    def mark_eversion(self, mic: int, time_s: float | None = None) -> dict:
+        """Microphone ``mic`` (channel index) cleared the tail now (or at ``time_s``).
+
+        ``time_s`` is host seconds since the recording started; the event is
+        placed at the current WAV position (or the one matching ``time_s``).
+        """
+        n_ch = self.meta["n_channels"]
+        if mic < 0 or (n_ch is not None and mic >= n_ch):
+            raise ValueError(f"mic must be a channel index in [0, {n_ch}), got {mic}")
+        t = self.elapsed() if time_s is None else float(time_s)
+        ev = {"mic": int(mic), "time_s": round(t, 6)}
+        ev["wav_sample"] = self.frames if time_s is None else time_to_wav_sample(self.meta, t)
+        self.meta["eversion_events"].append(ev)
+        return ev
+
+    def update_stats(
+        self, parser_stats: dict | None = None, reader_stats: dict | None = None
+    ) -> None:
+        """Store the latest parser/reader counters in the sidecar (written at the next flush)."""
+        if parser_stats is not None:
+            self.meta["parser_stats"] = parser_stats
+        if reader_stats is not None:
+            self.meta["reader_stats"] = reader_stats
+
+    def flush(self) -> None:
+        """Flush WAV data, rewrite its header, then rewrite the sidecar atomically."""
+        if self.wav is not None:
+            self.wav.flush(self.fsync)
+            self.meta["frames"] = self.wav.frames_flushed
+        self._write_sidecar()
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Final flush; marks the sidecar ``complete``."""
+        if self.wav is not None:
+            self.wav.close()
+            self.meta["frames"] = self.wav.frames_flushed
+        self.meta["complete"] = True
+        self.meta["duration_s"] = round(self.elapsed(), 6)
+        self._write_sidecar()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- internals ------------------------------------------------------------
+    def _begin(self, key: tuple[int, int, int]) -> None:
+        fs, nch, fmt = key
+        tag, bits = wav_encoding(fmt)
+        self.wav = WavWriter(self.dir / WAV_NAME, nch, fs, tag, bits)
+        self._key = key
+        m = self.meta
+        m.update(
+            sample_rate=fs,
+            n_channels=nch,
+            sample_format=P.SampleFormat(fmt).name,
+            wav_format_tag=tag,
+            wav_bits=bits,
+        )
+        if m["channel_map"] is None:
+            m["channel_map"] = [f"mic{i}" for i in range(nch)]
+        if m["mics"] is not None and len(m["mics"]) != nch:
+            raise ValueError(
+                f"mics has {len(m['mics'])} positions but the stream has {nch} channels; "
+                "pass one position per channel"
+            )
+
+    def _new_segment(self, pkt: P.Packet, host_t: float) -> None:
+        segs = self.meta["segments"]
+        if segs:
+            fs = self.meta["sample_rate"]
+            before = self._next_index
+            assert before is not None and self._last_host_time is not None
+            missing: int | None = pkt.sample_index - before
+            estimated = False
+            if missing is None or missing < 0:  # device restarted: estimate from host clock
+                missing = max(0, int(round((host_t - self._last_host_time) * fs)) - pkt.n_samples)
+                estimated = True
+            if self._pending_reason:
+                reason = self._pending_reason
+            elif pkt.flags & P.Flag.STREAM_START:
+                reason = "stream_restart"
+            elif pkt.flags & P.Flag.DISCONT:
+                reason = "device_drop"
+            else:
+                reason = "link_loss"
+            self.meta["gaps"].append(
+                {
+                    "wav_sample": self.frames,
+                    "sample_index_before": before,
+                    "sample_index_after": pkt.sample_index,
+                    "missing_samples": int(missing),
+                    "duration_s": round(missing / fs, 6),
+                    "estimated": estimated,
+                    "reason": reason,
+                    "time_s": round(host_t, 6),
+                }
+            )
+        self._pending_reason = None
+        segs.append(
+            {
+                "wav_start": self.frames,
+                "sample_index": pkt.sample_index,
+                "n": 0,
+                "time_s": round(max(0.0, host_t - pkt.n_samples / pkt.sample_rate), 6),
+            }
+        )
+
+    def _write_sidecar(self) -> None:
+        _atomic_write_json(self.dir / SIDECAR_NAME, self.meta)
+
+
+def time_to_wav_sample(meta: dict, time_s: float) -> int:
+    """Map host seconds since the recording start to a WAV sample position.
+
+    Inside a segment the position advances at the sample rate; inside a gap it
+    is the start of the next segment.
+    """
+    fs = meta["sample_rate"] or 1
+    pos = 0
+    for seg in meta["segments"]:
+        if time_s < seg["time_s"]:
+            return seg["wav_start"]
+        pos = seg["wav_start"] + min(seg["n"], int(round((time_s - seg["time_s"]) * fs)))
+    return int(pos)
+
+
+@dataclass
+class Recording:
+    """A recording read back: ``signals`` (M, T) float32, ``fs`` Hz, sidecar ``meta``."""
+
+    path: Path
+    signals: np.ndarray
+    fs: int
+    meta: dict
+
+    @property
+    def n_channels(self) -> int:
+        return self.signals.shape[0]
+
+
+def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int, int, int]:
+    """Read a PCM16/PCM32/float32 WAV, tolerating a truncated file.
+
+    Returns (samples (T, M) in the file's dtype, sample rate, format tag, bits).
+    The data size is the smaller of the header's and what the file holds,
+    rounded down to whole frames.
+    """
+    data = Path(path).read_bytes()
+    if len(data) < 12 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
+        raise ValueError(f"{path} is not a RIFF/WAVE file")
+    pos, fmt = 12, None
+    while pos + 8 <= len(data):
+        cid, size = data[pos : pos + 4], struct.unpack_from("<I", data, pos + 4)[0]
+        body = pos + 8
+        if cid == b"fmt ":
+            tag, nch, fs, _, align, bits = struct.unpack_from("<HHIIHH", data, body)
+            if tag == 0xFFFE and size >= 40:  # WAVE_FORMAT_EXTENSIBLE: sub-format GUID
+                tag = struct.unpack_from("<H", data, body + 24)[0]
+            fmt = (tag, nch, fs, align, bits)
+        elif cid == b"data":
+            if fmt is None:
+                raise ValueError(f"{path}: data chunk before fmt chunk")
+            tag, nch, fs, align, bits = fmt
+            n = min(size, len(data) - body) // align
+            dtype = {(_PCM, 16): "<i2", (_PCM, 32): "<i4", (_FLOAT, 32): "<f4"}.get((tag, bits))
+            if dtype is None:
+                raise ValueError(f"{path}: unsupported WAV encoding tag={tag} bits={bits}")
+            x = np.frombuffer(data, dtype=dtype, count=n * nch, offset=body).reshape(n, nch)
+            return x, fs, tag, bits
+        pos = body + size + (size & 1)
+    raise ValueError(f"{path}: no data chunk")
+
+
+def wav_to_float(x: np.ndarray) -> np.ndarray:
+    """WAV samples -> float32 full scale +-1 (int16 / 2**15, int32 / 2**31, float as is)."""
+    if x.dtype.kind == "f":
+        return x.astype(np.float32)
+    scale = np.float32(2.0 ** -(8 * x.dtype.itemsize - 1))
+    return x.astype(np.float32) * scale
+
+
+def read_recording(path: str | os.PathLike) -> Recording:
+    """Read a recording directory (also one whose recorder was killed mid-way).
+
+    Returns samples up to the last flush: the smaller of the WAV's size and the
+    sidecar's ``frames``.
+    """
+    d = Path(path)
+    side = d / SIDECAR_NAME
+    if not side.exists():
+        raise FileNotFoundError(f"{d} has no {SIDECAR_NAME}; is it a `vinejax record` directory?")
+    meta = json.loads(side.read_text())
+    if meta.get("format") != SIDECAR_FORMAT:
+        raise ValueError(f"{side} is not a {SIDECAR_FORMAT} sidecar")
+    wav = d / meta.get("wav", WAV_NAME)
+    if not wav.exists() or meta.get("n_channels") is None:
+        n = meta.get("n_channels") or 0
+        return Recording(d, np.zeros((n, 0), np.float32), meta.get("sample_rate") or 0, meta)
+    x, fs, _, _ = read_wav(wav)
+    x = wav_to_float(x).T
+    if not meta.get("complete") and meta.get("frames") is not None:
+        x = x[:, : int(meta["frames"])]
+    return Recording(d, np.ascontiguousarray(x), fs, meta)
+
+
+def parse_eversion_file(path: str | os.PathLike) -> list[tuple[int, float]]:
+    """Read eversion timestamps: one ``mic,time_s`` (or ``mic time_s``) per line.
+
+    ``mic`` is the channel index (0-based) that cleared the tail, ``time_s`` the
+    host seconds since the recording started. Blank lines, ``#`` comments and a
+    header line (non-numeric) are skipped.
+    """
+    out = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.replace(",", " ").replace(";", " ").split()
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            out.append((int(parts[0]), float(parts[1])))
+        except ValueError:
+            if not out and lineno == 1:
+                continue  # header
+            raise ValueError(
+                f"{path}:{lineno}: expected 'mic,time_s' (channel index, seconds), got {line!r}"
+            ) from None
+    return out
+
+
+def add_eversion_events(path: str | os.PathLike, events: list[tuple[int, float]]) -> dict:
+    """Add (mic, time_s) eversion events to a recording's sidecar (atomically); returns it."""
+    d = Path(path)
+    meta = json.loads((d / SIDECAR_NAME).read_text())
+    n_ch = meta.get("n_channels")
+    for mic, t in events:
+        if mic < 0 or (n_ch is not None and mic >= n_ch):
+            raise ValueError(f"eversion event mic must be in [0, {n_ch}), got {mic}")
+        meta["eversion_events"].append(
+            {"mic": int(mic), "time_s": float(t), "wav_sample": time_to_wav_sample(meta, float(t))}
+        )
+    meta["eversion_events"].sort(key=lambda e: e["wav_sample"])
+    _atomic_write_json(d / SIDECAR_NAME, meta)
+    return meta

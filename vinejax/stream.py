@@ -1,0 +1,260 @@
+"""Real-time localization over a stream of samples.
+
+:class:`StreamingLocalizer` keeps a ring buffer of the last ``frame_len``
+samples of every channel, localizes a frame every ``hop`` samples with the
+jitted ``vinejax.srp.make_localizer`` (lag table built once), and optionally
+smooths/tracks the estimate over time. A discontinuity in the device sample
+index (lost packets) empties the ring so that no frame ever spans a gap.
+
+It consumes float blocks ``(M, n)`` with their device sample index, or TMAP
+packets directly (:meth:`StreamingLocalizer.push_packet`), and reports for each
+frame the compute time and the latency from the arrival of the frame's last
+sample (``arrival`` host time) to the estimate.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+
+class StreamEstimate(NamedTuple):
+    """One frame's result.
+
+    Attributes:
+        start_index: device sample index of the frame's first sample.
+        time_s: ``start_index / fs``, seconds of device time.
+        estimate: (D,) raw estimate (position in m, or unit direction); 0 if invalid.
+        smoothed: (D,) tracked estimate (equals ``estimate`` without smoothing).
+        power: SRP peak value (pair units, in [-P, P]).
+        valid: False for silent / non-finite frames.
+        outlier: the tracker's gate rejected this estimate.
+        compute_s: seconds spent localizing this frame.
+        latency_s: seconds from ``arrival`` of the frame's last sample to the estimate
+            (NaN when no arrival time was given).
+        map: (G,) SRP map, or None unless ``return_map``.
+    """
+
+    start_index: int
+    time_s: float
+    estimate: np.ndarray
+    smoothed: np.ndarray
+    power: float
+    valid: bool
+    outlier: bool
+    compute_s: float
+    latency_s: float
+    map: np.ndarray | None
+
+
+class StreamingLocalizer:
+    """Ring buffer + hop + jitted SRP-PHAT + optional tracking.
+
+    Args:
+        mics: (M, D) microphone positions, metres.
+        fs: sample rate, Hz.
+        grid: (G, D) candidates; default ``vinejax.pipeline.default_grid`` (3 m x 3 m at
+            5 cm around the array centre = 3600 points in 2-D near field; 1-degree azimuths
+            in far field).
+        field: "near" or "far".
+        frame_len: samples per frame N (paper: 2048).
+        hop: samples between frame starts (default ``frame_len``).
+        method, band, c, interp: passed to ``vinejax.srp.make_localizer``.
+        smoothing: weight in [0, 1) of the previous tracked estimate (exponential
+            smoothing; 0 = none).
+        gate: tracked estimates jump at most this far (m, or radians in far field);
+            farther estimates are outliers, unless ``max_outliers`` follow in a row.
+        max_outliers: consecutive outliers after which the tracker re-initializes.
+        return_map: keep each frame's SRP map (for the live view).
+    """
+
+    def __init__(
+        self,
+        mics: np.ndarray,
+        fs: float,
+        *,
+        grid: np.ndarray | None = None,
+        field: str = "near",
+        frame_len: int = 2048,
+        hop: int | None = None,
+        method: str = "fast",
+        band: tuple[float, float] | None = None,
+        c: float = 343.0,
+        interp: int = 1,
+        smoothing: float = 0.0,
+        gate: float | None = None,
+        max_outliers: int = 3,
+        return_map: bool = False,
+    ) -> None:
+        from vinejax.pipeline import default_grid
+        from vinejax.srp import make_localizer
+
+        mics = np.asarray(mics, dtype=np.float32)
+        if mics.ndim != 2 or mics.shape[1] not in (2, 3) or mics.shape[0] < 2:
+            raise ValueError(f"mics must be (M, 2) or (M, 3) with M >= 2, got shape {mics.shape}")
+        hop = frame_len if hop is None else hop
+        if not 1 <= hop <= frame_len:
+            raise ValueError(f"hop must be in [1, frame_len={frame_len}], got {hop}")
+        if not 0.0 <= smoothing < 1.0:
+            raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
+        if gate is not None and gate <= 0:
+            raise ValueError(f"gate must be > 0 (m or rad) or None, got {gate}")
+        if field not in ("near", "far"):
+            raise ValueError(f"field must be 'near' or 'far', got {field!r}")
+        self.mics = mics
+        self.fs = float(fs)
+        self.field = field
+        self.grid = np.asarray(default_grid(mics, field) if grid is None else grid, np.float32)
+        self.frame_len = int(frame_len)
+        self.hop = int(hop)
+        self.smoothing = float(smoothing)
+        self.gate = gate
+        self.max_outliers = int(max_outliers)
+        self.return_map = return_map
+        self._loc = make_localizer(
+            mics,
+            self.grid,
+            self.fs,
+            frame_len=self.frame_len,
+            field=field,
+            method=method,
+            band=band,
+            c=c,
+            interp=interp,
+            return_map=return_map,
+        )
+        M = mics.shape[0]
+        self.n_channels = M
+        self._buf = np.zeros((M, self.frame_len + 8192), dtype=np.float32)
+        self._count = 0  # valid samples in _buf
+        self._buf_start: int | None = None  # device index of _buf[:, 0]
+        self._next: int | None = None  # expected index of the next sample
+        self._track: np.ndarray | None = None
+        self._outliers = 0
+        self.frames = 0
+        self.invalid = 0
+        self.breaks = 0
+        self.outliers = 0
+
+    # -- public -------------------------------------------------------------
+    def warmup(self) -> float:
+        """Compile the jitted localizer (one dummy frame); returns seconds taken."""
+        t = time.perf_counter()
+        x = np.random.default_rng(0).standard_normal((self.n_channels, self.frame_len))
+        est = self._loc(x.astype(np.float32))
+        np.asarray(est.estimate)
+        return time.perf_counter() - t
+
+    def reset(self) -> None:
+        """Empty the ring (the tracker keeps its state)."""
+        if self._count:
+            self.breaks += 1
+        self._count, self._buf_start, self._next = 0, None, None
+
+    def push(
+        self,
+        samples: np.ndarray,
+        start_index: int | None = None,
+        arrival: float | None = None,
+    ) -> list[StreamEstimate]:
+        """Add (M, n) float samples starting at device index ``start_index``.
+
+        ``start_index`` None means "right after the previous block". ``arrival``
+        is the host ``time.monotonic()`` at which the block's last sample arrived.
+        Returns the estimates of every frame completed by this block.
+        """
+        x = np.asarray(samples, dtype=np.float32)
+        if x.ndim != 2 or x.shape[0] != self.n_channels:
+            raise ValueError(
+                f"samples must be ({self.n_channels}, n) for the {self.n_channels} mics, "
+                f"got shape {x.shape}"
+            )
+        if start_index is None:
+            start_index = self._next if self._next is not None else 0
+        if self._next is not None and start_index != self._next:
+            self.reset()
+        out: list[StreamEstimate] = []
+        pos = 0
+        n = x.shape[1]
+        while pos < n:
+            if self._buf_start is None:
+                self._buf_start = start_index + pos
+            room = self._buf.shape[1] - self._count
+            take = min(room, n - pos)
+            self._buf[:, self._count : self._count + take] = x[:, pos : pos + take]
+            self._count += take
+            pos += take
+            while self._count >= self.frame_len:
+                last = pos == n and self._count - self.hop < self.frame_len
+                frame = self._buf[:, : self.frame_len]
+                out.append(self._localize(frame, arrival if last else None))
+                keep = self._count - self.hop
+                self._buf[:, :keep] = self._buf[:, self.hop : self._count]
+                self._count = keep
+                self._buf_start += self.hop
+        self._next = start_index + n
+        return out
+
+    def push_packet(self, pkt) -> list[StreamEstimate]:
+        """Add one TMAP AUDIO packet (``vinejax.hw.protocol.Packet``); others are ignored."""
+        if not pkt.is_audio:
+            return []
+        return self.push(pkt.samples().T, pkt.sample_index, pkt.host_time or None)
+
+    # -- internals ------------------------------------------------------------
+    def _localize(self, frame: np.ndarray, arrival: float | None) -> StreamEstimate:
+        t0 = time.perf_counter()
+        est = self._loc(frame)
+        e = np.asarray(est.estimate, dtype=np.float64)
+        valid = bool(est.valid)
+        power = float(est.power)
+        m = np.asarray(est.map) if self.return_map and est.map is not None else None
+        compute = time.perf_counter() - t0
+        done = time.monotonic()
+        self.frames += 1
+        outlier = False
+        if not valid:
+            self.invalid += 1
+        else:
+            outlier = self._update_track(e)
+        smoothed = e.copy() if self._track is None else self._track.copy()
+        start = int(self._buf_start or 0)
+        return StreamEstimate(
+            start_index=start,
+            time_s=start / self.fs,
+            estimate=e,
+            smoothed=smoothed,
+            power=power,
+            valid=valid,
+            outlier=outlier,
+            compute_s=compute,
+            latency_s=(done - arrival) if arrival else float("nan"),
+            map=m,
+        )
+
+    def _distance(self, a: np.ndarray, b: np.ndarray) -> float:
+        if self.field == "far":
+            return float(np.arccos(np.clip(np.dot(a, b), -1.0, 1.0)))
+        return float(np.linalg.norm(a - b))
+
+    def _update_track(self, e: np.ndarray) -> bool:
+        if self._track is None:
+            self._track = e.copy()
+            return False
+        if self.gate is not None and self._distance(e, self._track) > self.gate:
+            self._outliers += 1
+            self.outliers += 1
+            if self._outliers <= self.max_outliers:
+                return True
+            self._track = e.copy()  # the source moved: re-initialize
+            self._outliers = 0
+            return False
+        self._outliers = 0
+        a = self.smoothing
+        t = a * self._track + (1.0 - a) * e
+        if self.field == "far":
+            t /= max(np.linalg.norm(t), 1e-12)
+        self._track = t
+        return False
