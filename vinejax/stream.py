@@ -186,10 +186,8 @@ class StreamingLocalizer:
             self._buf[:, self._count : self._count + take] = x[:, pos : pos + take]
             self._count += take
             pos += take
-            while self._count >= self.frame_len:
-                last = pos == n and self._count - self.hop < self.frame_len
-                frame = self._buf[:, : self.frame_len]
-                out.append(self._localize(frame, arrival if last else None))
+            while self._count >= self.frame_len:  # its last sample came with this block
+                out.append(self._localize(self._buf[:, : self.frame_len], arrival))
                 keep = self._count - self.hop
                 self._buf[:, :keep] = self._buf[:, self.hop : self._count]
                 self._count = keep

@@ -77,7 +77,7 @@ def load_mocap_csv(
     if units not in UNITS:
         raise ValueError(f"units must be one of {sorted(UNITS)}, got {units!r}")
     ax_idx, ax_sign = parse_axes(axes)
-    text = Path(path).read_text(newline="")
+    text = Path(path).read_text(encoding="utf-8-sig")
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise ValueError(f"{path}: empty motion-capture file")

@@ -490,6 +490,14 @@ def read_recording(path: str | os.PathLike) -> Recording:
     return Recording(d, np.ascontiguousarray(x), fs, meta)
 
 
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def parse_eversion_file(path: str | os.PathLike) -> list[tuple[int, float]]:
     """Read eversion timestamps: one ``mic,time_s`` (or ``mic time_s``) per line.
 
@@ -508,8 +516,9 @@ def parse_eversion_file(path: str | os.PathLike) -> list[tuple[int, float]]:
                 raise ValueError
             out.append((int(parts[0]), float(parts[1])))
         except ValueError:
-            if not out and lineno == 1:
-                continue  # header
+            if not out and not all(_is_number(t) for t in parts):
+                continue  # a header line
+
             raise ValueError(
                 f"{path}:{lineno}: expected 'mic,time_s' (channel index, seconds), got {line!r}"
             ) from None
@@ -530,3 +539,52 @@ def add_eversion_events(path: str | os.PathLike, events: list[tuple[int, float]]
     meta["eversion_events"].sort(key=lambda e: e["wav_sample"])
     _atomic_write_json(d / SIDECAR_NAME, meta)
     return meta
+
+
+def record_from_reader(
+    reader,
+    recorder: Recorder,
+    *,
+    seconds: float | None = None,
+    stop=None,
+    on_packet=None,
+) -> None:
+    """Move packets from a started :class:`~vinejax.hw.serial_reader.SerialReader` into
+    ``recorder`` until ``seconds`` of host time have passed or ``stop`` (a
+    ``threading.Event``) is set. Link events and parser/reader statistics go to
+    the sidecar. ``on_packet(pkt)`` is called for each packet written (e.g. a
+    progress display). The recorder is flushed but not closed.
+    """
+    from vinejax.hw.serial_reader import ReaderEvent
+
+    t_end = None if seconds is None else time.monotonic() + seconds
+    last_stats = 0.0
+    while True:
+        now = time.monotonic()
+        if (stop is not None and stop.is_set()) or (t_end is not None and now >= t_end):
+            break
+        wait = 0.1 if t_end is None else max(0.0, min(0.1, t_end - now))
+        item = reader.get(timeout=wait)
+        if item is None:
+            continue
+        if isinstance(item, ReaderEvent):
+            recorder.note_link_event(item.kind, item.detail)
+            continue
+        recorder.write_packet(item)
+        if on_packet is not None:
+            on_packet(item)
+        if now - last_stats >= recorder.flush_interval:
+            recorder.update_stats(reader.parser.stats.as_dict(), reader.stats.as_dict())
+            last_stats = now
+    # drain what already arrived
+    while True:
+        try:
+            item = reader.queue.get_nowait()
+        except Exception:
+            break
+        if isinstance(item, ReaderEvent):
+            recorder.note_link_event(item.kind, item.detail)
+        else:
+            recorder.write_packet(item)
+    recorder.update_stats(reader.parser.stats.as_dict(), reader.stats.as_dict())
+    recorder.flush()
