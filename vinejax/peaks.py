@@ -11,10 +11,20 @@ the array-design objective.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-__all__ = ["argmax", "soft_argmax", "local_soft_argmax", "normalize_map"]
+__all__ = [
+    "argmax",
+    "soft_argmax",
+    "local_soft_argmax",
+    "normalize_map",
+    "RefineTable",
+    "refine_table",
+    "quadratic_refine",
+]
 
 
 def _unit(v, axis=-1):
@@ -133,115 +143,154 @@ def local_soft_argmax(
     return _unit(est) if directions else est
 
 
-def neighbor_table(grid, *, directions: bool = False, k: int | None = None):
-    """Nearest neighbours of every grid point, for :func:`quadratic_refine`.
+class RefineTable(NamedTuple):
+    """Precomputed least-squares quadratic fits around every grid point.
+
+    Attributes:
+      neighbors: ``(G, K)`` int32 indices (column 0 is the point itself).
+      pinv: ``(G, p, K)`` pseudo-inverse of the quadratic design matrix in the
+        point's local coordinates scaled by ``scale``.
+      basis: ``(G, d, D)`` local coordinate axes (identity for Cartesian grids,
+        tangent-plane axes for unit vectors).
+      scale: coordinate scale (the grid spacing), metres or radians.
+    """
+
+    neighbors: jax.Array
+    pinv: jax.Array
+    basis: jax.Array
+    scale: float
+
+
+def _np_quad_features(t):
+    import numpy as np
+
+    d = t.shape[-1]
+    cols = [np.ones(t.shape[:-1])] + [t[..., i] for i in range(d)]
+    cols += [t[..., i] * t[..., j] for i in range(d) for j in range(i, d)]
+    return np.stack(cols, axis=-1)
+
+
+def refine_table(grid, *, directions: bool = False, k: int | None = None) -> RefineTable | None:
+    """Build the :func:`quadratic_refine` tables for a grid (numpy, once per grid).
 
     Args:
-      grid: ``(G, D)`` numpy array.
-      directions: grid holds unit vectors (the fit is done in the tangent plane).
-      k: neighbours per point including itself; default ``3 ** d`` with ``d`` the
-        local dimension (D, or D - 1 for directions), capped at G.
+      grid: ``(G, D)`` positions or unit vectors.
+      directions: fit in the tangent plane of the unit sphere / circle.
+      k: neighbours per point including itself; default ``max(3 ** d, p + 2)``
+        (``d`` the local dimension: D, or D - 1 for directions; ``p`` the number
+        of quadratic coefficients).
 
     Returns:
-      ``(G, k)`` int32 numpy array, column 0 being the point itself.
+      A :class:`RefineTable`, or None when the grid is too small for a fit.
     """
     import numpy as np
     from scipy.spatial import cKDTree
 
     g = np.asarray(grid, dtype=np.float64)
-    d = g.shape[1] - (1 if directions else 0)
-    k = min(g.shape[0], k or 3**d)
-    _, idx = cKDTree(g).query(g, k=k)
-    return np.asarray(idx, dtype=np.int32).reshape(g.shape[0], k)
+    dim = g.shape[1]
+    d = dim - (1 if directions else 0)
+    n_par = 1 + d + d * (d + 1) // 2
+    k = min(g.shape[0], k or max(3**d, n_par + 2))
+    if k < n_par + 1:
+        return None
+    dist, nb = cKDTree(g).query(g, k=k)
+    nb = np.asarray(nb).reshape(g.shape[0], k)
+    scale = float(np.median(np.asarray(dist).reshape(g.shape[0], k)[:, 1]))
+    if directions:
+        if dim == 2:
+            basis = np.stack([-g[:, 1], g[:, 0]], axis=-1)[:, None, :]
+        else:
+            ref = np.where(np.abs(g[:, 2:3]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+            e1 = np.cross(g, ref)
+            e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+            basis = np.stack([e1, np.cross(g, e1)], axis=1)
+    else:
+        basis = np.broadcast_to(np.eye(dim), (g.shape[0], dim, dim))
+    off = g[nb] - g[:, None, :]  # (G, K, D)
+    t = np.einsum("gkd,gjd->gkj", off, basis) / scale
+    pinv = np.linalg.pinv(_np_quad_features(t))  # (G, p, K)
+    return RefineTable(
+        jnp.asarray(nb, jnp.int32),
+        jnp.asarray(pinv, jnp.float32),
+        jnp.asarray(basis, jnp.float32),
+        scale,
+    )
 
 
-def _quad_features(t):
-    """Quadratic monomials of local coordinates ``t (..., K, d)`` -> ``(..., K, p)``."""
-    d = t.shape[-1]
-    cols = [jnp.ones(t.shape[:-1], t.dtype)] + [t[..., i] for i in range(d)]
-    for i in range(d):
-        for j in range(i, d):
-            cols.append(t[..., i] * t[..., j])
-    return jnp.stack(cols, axis=-1)
+def _solve_small(h, b):
+    """Stationary point ``-H^{-1} b`` and a negative-definiteness flag, d <= 3,
+    in closed form (Sylvester's criterion, adjugate inverse)."""
+    d = h.shape[-1]
+    if d == 1:
+        a = h[..., 0, 0]
+        return (-b[..., 0] / jnp.where(a == 0, -1.0, a))[..., None], a < 0
+    if d == 2:
+        a, c, e = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
+        det = a * e - c * c
+        safe = jnp.where(det == 0, 1.0, det)
+        x = -(e * b[..., 0] - c * b[..., 1]) / safe
+        y = -(a * b[..., 1] - c * b[..., 0]) / safe
+        return jnp.stack([x, y], axis=-1), (a < 0) & (det > 0)
+    cof = jnp.stack(
+        [
+            jnp.cross(h[..., 1, :], h[..., 2, :]),
+            jnp.cross(h[..., 2, :], h[..., 0, :]),
+            jnp.cross(h[..., 0, :], h[..., 1, :]),
+        ],
+        axis=-2,
+    )  # rows of the cofactor matrix (transposed adjugate)
+    det = jnp.sum(h[..., 0, :] * cof[..., 0, :], axis=-1)
+    safe = jnp.where(det == 0, 1.0, det)
+    x = -jnp.einsum("...ji,...j->...i", cof, b) / safe[..., None]
+    m2 = h[..., 0, 0] * h[..., 1, 1] - h[..., 0, 1] ** 2
+    return x, (h[..., 0, 0] < 0) & (m2 > 0) & (det < 0)
 
 
 def quadratic_refine(
     map_: jax.Array,
     grid: jax.Array,
     index: jax.Array,
-    neighbors: jax.Array,
-    radius: float,
+    table: RefineTable,
     *,
     directions: bool = False,
 ):
     """Sub-grid peak by a least-squares quadratic fit around the argmax.
 
-    The map values at the argmax and its neighbours (``neighbors[index]``) are
-    fitted with ``a + b.t + t'Ht`` in local coordinates ``t`` (Cartesian offsets,
-    or tangent-plane offsets for unit vectors) and the stationary point is taken
-    when the fit is a maximum and lies within ``radius``; otherwise the grid
-    point is kept. This is the parabolic interpolation of regular grids,
-    generalised to any grid.
+    The map values at the argmax and its neighbours are fitted with ``a + b.t +
+    t'Ht`` in local coordinates ``t`` (Cartesian offsets, or tangent-plane
+    offsets for unit vectors) and the stationary point is taken when the fit is
+    a maximum and lies within one grid spacing; otherwise the grid point is
+    kept. This is parabolic interpolation generalised to any grid; the fits'
+    pseudo-inverses are precomputed by :func:`refine_table`.
 
     Args:
       map_: ``(..., G)``; grid: ``(G, D)``; index: ``(...,)`` argmax indices;
-      neighbors: ``(G, K)`` from :func:`neighbor_table`; radius: max shift.
+      table: from :func:`refine_table`.
 
     Returns:
       ``(..., D)`` refined estimates (unit vectors if ``directions``).
     """
     grid = jnp.asarray(grid, dtype=map_.dtype)
-    nb = jnp.take(jnp.asarray(neighbors), index, axis=0)  # (..., K)
-    center = jnp.take(grid, index, axis=0)  # (..., D)
-    pts = jnp.take(grid, nb, axis=0)  # (..., K, D)
-    vals = jnp.take_along_axis(map_, nb, axis=-1)  # (..., K)
-    off = pts - center[..., None, :]
-    if directions:
-        dim = grid.shape[-1]
-        if dim == 2:
-            basis = jnp.stack([-center[..., 1], center[..., 0]], axis=-1)[..., None, :]
-        else:
-            ref = jnp.where(
-                jnp.abs(center[..., 2:3]) < 0.9,
-                jnp.array([0.0, 0.0, 1.0], map_.dtype),
-                jnp.array([1.0, 0.0, 0.0], map_.dtype),
-            )
-            e1 = _unit(jnp.cross(center, ref))
-            e2 = jnp.cross(center, e1)
-            basis = jnp.stack([e1, e2], axis=-2)  # (..., 2, 3)
-        t = jnp.einsum("...kd,...jd->...kj", off, basis)
-    else:
-        basis = None
-        t = off
-    d = t.shape[-1]
-    scale = radius
-    feats = _quad_features(t / scale)  # (..., K, p)
+    nb = jnp.take(table.neighbors, index, axis=0)  # (..., K)
+    vals = jnp.take_along_axis(map_, nb, axis=-1)
     vmin = jnp.min(vals, axis=-1, keepdims=True)
     vmax = jnp.max(vals, axis=-1, keepdims=True)
     y = (vals - vmin) / (vmax - vmin + 1e-12)
-    ata = jnp.einsum("...kp,...kq->...pq", feats, feats)
-    aty = jnp.einsum("...kp,...k->...p", feats, y)
-    p = feats.shape[-1]
-    coef = jnp.linalg.solve(ata + 1e-6 * jnp.eye(p, dtype=map_.dtype), aty[..., None])[..., 0]
+    coef = jnp.einsum("...pk,...k->...p", jnp.take(table.pinv, index, axis=0), y)
+    basis = jnp.take(table.basis, index, axis=0)  # (..., d, D)
+    d = basis.shape[-2]
     b = coef[..., 1 : 1 + d]
-    h = jnp.zeros((*coef.shape[:-1], d, d), map_.dtype)
+    rows = [[None] * d for _ in range(d)]
     pos = 1 + d
     for i in range(d):
         for j in range(i, d):
-            if i == j:
-                h = h.at[..., i, i].set(2 * coef[..., pos])
-            else:
-                h = h.at[..., i, j].set(coef[..., pos])
-                h = h.at[..., j, i].set(coef[..., pos])
+            v = coef[..., pos] * (2.0 if i == j else 1.0)
+            rows[i][j] = rows[j][i] = v
             pos += 1
-    # maximum iff -H is positive definite
-    eig = jnp.linalg.eigvalsh(-h)
-    step = -jnp.linalg.solve(h - 1e-9 * jnp.eye(d, dtype=map_.dtype), b[..., None])[..., 0]
-    step = step * scale
-    ok = (jnp.min(eig, axis=-1) > 0) & (jnp.sqrt(jnp.sum(step * step, axis=-1)) <= radius)
-    step = jnp.where(ok[..., None], step, 0.0)
-    if directions:
-        est = _unit(center + jnp.einsum("...j,...jd->...d", step, basis))
-    else:
-        est = center + step
-    return est
+    h = jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+    step, is_max = _solve_small(h, b)
+    ok = is_max & (jnp.sum(step * step, axis=-1) <= 1.0)
+    step = jnp.where(ok[..., None], step, 0.0) * table.scale
+    center = jnp.take(grid, index, axis=0)
+    est = center + jnp.einsum("...j,...jd->...d", step, basis)
+    return _unit(est) if directions else est

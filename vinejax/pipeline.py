@@ -89,7 +89,7 @@ def localize(
     frame: int = 2048,
     hop: int = 2048,
     method: str = "fast",
-    band: tuple[float, float] | None = None,
+    band: tuple[float, float] | str | None = "auto",
     c: float = _srp.SPEED_OF_SOUND,
     refine: bool = True,
     batch: int = 256,

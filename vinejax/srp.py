@@ -59,6 +59,7 @@ __all__ = [
     "localize_frames",
     "make_localizer",
     "frame_status",
+    "auto_band",
 ]
 
 SPEED_OF_SOUND = 343.0
@@ -135,6 +136,42 @@ def band_bins(nfft: int, fs: float, band: tuple[float, float] | None = None) -> 
             " widen the band"
         )
     return bins
+
+
+def auto_band(grid, mics, field: str, fs: float, c: float = SPEED_OF_SOUND) -> tuple[float, float]:
+    """Band that keeps a grid from aliasing the SRP map (``band="auto"``).
+
+    A broadband PHAT peak is about ``c / f_max`` wide; a grid coarser than that
+    samples it between its points and the argmax jumps to a sidelobe (theory
+    notes 1.4: sufficient condition ``dx < c / (4 f_max)``). We use the looser
+    ``f_max = c / (2 dx)`` for near-field grids of spacing ``dx`` (so a 5 cm grid
+    uses up to 3.43 kHz), and ``f_max = c / (d_max dphi)`` for direction grids of
+    angular spacing ``dphi`` with array aperture ``d_max``; capped at Nyquist.
+
+    Returns:
+      ``(0.0, f_max)`` in Hz.
+    """
+    from vinejax.grids import grid_resolution
+
+    g = np.asarray(grid, dtype=np.float64)
+    if g.shape[0] < 2:
+        return (0.0, fs / 2)
+    res = grid_resolution(g)
+    if field == "near":
+        fmax = c / (2 * res)
+    else:
+        m = np.asarray(mics, dtype=np.float64)
+        d_max = float(np.max(np.linalg.norm(m[:, None] - m[None], axis=-1)))
+        fmax = c / (max(d_max, 1e-6) * res)
+    return (0.0, float(min(fmax, fs / 2)))
+
+
+def _resolve_band(band, grid, mics, field, fs, c):
+    if isinstance(band, str):
+        if band != "auto":
+            raise ValueError(f"band must be None, 'auto' or (fmin, fmax) in Hz, got {band!r}")
+        return auto_band(grid, mics, field, fs, c)
+    return None if band is None else tuple(float(b) for b in band)
 
 
 def _check_fs(fs) -> None:
@@ -225,7 +262,7 @@ def phat(spec: jax.Array) -> jax.Array:
     """
     p = spec.real**2 + spec.imag**2
     scale = jax.lax.stop_gradient(jnp.mean(p, axis=-1, keepdims=True))
-    eps2 = 1e-12 * scale + 1e-30
+    eps2 = 1e-12 * scale + 1e-20  # floor keeps d rsqrt finite in float32
     return spec * jax.lax.rsqrt(p + eps2)
 
 
@@ -355,7 +392,7 @@ def _srp_map_jit(frames, mics, grid, *, fs, field, method, band, c, interp, chun
     return _fast_map(spec, mics, grid, fs, n, bins, field, c, interp)
 
 
-def _prep(frames, mics, grid, fs, field, method, band, interp):
+def _prep(frames, mics, grid, fs, field, method, band, interp, c):
     frames = jnp.asarray(frames)
     mics = jnp.asarray(mics, dtype=jnp.float32)
     grid = jnp.asarray(grid, dtype=jnp.float32)
@@ -366,7 +403,7 @@ def _prep(frames, mics, grid, fs, field, method, band, interp):
         raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
     if int(interp) != interp or interp < 1:
         raise ValueError(f"interp must be a positive integer, got {interp!r}")
-    band = None if band is None else tuple(float(b) for b in band)
+    band = _resolve_band(band, grid, mics, field, fs, c)
     band_bins(frames.shape[-1], fs, band)  # validates the band early
     return frames, mics, grid, float(fs), band, int(interp)
 
@@ -379,7 +416,7 @@ def srp_map(
     *,
     field: str = "near",
     method: str = "fast",
-    band: tuple[float, float] | None = None,
+    band: tuple[float, float] | str | None = None,
     c: float = SPEED_OF_SOUND,
     interp: int = 1,
     chunk: int | None = 1024,
@@ -394,7 +431,9 @@ def srp_map(
       fs: sample rate in Hz (static).
       field: ``"near"`` (eq. 2 delays) or ``"far"`` (eq. 5 delays).
       method: ``"fast"`` (GCC lookup) or ``"exact"`` (frequency-domain steering).
-      band: optional ``(fmin, fmax)`` in Hz.
+      band: None (every bin between DC and Nyquist: the paper's functional),
+        ``(fmin, fmax)`` in Hz, or ``"auto"`` (:func:`auto_band`: the band the
+        grid can sample without aliasing).
       c: speed of sound in m/s.
       interp: lag oversampling of the fast method.
       chunk: grid points per block of the exact method (bounds memory).
@@ -404,7 +443,7 @@ def srp_map(
       treated as zeros here; use :func:`localize_frames` to get them flagged.
     """
     frames, mics, grid, fs, band, interp = _prep(
-        frames, mics, grid, fs, field, method, band, interp
+        frames, mics, grid, fs, field, method, band, interp, c
     )
     return _srp_map_jit(
         frames,
@@ -460,27 +499,14 @@ def srp_map_from_spectra(
 # --------------------------------------------------------------------------- localization
 
 
-def _finish(m, grid, status, field, neighbors, refine_radius, with_map):
+def _finish(m, grid, status, field, table, with_map):
     est, idx = _peaks.argmax(m, grid)
-    if neighbors is not None:
-        est = _peaks.quadratic_refine(
-            m, grid, idx, neighbors, refine_radius, directions=(field == "far")
-        )
+    if table is not None:
+        est = _peaks.quadratic_refine(m, grid, idx, table, directions=(field == "far"))
     power = jnp.take_along_axis(m, idx[..., None], axis=-1)[..., 0]
     valid = status == 0
     est = jnp.where(valid[..., None], est, 0.0)
     return Estimate(est, idx, jnp.where(valid, power, 0.0), valid, status, m if with_map else None)
-
-
-def _refinement(grid, field: str, refine: bool):
-    """Neighbour table and maximum shift for the quadratic sub-grid refinement."""
-    from vinejax.grids import grid_resolution
-
-    g = np.asarray(grid)
-    d_local = g.shape[1] - (1 if field == "far" else 0)
-    if not refine or g.shape[0] < 1 + 2 * d_local + d_local * (d_local - 1) // 2 + 1:
-        return None, 0.0
-    return jnp.asarray(_peaks.neighbor_table(g, directions=(field == "far"))), grid_resolution(g)
 
 
 def localize_frames(
@@ -491,7 +517,7 @@ def localize_frames(
     *,
     field: str = "near",
     method: str = "fast",
-    band: tuple[float, float] | None = None,
+    band: tuple[float, float] | str | None = "auto",
     c: float = SPEED_OF_SOUND,
     interp: int = 1,
     refine: bool = True,
@@ -499,25 +525,54 @@ def localize_frames(
 ) -> Estimate:
     """SRP map + peak for every frame (eq. 4), with invalid frames flagged.
 
-    Args: as :func:`srp_map`, plus ``refine`` (quadratic fit around the grid
+    Args: as :func:`srp_map` (but ``band`` defaults to ``"auto"``, so a coarse
+    grid does not alias), plus ``refine`` (quadratic fit around the grid
     maximum, shift of at most one grid spacing) and ``return_map``.
 
     Returns:
       :class:`Estimate` with leading axes equal to the frames' batch axes.
     """
-    return make_localizer(
-        mics,
-        grid,
-        fs,
-        field=field,
-        method=method,
-        band=band,
-        c=c,
-        interp=interp,
-        refine=refine,
-        return_map=return_map,
-        frame_len=jnp.shape(frames)[-1],
-    )(frames)
+    mics_np = np.asarray(mics, dtype=np.float32)
+    grid_np = np.asarray(grid, dtype=np.float32)
+    band_key = band if band is None or isinstance(band, str) else tuple(float(b) for b in band)
+    key = (
+        mics_np.shape,
+        mics_np.tobytes(),
+        grid_np.shape,
+        hash(grid_np.tobytes()),
+        float(fs),
+        int(jnp.shape(frames)[-1]),
+        field,
+        method,
+        band_key,
+        float(c),
+        interp,
+        bool(refine),
+        bool(return_map),
+    )
+    loc = _LOCALIZER_CACHE.get(key)
+    if loc is None:
+        loc = make_localizer(
+            mics_np,
+            grid_np,
+            fs,
+            field=field,
+            method=method,
+            band=band,
+            c=c,
+            interp=interp,
+            refine=refine,
+            return_map=return_map,
+            frame_len=jnp.shape(frames)[-1],
+        )
+        if len(_LOCALIZER_CACHE) >= 8:
+            _LOCALIZER_CACHE.pop(next(iter(_LOCALIZER_CACHE)))
+        _LOCALIZER_CACHE[key] = loc
+    return loc(frames)
+
+
+#: localize_frames() reuses compiled localizers for repeated geometries (FIFO, 8 entries).
+_LOCALIZER_CACHE: dict = {}
 
 
 def make_localizer(
@@ -528,7 +583,7 @@ def make_localizer(
     frame_len: int = 2048,
     field: str = "near",
     method: str = "fast",
-    band: tuple[float, float] | None = None,
+    band: tuple[float, float] | str | None = "auto",
     c: float = SPEED_OF_SOUND,
     interp: int = 1,
     refine: bool = True,
@@ -564,10 +619,10 @@ def make_localizer(
     fs = float(fs)
     c = float(c)
     interp = int(interp)
-    band = None if band is None else tuple(float(b) for b in band)
+    band = _resolve_band(band, grid, mics, field, fs, c)
     bins = band_bins(n, fs, band)
     pairs = pair_indices(mics.shape[0])
-    neighbors, radius = _refinement(grid, field, refine)
+    rtable = _peaks.refine_table(np.asarray(grid), directions=(field == "far")) if refine else None
     m_count = mics.shape[0]
     if method == "fast":
         table = jax.jit(_lag_table, static_argnums=(1, 2, 3))(
@@ -582,7 +637,7 @@ def make_localizer(
             m = _lookup(_gcc(spec, pairs, bins, n, interp), *table)
         else:
             m = _exact_map(spec, mics, grid, fs, n, bins, field, c, 1024)
-        return _finish(m, grid, status, field, neighbors, radius, return_map)
+        return _finish(m, grid, status, field, rtable, return_map)
 
     def localizer(frames) -> Estimate:
         frames = jnp.asarray(frames)
