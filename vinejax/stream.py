@@ -61,7 +61,8 @@ class StreamingLocalizer:
         field: "near" or "far".
         frame_len: samples per frame N (paper: 2048).
         hop: samples between frame starts (default ``frame_len``).
-        method, band, c, interp: passed to ``vinejax.srp.make_localizer``.
+        method, band, c, interp: passed to ``vinejax.srp.make_localizer`` (``band="auto"``
+            limits the band so the grid does not alias the map, like ``vinejax.localize``).
         smoothing: weight in [0, 1) of the previous tracked estimate (exponential
             smoothing; 0 = none).
         gate: tracked estimates jump at most this far (m, or radians in far field);
@@ -80,7 +81,7 @@ class StreamingLocalizer:
         frame_len: int = 2048,
         hop: int | None = None,
         method: str = "fast",
-        band: tuple[float, float] | None = None,
+        band: tuple[float, float] | str | None = "auto",
         c: float = 343.0,
         interp: int = 1,
         smoothing: float = 0.0,

@@ -85,6 +85,7 @@ def simulated_source(
     seconds: float = 4.0,
     seed: int = 0,
     peak: float = 0.5,
+    noise: str = "diffuse",
 ) -> ArraySource:
     """A looping :class:`ArraySource` of ``vinejax.simulate.simulate_signals`` output.
 
@@ -96,6 +97,7 @@ def simulated_source(
         field: "near" or "far".
         seconds: length of the simulated loop, s.
         seed: seed of the jax.random key.
+        noise: noise field of ``simulate_signals`` ("diffuse", "white", "none").
         peak: the signals are scaled so their largest |sample| is ``peak`` (full scale 1).
     """
     import jax
@@ -115,6 +117,7 @@ def simulated_source(
             n,
             snr_db=snr_db,
             field=field,
+            noise=noise,
         ),
         dtype=np.float32,
     )
