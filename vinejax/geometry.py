@@ -6,9 +6,9 @@ Three path types are pytrees (``NamedTuple``), so they can be traced, ``jax.grad
 
 * :class:`Path2D` -- planar, piecewise-constant curvature (PCC). Integration is exact per
   segment in the chord form ``dp = l * sinc(k l / 2) * [cos(th + k l / 2), sin(th + k l / 2)]``
-  (``sinc(x) = sin x / x``, written ``jnp.sinc(x / pi)``), so there is no ``1 / kappa``
-  singularity at zero curvature. A point at arbitrary ``s`` is found in closed form inside
-  the segment that contains it.
+  (``sinc(x) = sin x / x``, evaluated by a series near 0 so that values and gradients are
+  finite even for tiny float32 curvatures), so there is no ``1 / kappa`` singularity. A
+  point at arbitrary ``s`` is found in closed form inside the segment that contains it.
 * :class:`Path3D` -- spatial PCC with two bending curvatures ``(k1, k2)`` per segment in a
   rotation-minimizing (Bishop) frame ``R = [d1 d2 t]``: ``dR/ds = R [w]x`` with
   ``w = (-k2, k1, 0)`` (no twist), ``dp/ds = t``. Each segment is integrated exactly with
@@ -40,6 +40,7 @@ This module imports only JAX and numpy (no matplotlib, no I/O at import).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import json
 import math
@@ -312,7 +313,7 @@ def path2d(
       ValueError: bad shapes, negative lengths, non-finite values, curvature above the bound.
     """
     seg = _f(seg_lengths).reshape(-1)
-    k = jnp.broadcast_to(_f(kappa), seg.shape) if jnp.ndim(kappa) == 0 else _f(kappa)
+    k = jnp.broadcast_to(_f(kappa), seg.shape) if np.ndim(kappa) == 0 else _f(kappa)
     path = Path2D(_f(base), _f(heading), seg, k)
     _validate_path(path)
     _check_kappa_bound("path2d", path.kappa, kappa_max)
@@ -391,7 +392,7 @@ def _seg_table_2d(path: Path2D) -> tuple[jax.Array, jax.Array, jax.Array]:
     zero = jnp.zeros((1,), seg.dtype)
     th0 = path.heading + jnp.concatenate([zero, jnp.cumsum(dth)[:-1]])
     half = 0.5 * dth
-    chord = seg * jnp.sinc(half / jnp.pi)
+    chord = seg * _sinc(half)
     dp = chord[:, None] * jnp.stack([jnp.cos(th0 + half), jnp.sin(th0 + half)], axis=-1)
     p0 = path.base + jnp.concatenate([jnp.zeros((1, 2), seg.dtype), jnp.cumsum(dp, axis=0)[:-1]])
     s0 = jnp.concatenate([zero, jnp.cumsum(seg)[:-1]])
@@ -400,7 +401,7 @@ def _seg_table_2d(path: Path2D) -> tuple[jax.Array, jax.Array, jax.Array]:
 
 def _locate(s0: jax.Array, s: jax.Array) -> jax.Array:
     """Index of the segment containing each arc position (last segment whose start <= s)."""
-    idx = jnp.searchsorted(s0, s, side="right") - 1
+    idx = jnp.sum(s0 <= s[..., None], axis=-1) - 1  # = searchsorted(side="right") - 1
     return jnp.clip(idx, 0, s0.shape[0] - 1)
 
 
@@ -411,7 +412,7 @@ def _pose_2d(path: Path2D, s: jax.Array) -> tuple[jax.Array, jax.Array]:
     k = path.kappa[idx]
     half = 0.5 * k * u
     t0 = th0[idx]
-    chord = u * jnp.sinc(half / jnp.pi)
+    chord = u * _sinc(half)
     p = p0[idx] + chord[..., None] * jnp.stack([jnp.cos(t0 + half), jnp.sin(t0 + half)], -1)
     return p, t0 + k * u
 
@@ -424,6 +425,20 @@ def _series(x: jax.Array, coeffs: Sequence[float]) -> jax.Array:
     for c in coeffs[-2::-1]:
         out = out * x + c
     return out
+
+
+def _sinc(x: jax.Array) -> jax.Array:
+    """Unnormalized ``sin(x) / x`` with finite values and derivatives for every x.
+
+    (``jnp.sinc`` handles x == 0 exactly but its gradient is NaN for tiny non-zero float32
+    arguments, where ``x**2`` underflows.)
+    """
+    x2 = x * x
+    small = x2 < 0.25
+    xs = jnp.where(small, x2, 0.0)
+    series = _series(xs, [1.0, -1 / 6, 1 / 120, -1 / 5040, 1 / 362880])
+    safe = jnp.where(small, 1.0, x)
+    return jnp.where(small, series, jnp.sin(safe) / safe)
 
 
 def _rot_coeffs(phi2: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -589,15 +604,19 @@ def frame_at(path: AnyPath, s: Any, *, n_panels: int = 16) -> tuple[jax.Array, j
       ``(points (..., D), frame (..., D, D))``; the frame's columns are ``[n, t]`` in 2D
       (left normal, tangent) and ``[d1, d2, t]`` in 3D.
     """
-    s = _f(s)
+    if not isinstance(path, Path2D | Path3D | FourierPath2D):
+        raise ValueError(f"path must be a Path2D, Path3D or FourierPath2D; got {type(path)}")
+    return _frame_impl(path, _f(s), n_panels)
+
+
+@functools.partial(jax.jit, static_argnames=("n_panels",))
+def _frame_impl(path: AnyPath, s: jax.Array, n_panels: int) -> tuple[jax.Array, jax.Array]:
     if isinstance(path, Path3D):
         return _pose_3d(path, s)
     if isinstance(path, FourierPath2D):
         p, th = _pose_fourier(path, s, n_panels)
-    elif isinstance(path, Path2D):
-        p, th = _pose_2d(path, s)
     else:
-        raise ValueError(f"path must be a Path2D, Path3D or FourierPath2D; got {type(path)}")
+        p, th = _pose_2d(path, s)
     c, sn = jnp.cos(th), jnp.sin(th)
     frame = jnp.stack([jnp.stack([-sn, c], -1), jnp.stack([c, sn], -1)], -1)
     return p, frame
@@ -653,14 +672,22 @@ def mic_positions(
         raise ValueError(f"mic_s must have shape (M,); got {tuple(mic_s.shape)}")
     _check_arc_range(path, mic_s, "mic_s")
     _check_finite("offset", offset)
-    p, frame = frame_at(path, mic_s, n_panels=n_panels)
-    off = jnp.broadcast_to(_f(offset), mic_s.shape)
-    if isinstance(path, Path3D):
-        ang = jnp.broadcast_to(_f(offset_angle), mic_s.shape)
-        direction = jnp.cos(ang)[:, None] * frame[..., 0] + jnp.sin(ang)[:, None] * frame[..., 1]
-    else:
+    if not isinstance(path, Path3D):
         if _is_concrete(offset_angle) and np.any(np.asarray(offset_angle) != 0):
             raise ValueError("offset_angle must be 0 for a planar path (use to_3d for 3D mounts)")
+    off = jnp.broadcast_to(_f(offset), mic_s.shape)
+    ang = jnp.broadcast_to(_f(offset_angle), mic_s.shape)
+    return _mic_impl(path, mic_s, off, ang, n_panels)
+
+
+@functools.partial(jax.jit, static_argnames=("n_panels",))
+def _mic_impl(
+    path: AnyPath, mic_s: jax.Array, off: jax.Array, ang: jax.Array, n_panels: int
+) -> jax.Array:
+    p, frame = _frame_impl(path, mic_s, n_panels)
+    if isinstance(path, Path3D):
+        direction = jnp.cos(ang)[:, None] * frame[..., 0] + jnp.sin(ang)[:, None] * frame[..., 1]
+    else:
         direction = frame[..., 0]
     return p + off[:, None] * direction
 
@@ -824,6 +851,9 @@ class VineArray:
 
     def positions(self) -> jax.Array:
         """(M, D) microphone positions (m), in microphone index order."""
+        return _array_positions(self)
+
+    def _positions(self) -> jax.Array:
         out = jnp.zeros((self.n_mics, self.dim), dtype=jnp.asarray(self.mic_s).dtype)
         mp = np.asarray(self.mic_path, dtype=int)
         for k, path in enumerate(self.paths):
@@ -869,14 +899,16 @@ class VineArray:
         """The same microphones carried by new paths (e.g. optimizer iterates)."""
         if len(paths) != len(self.paths):
             raise ValueError(f"paths must hold {len(self.paths)} paths; got {len(paths)}")
+        for k, p in enumerate(paths):
+            _validate_path(p, f"paths[{k}]")
         return dataclasses.replace(self, paths=tuple(paths))
 
     def to_3d(self) -> VineArray:
-        """The array with every path lifted to 3D (smooth paths become 1 cm PCC segments)."""
+        """The array with every path lifted to 3D (smooth paths become 2 mm PCC segments)."""
         paths = []
         for p in self.paths:
             if isinstance(p, FourierPath2D):
-                n = max(16, int(math.ceil(float(p.length) / 0.01)))
+                n = max(16, int(math.ceil(float(p.length) / 0.002)))
                 p = to_piecewise(p, n)
             paths.append(to_3d(p))
         return dataclasses.replace(self, paths=tuple(paths))
@@ -887,6 +919,11 @@ jax.tree_util.register_dataclass(
     data_fields=["paths", "mic_s", "offset", "offset_angle", "path_start"],
     meta_fields=["mic_path", "name", "placement", "closed", "diameter"],
 )
+
+
+@jax.jit
+def _array_positions(array: VineArray) -> jax.Array:
+    return array._positions()
 
 
 def vine_array(
@@ -1084,7 +1121,16 @@ def clearance_distances(
       product of the samples' arc-length weights (for integral-like penalties).
     """
     paths, closed = _paths_of(obj)
+    if int(n) != n or n < 2:
+        raise ValueError(f"n must be an integer >= 2 samples per path; got {n!r}")
     gap = 0.5 * math.pi * clearance if arc_gap is None else float(arc_gap)
+    return _clearance_impl(paths, closed, int(n), gap)
+
+
+@functools.partial(jax.jit, static_argnames=("closed", "n", "gap"))
+def _clearance_impl(
+    paths: tuple, closed: tuple, n: int, gap: float
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     pts, svals, pid, w = [], [], [], []
     for k, p in enumerate(paths):
         s, x = centerline(p, n)
@@ -1475,7 +1521,8 @@ def preset(
       spacing: arc spacing (m).
       placement: one of :data:`PLACEMENTS`.
       diameter: body diameter (m).
-      dim: 2, or 3 to lift into the z = 0 plane (smooth paths become 1 cm PCC segments).
+      dim: 2, or 3 to lift into the z = 0 plane (smooth paths become 2 mm PCC segments,
+        within ~1e-5 m of the smooth curve).
       centered: translate so the microphone centroid is at the origin.
       mount: "side" (in-plane offset) or "top" (offset along +z), see above.
       **params: preset-specific parameters listed above.
