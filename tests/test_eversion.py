@@ -72,7 +72,7 @@ def test_deployment_times_speed_and_schedule(semi):
     dep = ev.deployed_at_times(semi, [0.0, 30.0, 100.0], schedule=sched, clearance=0.05)
     assert dep.sum(axis=1).tolist() == [0, 2, 5]  # L(30 s) = 0.55 m
     # segmenting a recording like the paper's demonstration
-    frames = np.arange(0.0, 45.0, 0.0464)
+    frames = np.arange(0.0, 50.0, 0.0464)  # mic 5 deploys at 45 s
     stage = ev.frame_stages(frames, ts)
     assert np.all(np.diff(stage) >= 0) and stage[0] == 0 and stage[-1] == 5
     assert np.all(stage[frames >= ts[2]] >= 3) and np.all(stage[frames < ts[2]] < 3)
