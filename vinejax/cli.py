@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     except CommandError as exc:
         print(f"vinejax {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `vinejax localize ... | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print(f"vinejax {args.command}: interrupted", file=sys.stderr)
         return 130

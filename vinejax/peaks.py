@@ -52,16 +52,16 @@ def normalize_map(map_: jax.Array, mode: str = "minmax") -> jax.Array:
     """Scale-free map for soft-argmax temperatures.
 
     ``"minmax"`` maps each frame's map to [0, 1]; ``"median"`` uses
-    ``(m - median) / (max - median)`` (theory.md 2.1). The statistics are taken
-    under ``stop_gradient`` so the normalisation itself is not a descent direction.
+    ``(m - median) / (max - median)`` (theory.md 2.1). Gradients flow through the
+    statistics too, so ``jax.grad`` of anything built on it is the true derivative.
     """
     if mode == "minmax":
-        lo = jax.lax.stop_gradient(jnp.min(map_, axis=-1, keepdims=True))
+        lo = jnp.min(map_, axis=-1, keepdims=True)
     elif mode == "median":
-        lo = jax.lax.stop_gradient(jnp.median(map_, axis=-1, keepdims=True))
+        lo = jnp.median(map_, axis=-1, keepdims=True)
     else:
         raise ValueError(f"mode must be 'minmax' or 'median', got {mode!r}")
-    hi = jax.lax.stop_gradient(jnp.max(map_, axis=-1, keepdims=True))
+    hi = jnp.max(map_, axis=-1, keepdims=True)
     return (map_ - lo) / (hi - lo + 1e-12)
 
 
@@ -110,7 +110,7 @@ def local_soft_argmax(
 ):
     """Sub-grid refinement: soft-argmax restricted to a ball around the argmax.
 
-    The argmax is taken under ``stop_gradient``; inside the ball of ``radius``
+    The argmax index is piecewise constant (no gradient); inside the ball of ``radius``
     (metres, or chord length between unit vectors) the map is rescaled to [0, 1]
     by its local min and max and weighted by ``softmax(beta * m_local)``. For a
     symmetric peak this is unbiased, and it gives sub-cell resolution on any grid
@@ -134,8 +134,8 @@ def local_soft_argmax(
     d2 = jnp.sum((grid - center[..., None, :]) ** 2, axis=-1)  # (..., G)
     inside = d2 <= radius * radius
     big = jnp.finfo(map_.dtype).max
-    lo = jax.lax.stop_gradient(jnp.min(jnp.where(inside, map_, big), axis=-1, keepdims=True))
-    hi = jax.lax.stop_gradient(jnp.max(jnp.where(inside, map_, -big), axis=-1, keepdims=True))
+    lo = jnp.min(jnp.where(inside, map_, big), axis=-1, keepdims=True)
+    hi = jnp.max(jnp.where(inside, map_, -big), axis=-1, keepdims=True)
     m = (map_ - lo) / (hi - lo + 1e-12)
     logits = jnp.where(inside, beta * m, -jnp.inf)
     q = jax.nn.softmax(logits, axis=-1)

@@ -138,18 +138,31 @@ def band_bins(nfft: int, fs: float, band: tuple[float, float] | None = None) -> 
     return bins
 
 
-def auto_band(grid, mics, field: str, fs: float, c: float = SPEED_OF_SOUND) -> tuple[float, float]:
-    """Band that keeps a grid from aliasing the SRP map (``band="auto"``).
+def auto_band(
+    grid,
+    mics,
+    field: str,
+    fs: float,
+    c: float = SPEED_OF_SOUND,
+    *,
+    far_range: float = 2.0,
+) -> tuple[float, float]:
+    """Band that keeps a grid (and the far-field model) from aliasing the map.
 
     A broadband PHAT peak is about ``c / f_max`` wide; a grid coarser than that
     samples it between its points and the argmax jumps to a sidelobe (theory
     notes 1.4: sufficient condition ``dx < c / (4 f_max)``). We use the looser
-    ``f_max = c / (2 dx)`` for near-field grids of spacing ``dx`` (so a 5 cm grid
-    uses up to 3.43 kHz), and ``f_max = c / (d_max dphi)`` for direction grids of
-    angular spacing ``dphi`` with array aperture ``d_max``; capped at Nyquist.
+    ``f_max = c / (2 dx)`` for near-field grids of spacing ``dx`` (a 5 cm grid
+    uses up to 3.43 kHz). For direction grids of angular spacing ``dphi`` and
+    array aperture ``d_max`` the grid rule is ``f_max = c / (d_max dphi)``, and
+    the plane-wave model itself must hold: a source at ``far_range`` (default
+    2 m, the paper's far-field distance) bends the wavefront by about
+    ``(d_max / 2)^2 / (2 far_range)`` across the array, which must stay below a
+    quarter wavelength, ``f_max <= c / (4 * that)``. Without that limit a 2 m
+    source seen by the 0.33 m circle is biased by ~6 degrees at full band.
 
     Returns:
-      ``(0.0, f_max)`` in Hz.
+      ``(0.0, f_max)`` in Hz, capped at Nyquist.
     """
     from vinejax.grids import grid_resolution
 
@@ -161,8 +174,9 @@ def auto_band(grid, mics, field: str, fs: float, c: float = SPEED_OF_SOUND) -> t
         fmax = c / (2 * res)
     else:
         m = np.asarray(mics, dtype=np.float64)
-        d_max = float(np.max(np.linalg.norm(m[:, None] - m[None], axis=-1)))
-        fmax = c / (max(d_max, 1e-6) * res)
+        d_max = max(float(np.max(np.linalg.norm(m[:, None] - m[None], axis=-1))), 1e-6)
+        bend = (d_max / 2) ** 2 / (2 * far_range)
+        fmax = min(c / (d_max * res), c / (4 * bend))
     return (0.0, float(min(fmax, fs / 2)))
 
 
@@ -356,6 +370,27 @@ def _lag_table(tdoa, fs, interp, n_out):
     idx0 = base + jnp.mod(i0, n_out)
     idx1 = base + jnp.mod(i0 + 1, n_out)
     return idx0, idx1, frac.astype(jnp.float32)
+
+
+def _np_lag_table(mics, grid, field, c, pairs, fs, interp, nfft):
+    """:func:`_lag_table` of the geometry's TDOAs, computed once in float64 numpy
+    (no per-op compilation when a localizer is built)."""
+    m = mics.astype(np.float64)
+    g = grid.astype(np.float64)
+    if field == "near":
+        tau = np.sqrt(np.sum((g[:, None, :] - m[None]) ** 2, axis=-1) + 1e-12) / c
+    else:
+        tau = -(g @ m.T) / c
+    tdoa = tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]
+    n_out = interp * nfft
+    pos = tdoa * (fs * interp)
+    i0 = np.floor(pos)
+    frac = (pos - i0).astype(np.float32)
+    i0 = i0.astype(np.int64)
+    base = (np.arange(pairs.shape[0]) * n_out)[None, :]
+    idx0 = (base + np.mod(i0, n_out)).astype(np.int32)
+    idx1 = (base + np.mod(i0 + 1, n_out)).astype(np.int32)
+    return jnp.asarray(idx0), jnp.asarray(idx1), jnp.asarray(frac)
 
 
 def _lookup(gcc, idx0, idx1, frac):
@@ -625,9 +660,7 @@ def make_localizer(
     rtable = _peaks.refine_table(np.asarray(grid), directions=(field == "far")) if refine else None
     m_count = mics.shape[0]
     if method == "fast":
-        table = jax.jit(_lag_table, static_argnums=(1, 2, 3))(
-            _tdoa(mics, grid, field, c, pairs), fs, interp, interp * n
-        )
+        table = _np_lag_table(np.asarray(mics), np.asarray(grid), field, c, pairs, fs, interp, n)
 
     @jax.jit
     def run(frames):
