@@ -145,3 +145,30 @@ def test_bad_input(semi):
         ev.stage_arrays(np.zeros((5, 2)))
     with pytest.raises(ValueError, match="scalar"):
         ev.mic_locations(semi, jnp.array([0.1, 0.2]))
+
+
+def test_stage_masks_drive_the_srp_engine_without_recompiling(semi):
+    srp = pytest.importorskip("vinejax.srp")
+    fs, nfft = 16000.0, 128
+    mics = semi.positions()
+    grid = jnp.stack(jnp.meshgrid(jnp.linspace(-1, 1, 7), jnp.linspace(-1, 1, 7)), -1).reshape(
+        -1, 2
+    )
+    rng = np.random.default_rng(0)
+    spec = jnp.asarray(
+        rng.normal(size=(5, nfft // 2 + 1)) + 1j * rng.normal(size=(5, nfft // 2 + 1))
+    )
+
+    @jax.jit
+    def masked(w):
+        return srp.srp_map_from_spectra(spec, mics, grid, fs, nfft, mic_weights=w)
+
+    stages = ev.stage_arrays(semi)
+    maps = [masked(jnp.asarray(st.mask, jnp.float32)) for st in stages]
+    assert masked._cache_size() == 1
+    st = stages[1]  # the 3-mic stage equals the map of the 3-mic sub-array
+    sub = jax.jit(srp.srp_map_from_spectra, static_argnums=(3, 4))(
+        spec[st.indices], st.positions(), grid, fs, nfft
+    )
+    np.testing.assert_allclose(np.asarray(maps[1]), np.asarray(sub), rtol=1e-4, atol=1e-4)
+    assert not np.allclose(np.asarray(maps[1]), np.asarray(maps[2]), atol=1e-3)

@@ -743,6 +743,11 @@ def to_3d(path: Path2D) -> Path3D:
             f"to_3d needs a Path2D; got {type(path).__name__} (use to_piecewise first for a "
             "FourierPath2D)"
         )
+    return _lift_2d(path)
+
+
+@jax.jit
+def _lift_2d(path: Path2D) -> Path3D:
     base = jnp.concatenate([path.base, jnp.zeros((1,), path.base.dtype)])
     orient = jnp.stack([jnp.zeros_like(path.heading), jnp.zeros_like(path.heading), path.heading])
     kappa = jnp.stack([path.kappa, jnp.zeros_like(path.kappa)], -1)
@@ -759,8 +764,13 @@ def to_piecewise(path: AnyPath, n_segments: int = 256) -> Path2D | Path3D:
     """
     if isinstance(path, Path2D | Path3D):
         return path
-    if n_segments < 1:
-        raise ValueError(f"n_segments must be >= 1; got {n_segments}")
+    if int(n_segments) != n_segments or n_segments < 1:
+        raise ValueError(f"n_segments must be an integer >= 1; got {n_segments!r}")
+    return _fourier_to_pcc(path, int(n_segments))
+
+
+@functools.partial(jax.jit, static_argnames=("n_segments",))
+def _fourier_to_pcc(path: FourierPath2D, n_segments: int) -> Path2D:
     edges = jnp.linspace(0.0, 1.0, n_segments + 1, dtype=path.length.dtype) * path.length
     th = _fourier_heading(path, edges)
     seg = jnp.diff(edges)
