@@ -75,7 +75,8 @@ def test_soft_argmax_tends_to_argmax_as_temperature_falls():
     m = jnp.asarray(rng.standard_normal(len(g)).astype(np.float32))
     hard, _ = peaks.argmax(m, g)
     errs = [
-        float(jnp.linalg.norm(peaks.soft_argmax(m, g, b)[0] - hard)) for b in (1.0, 10.0, 100.0, 1e4)
+        float(jnp.linalg.norm(peaks.soft_argmax(m, g, b)[0] - hard))
+        for b in (1.0, 10.0, 100.0, 1e4)
     ]
     assert errs[-1] < 1e-4 and errs == sorted(errs, reverse=True)
 

@@ -12,6 +12,7 @@ from _refsim import anechoic_frames, srp_loop
 from vinejax import grids, srp
 
 FS = 16000.0
+FS44 = 44100.0
 
 
 def _circle(m=5, r=0.33):
@@ -93,7 +94,10 @@ def test_far_field_circle_azimuth_within_one_degree():
     grid = grids.azimuth_grid(1.0)
     az = np.radians([-170.0, -90.0, 0.0, 45.5, 135.0, 179.5])
     frames = np.stack(
-        [anechoic_frames(rng, mics, grids.direction(a), 44100.0, 1, 2048, field="far")[0] for a in az]
+        [
+            anechoic_frames(rng, mics, grids.direction(a), 44100.0, 1, 2048, field="far")[0]
+            for a in az
+        ]
     )
     est = srp.localize_frames(frames, mics, grid, 44100.0, field="far")
     got = grids.azimuth_of(np.asarray(est.estimate))
@@ -106,7 +110,9 @@ def test_collinear_array_has_mirror_ambiguity():
     rng = np.random.default_rng(4)
     mics = np.stack([np.arange(5) * 0.3 - 0.6, np.zeros(5)], -1)
     grid = grids.azimuth_grid(1.0)
-    frames = anechoic_frames(rng, mics, grids.direction(np.radians(60)), 44100.0, 4, 2048, field="far")
+    frames = anechoic_frames(
+        rng, mics, grids.direction(np.radians(60)), 44100.0, 4, 2048, field="far"
+    )
     m = np.asarray(srp.srp_map(frames, mics, grid, 44100.0, field="far", method="exact"))
     az = np.arange(360)
     mirror = (-az) % 360
@@ -115,9 +121,18 @@ def test_collinear_array_has_mirror_ambiguity():
     got = np.degrees(grids.azimuth_of(np.asarray(est.estimate)))
     assert np.all(np.minimum(np.abs(got - 60), np.abs(got + 60)) <= 2.0), got
     # whereas a circle resolves it
-    m_c = np.asarray(srp.srp_map(frames[:1] * 0 + anechoic_frames(
-        rng, _circle(), grids.direction(np.radians(60)), 44100.0, 1, 2048, field="far"),
-        _circle(), grid, 44100.0, field="far"))
+    m_c = np.asarray(
+        srp.srp_map(
+            frames[:1] * 0
+            + anechoic_frames(
+                rng, _circle(), grids.direction(np.radians(60)), 44100.0, 1, 2048, field="far"
+            ),
+            _circle(),
+            grid,
+            44100.0,
+            field="far",
+        )
+    )
     assert m_c[0, 60] - m_c[0, 300] > 1.0
 
 
@@ -137,8 +152,9 @@ def test_matches_pyroomacoustics_srp_far_field():
         doa.locate_sources(X, freq_range=[500.0, 4000.0])
         pra_az = np.degrees(doa.azimuth_recon[0])
         # same frames, same band, summed over frames as pyroomacoustics does
-        m = np.asarray(srp.srp_map(frames, mics, grid, fs, field="far", band=(500, 4000),
-                                   method="exact")).sum(0)
+        m = np.asarray(
+            srp.srp_map(frames, mics, grid, fs, field="far", band=(500, 4000), method="exact")
+        ).sum(0)
         ours = float(np.argmax(m))
         diff = abs((ours - pra_az + 180) % 360 - 180)
         assert diff <= 1.0, (true_az, ours, pra_az)
@@ -163,7 +179,9 @@ def test_gradients_wrt_mics_are_finite_and_match_finite_differences():
     for i, j in [(0, 0), (2, 1)]:
         e = np.zeros_like(m64)
         e[i, j] = h
-        fd = (loss(jnp.asarray(m64 + e, jnp.float32)) - loss(jnp.asarray(m64 - e, jnp.float32))) / (2 * h)
+        fd = (loss(jnp.asarray(m64 + e, jnp.float32)) - loss(jnp.asarray(m64 - e, jnp.float32))) / (
+            2 * h
+        )
         assert abs(float(fd) - float(g[i, j])) <= 0.05 * abs(float(fd)) + 0.05
 
 
@@ -201,8 +219,9 @@ def test_mic_weights_mask_equals_subarray():
     frames = anechoic_frames(rng, mics, np.array([0.2, -0.3]), FS, 1, 256)
     spec = jnp.fft.rfft(jnp.asarray(frames))
     mask = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0])
-    masked = srp.srp_map_from_spectra(spec, jnp.asarray(mics, jnp.float32), grid, FS, 256,
-                                      mic_weights=mask)
+    masked = srp.srp_map_from_spectra(
+        spec, jnp.asarray(mics, jnp.float32), grid, FS, 256, mic_weights=mask
+    )
     keep = [0, 1, 3]
     sub = srp.srp_map(frames[:, keep], mics[keep], grid, FS, method="exact")
     np.testing.assert_allclose(np.asarray(masked), np.asarray(sub), atol=1e-3)

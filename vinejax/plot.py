@@ -36,8 +36,11 @@ def plot_near_map(
         xs, ys, z = img
         dx, dy = (xs[1] - xs[0]) / 2, (ys[1] - ys[0]) / 2
         im = ax.imshow(
-            z, origin="lower", extent=(xs[0] - dx, xs[-1] + dx, ys[0] - dy, ys[-1] + dy),
-            cmap="magma", aspect="equal",
+            z,
+            origin="lower",
+            extent=(xs[0] - dx, xs[-1] + dx, ys[0] - dy, ys[-1] + dy),
+            cmap="magma",
+            aspect="equal",
         )
     else:
         im = ax.scatter(grid[:, 0], grid[:, 1], c=map_, s=4, cmap="magma")

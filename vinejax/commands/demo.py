@@ -14,7 +14,7 @@ import time
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="vinejax-demo.png", help="PNG to write (default: %(default)s)")
-    p.add_argument("--frames", type=int, default=20, help="frames per source (default: %(default)s)")
+    p.add_argument("--frames", type=int, default=20, help="frames per source (%(default)s)")
     p.add_argument("--snr", type=float, default=13.0, help="SNR in dB (default: %(default)s)")
     p.add_argument("--azimuth", type=float, default=60.0, help="source azimuth, degrees")
     p.add_argument("--seed", type=int, default=0, help="random seed")
@@ -54,18 +54,34 @@ def run(args: argparse.Namespace) -> int:
         az_est = grids.azimuth_of(np.asarray(ef.estimate))
         az_err = np.degrees(np.asarray(metrics.azimuth_error(az_est, az)))
         rows.append(
-            (dist, np.asarray(en.estimate).mean(0), pos_err, np.degrees(az_est), az_err,
-             int(np.sum(en.valid)))
+            (
+                dist,
+                np.asarray(en.estimate).mean(0),
+                pos_err,
+                np.degrees(az_est),
+                az_err,
+                int(np.sum(en.valid)),
+            )
         )
-        panels.append((dist, source, np.asarray(en.map).mean(0), np.asarray(en.estimate),
-                       np.asarray(ef.map).mean(0), float(np.degrees(az_est[0]))))
+        panels.append(
+            (
+                dist,
+                source,
+                np.asarray(en.map).mean(0),
+                np.asarray(en.estimate),
+                np.asarray(ef.map).mean(0),
+                float(np.degrees(az_est[0])),
+            )
+        )
 
     print(
         f"vinejax demo: circle r=0.33 m, 5 mics, {args.snr:g} dB SNR (diffuse noise), "
         f"fs={fs:g} Hz, {n}-sample frames, {args.frames} frames per source"
     )
-    print(f"{'source':>14} | {'near: mean estimate (m)':>24} {'error m (mean/std)':>19} |"
-          f" {'far: azimuth deg':>16} {'error deg (mean/std)':>21}")
+    print(
+        f"{'source':>14} | {'near: mean estimate (m)':>24} {'error m (mean/std)':>19} |"
+        f" {'far: azimuth deg':>16} {'error deg (mean/std)':>21}"
+    )
     for dist, mean_est, pe, az_deg, ae, nvalid in rows:
         s = metrics.summarize(pe)
         a = metrics.summarize(ae)
@@ -79,11 +95,24 @@ def run(args: argparse.Namespace) -> int:
     fig = plt.figure(figsize=(13, 9))
     for i, (dist, source, nmap, nest, fmap, faz) in enumerate(panels):
         ax = fig.add_subplot(2, 2, 1 + i)
-        plot.plot_near_map(ax, nmap, near_grid, mics, truth=source, estimates=nest,
-                           title=f"near field, source at {dist:g} m (mean map)")
+        plot.plot_near_map(
+            ax,
+            nmap,
+            near_grid,
+            mics,
+            truth=source,
+            estimates=nest,
+            title=f"near field, source at {dist:g} m (mean map)",
+        )
         axp = fig.add_subplot(2, 2, 3 + i, projection="polar")
-        plot.plot_far_map(axp, fmap, far_grid, truth_deg=args.azimuth, estimate_deg=faz,
-                          title=f"far field, source at {dist:g} m")
+        plot.plot_far_map(
+            axp,
+            fmap,
+            far_grid,
+            truth_deg=args.azimuth,
+            estimate_deg=faz,
+            title=f"far field, source at {dist:g} m",
+        )
     fig.tight_layout()
     try:
         fig.savefig(args.out, dpi=110)

@@ -10,7 +10,7 @@ import sys
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="multichannel WAV file; channel k is microphone k")
-    p.add_argument("--mics", required=True, help="JSON: [[x, y], ...] or {\"mics\": [...]} (m)")
+    p.add_argument("--mics", required=True, help='JSON: [[x, y], ...] or {"mics": [...]} (m)')
     p.add_argument("--field", choices=("near", "far"), default="near")
     p.add_argument(
         "--grid",
@@ -21,7 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame", type=int, default=2048, help="frame length, samples (2048)")
     p.add_argument("--hop", type=int, default=2048, help="hop, samples (2048)")
     p.add_argument(
-        "--band", type=float, nargs=2, metavar=("FMIN", "FMAX"),
+        "--band",
+        type=float,
+        nargs=2,
+        metavar=("FMIN", "FMAX"),
         help="frequency band in Hz (default: the band the grid resolves without aliasing)",
     )
     p.add_argument("--method", choices=("fast", "exact"), default="fast")
@@ -106,16 +109,25 @@ def run(args: argparse.Namespace) -> int:
     grid = _grid(args.grid, args.field, mics)
     try:
         res = pipeline.localize(
-            signals, mics, fs, field=args.field, grid=grid, frame=args.frame, hop=args.hop,
-            method=args.method, band="auto" if args.band is None else tuple(args.band),
+            signals,
+            mics,
+            fs,
+            field=args.field,
+            grid=grid,
+            frame=args.frame,
+            hop=args.hop,
+            method=args.method,
+            band="auto" if args.band is None else tuple(args.band),
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     out = sys.stdout
     far = args.field == "far"
     if not args.json:
-        cols = "azimuth_deg" + (" elevation_deg" if mics.shape[1] == 3 else "") if far else (
-            "x_m      y_m" + ("      z_m" if mics.shape[1] == 3 else "")
+        cols = (
+            "azimuth_deg" + (" elevation_deg" if mics.shape[1] == 3 else "")
+            if far
+            else ("x_m      y_m" + ("      z_m" if mics.shape[1] == 3 else ""))
         )
         print(f"{'frame':>6} {'t_s':>8} {'power':>7}  {cols}", file=out)
     for i in range(len(res.times)):
@@ -141,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
                 if far
                 else rec["position"]
             )
-            print(f"{i:6d} {rec['t']:8.3f} {rec['power']:7.3f}  "
-                  + " ".join(f"{v:8.3f}" for v in vals), file=out)
+            print(
+                f"{i:6d} {rec['t']:8.3f} {rec['power']:7.3f}  "
+                + " ".join(f"{v:8.3f}" for v in vals),
+                file=out,
+            )
     return 0

@@ -1,0 +1,105 @@
+"""`vinejax localize` and `vinejax demo` end to end (subprocess-free: cli.main)."""
+
+import json
+
+import numpy as np
+import pytest
+from _refsim import anechoic_frames
+from scipy.io import wavfile
+
+from vinejax.cli import main
+
+FS = 16000
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    rng = np.random.default_rng(0)
+    a = np.arange(4) * np.pi / 2
+    mics = np.stack([0.3 * np.cos(a), 0.3 * np.sin(a)], -1)
+    src = np.array([0.4, -0.2])
+    x = np.concatenate(list(anechoic_frames(rng, mics, src, FS, 4, 1024, snr_db=30)), -1)
+    x = 0.5 * x / np.abs(x).max()
+    (d / "mics.json").write_text(json.dumps({"mics": mics.tolist()}))
+    (d / "mics_list.json").write_text(json.dumps(mics.tolist()))
+    wavfile.write(d / "i16.wav", FS, (x.T * 32767).astype(np.int16))
+    wavfile.write(d / "f32.wav", FS, x.T.astype(np.float32))
+    wavfile.write(d / "u8.wav", FS, (x.T * 127 + 128).astype(np.uint8))
+    wavfile.write(d / "3ch.wav", FS, (x[:3].T * 32767).astype(np.int16))
+    (d / "bad.json").write_text("{not json")
+    (d / "junk.wav").write_bytes(b"RIFF1234WAVEjunk")
+    return d, src
+
+
+@pytest.mark.parametrize("wav", ["i16.wav", "f32.wav", "u8.wav"])
+def test_localize_json_output(recording, wav, capsys):
+    d, src = recording
+    rc = main(
+        [
+            "localize",
+            str(d / wav),
+            "--mics",
+            str(d / "mics.json"),
+            "--frame",
+            "1024",
+            "--hop",
+            "1024",
+            "--grid",
+            "1.6,0.02",
+            "--json",
+        ]
+    )
+    assert rc == 0
+    recs = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["frame"] for r in recs] == [0, 1, 2, 3]
+    for r in recs:
+        assert r["valid"] and set(r) >= {"frame", "t", "power", "position"}
+        assert np.linalg.norm(np.array(r["position"]) - src) < 0.05
+
+
+def test_localize_far_table(recording, capsys):
+    d, src = recording
+    rc = main(
+        [
+            "localize",
+            str(d / "i16.wav"),
+            "--mics",
+            str(d / "mics_list.json"),
+            "--field",
+            "far",
+            "--frame",
+            "1024",
+            "--hop",
+            "1024",
+        ]
+    )
+    assert rc == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "azimuth_deg" in lines[0] and len(lines) == 5
+    az = float(lines[1].split()[-1])
+    assert abs(az - np.degrees(np.arctan2(src[1], src[0]))) < 10
+
+
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (["3ch.wav", "mics.json"], "has 3 channels but"),
+        (["i16.wav", "bad.json"], "cannot read microphone positions"),
+        (["junk.wav", "mics.json"], "cannot read"),
+        (["missing.wav", "mics.json"], "no such file"),
+    ],
+)
+def test_localize_errors_are_one_line(recording, capsys, argv, msg):
+    d, _ = recording
+    rc = main(["localize", str(d / argv[0]), "--mics", str(d / argv[1])])
+    err = capsys.readouterr().err
+    assert rc == 2 and msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_demo_runs_and_writes_png(tmp_path, capsys):
+    out = tmp_path / "demo.png"
+    assert main(["demo", "--frames", "2", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "0.5 m" in text and "2.0 m" in text
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
