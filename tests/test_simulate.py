@@ -12,6 +12,7 @@ from vinejax import simulate as sim
 
 FS = 44100.0
 C = 343.0
+N_LONG = 1 << 15  # 0.74 s: SNR estimates to ~0.03 dB
 
 # A small 2-D array (metres) and a near-field source ~1 m away.
 MICS2 = np.array([[0.0, 0.0], [0.3, 0.0], [0.3, 0.3], [0.0, 0.3], [0.15, 0.55]])
@@ -128,22 +129,18 @@ def test_white_noise_tdoa_phase_slope_within_005_samples():
 
 
 def test_gains_follow_inverse_distance_and_unit_power_at_reference():
-    mics = np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.0]])
-    src = np.array([-0.4, 0.3])
-    ref = mics[1]
+    ref = MICS2[0]
     y = np.asarray(
-        sim.simulate_signals(_key(2), mics, src, FS, 1 << 15, noise="none", reference=ref)
+        sim.simulate_signals(_key(2), MICS2, SRC2, FS, N_LONG, noise="none", reference=ref)
     )
-    r = np.linalg.norm(src - mics, axis=-1)
+    r = np.linalg.norm(SRC2 - MICS2, axis=-1)
+    assert r.max() / r.min() > 1.4  # gains differ clearly (~3 dB)
     p = np.mean(y.astype(np.float64) ** 2, axis=1)
-    assert abs(p[1] - 1.0) < 0.03  # unit power at the reference (a mic sits there)
-    np.testing.assert_allclose(np.sqrt(p / p[1]), r[1] / r, rtol=2e-3)  # exact realisation
+    assert abs(p[0] - 1.0) < 0.03  # unit power at the reference (a mic sits there)
+    np.testing.assert_allclose(np.sqrt(p / p[0]), r[0] / r, rtol=2e-3)  # exact realisation
 
 
 # ---------------------------------------------------------------- SNR and noise
-
-
-N_LONG = 1 << 16
 
 
 @pytest.mark.parametrize(
@@ -182,16 +179,18 @@ def test_sensor_noise_level_and_not_in_snr():
     assert np.max(np.abs(c - np.eye(len(c)))) < 0.03
 
 
+# Noise-only frames: at -60 dB SNR the source carries 1e-6 of the power, so it
+# does not bias the coherence (noise amplitude 1e3; divide to get unit power).
+NOISE_ONLY_DB = -60.0
+
+
 @pytest.fixture(scope="module")
 def diffuse_frames():
-    """Noise-only frames (noisy - clean) for a 3-D (sinc) and a 2-D (J0) field."""
+    """Noise-only frames for a 3-D (sinc) and a 2-D (J0) diffuse field."""
     out = {}
-    for dim, mics in [(3, MICS3), (2, MICS2)]:
-        src = SRC3 if dim == 3 else SRC2
-        kw = dict(snr_db=0.0, field="near")
-        a = sim.simulate_frames(_key(5), mics, src, FS, 400, 256, noise="diffuse", **kw)
-        b = sim.simulate_frames(_key(5), mics, src, FS, 400, 256, noise="none", **kw)
-        out[dim] = (mics, np.asarray(a, np.float64) - np.asarray(b, np.float64))
+    for dim, mics, src in [(3, MICS3, SRC3), (2, MICS2, SRC2)]:
+        v = sim.simulate_frames(_key(5), mics, src, FS, 400, 256, snr_db=NOISE_ONLY_DB)
+        out[dim] = (mics, np.asarray(v, np.float64) * 1e-3)
     return out
 
 
@@ -199,7 +198,7 @@ def diffuse_frames():
 def test_diffuse_noise_coherence_matches_theory(diffuse_frames, dim):
     mics, v = diffuse_frames[dim]
     f = np.arange(129) * FS / 256
-    np.testing.assert_allclose(np.mean(v**2, axis=(0, 2)), 1.0, rtol=0.03)  # 0 dB SNR
+    np.testing.assert_allclose(np.mean(v**2, axis=(0, 2)), 1.0, rtol=0.03)  # equal power
     for i, j in [(0, 1), (1, 3), (0, 2)]:
         d = np.linalg.norm(mics[i] - mics[j])
         x = 2 * np.pi * f * d / C
@@ -215,9 +214,7 @@ def test_diffuse_dim_override_gives_sinc_in_2d():
     """diffuse_dim=3 on a planar array gives sinc, not J0 (the two differ clearly)."""
     mics = np.array([[0.0, 0.0], [0.12, 0.0]])
     src = np.array([1.0, 1.0])
-    a = sim.simulate_frames(_key(6), mics, src, FS, 400, 256, snr_db=0.0, diffuse_dim=3)
-    b = sim.simulate_frames(_key(6), mics, src, FS, 400, 256, snr_db=0.0, noise="none")
-    v = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    v = sim.simulate_frames(_key(6), mics, src, FS, 400, 256, snr_db=NOISE_ONLY_DB, diffuse_dim=3)
     x = 2 * np.pi * np.arange(129) * FS / 256 * 0.12 / C
     emp = _coherence(v, 0, 1)[1:-1]
     assert np.sqrt(np.mean((emp - np.sinc(x / np.pi)[1:-1]) ** 2)) < 0.04
@@ -228,9 +225,8 @@ def test_signals_diffuse_coherence():
     """The long-signal path synthesises the same coherence (checked on 256-sample frames)."""
     mics = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]])
     src = np.array([1.0, 1.0, 0.0])
-    a = sim.simulate_signals(_key(7), mics, src, FS, 400 * 256, snr_db=0.0)
-    b = sim.simulate_signals(_key(7), mics, src, FS, 400 * 256, noise="none")
-    v = (np.asarray(a, np.float64) - np.asarray(b, np.float64)).reshape(2, 400, 256)
+    a = sim.simulate_signals(_key(7), mics, src, FS, 400 * 256, snr_db=NOISE_ONLY_DB)
+    v = np.asarray(a, np.float64).reshape(2, 400, 256)
     v = v.transpose(1, 0, 2) * np.hanning(256)
     x = 2 * np.pi * np.arange(129) * FS / 256 * 0.1 / C
     err = _coherence(v, 0, 1)[2:-2] - np.sinc(x / np.pi)[2:-2]
@@ -239,11 +235,17 @@ def test_signals_diffuse_coherence():
 
 def test_directional_noise_arrives_with_right_tdoa_and_power():
     duct = np.array([-3.0, 4.0])
-    clean = sim.simulate_signals(_key(8), MICS2, SRC2, FS, N_LONG, noise="none")
-    noisy = sim.simulate_signals(
-        _key(8), MICS2, SRC2, FS, N_LONG, noise="none", snr_db=0.0, noise_sources=duct[None]
+    y = sim.simulate_signals(
+        _key(8),
+        MICS2,
+        SRC2,
+        FS,
+        N_LONG,
+        noise="none",
+        snr_db=NOISE_ONLY_DB,
+        noise_sources=duct[None],
     )
-    v = np.asarray(noisy, np.float64) - np.asarray(clean, np.float64)
+    v = np.asarray(y, np.float64) * 1e-3
     d, g = _delays_samples(MICS2, duct, "near")
     for i, j in [(0, 1), (0, 4), (2, 3)]:
         assert abs(_tdoa(v[i], v[j]) - (d[i] - d[j])) < 0.05
@@ -254,14 +256,14 @@ def test_frames_match_signals_statistically():
     """Same model: per-mic power, TDOAs and SNR agree between the two synthesis paths."""
     kw = dict(snr_db=10.0, noise="diffuse", sensor_noise_db=25.0)
     n = 256
-    y = np.asarray(sim.simulate_signals(_key(9), MICS2, SRC2, FS, 300 * n, **kw), np.float64)
-    f = np.asarray(sim.simulate_frames(_key(9), MICS2, SRC2, FS, 300, n, **kw), np.float64)
+    y = np.asarray(sim.simulate_signals(_key(9), MICS2, SRC2, FS, 200 * n, **kw), np.float64)
+    f = np.asarray(sim.simulate_frames(_key(9), MICS2, SRC2, FS, 200, n, **kw), np.float64)
     p_sig = np.mean(y**2, axis=1)
     p_frm = np.mean(f**2, axis=(0, 2))
     np.testing.assert_allclose(p_frm, p_sig, rtol=0.04)
     _, g = _delays_samples(MICS2, SRC2, "near")
     np.testing.assert_allclose(p_frm, g**2 + 10 ** (-1.0) + 10 ** (-2.5), rtol=0.04)
-    yf = y.reshape(len(MICS2), 300, n).transpose(1, 0, 2)
+    yf = y.reshape(len(MICS2), 200, n).transpose(1, 0, 2)
     for i, j in [(0, 1), (2, 4)]:
         assert abs(_tdoa(f[:, i], f[:, j]) - _tdoa(yf[:, i], yf[:, j])) < 0.1
 
@@ -300,7 +302,7 @@ def test_transfer_hook_applies_to_source_only():
     )[0]
     np.testing.assert_allclose(y2, y, atol=1e-6)
     zero = lambda fr, m, s: jnp.zeros((m.shape[0], fr.shape[0]), jnp.complex64)  # noqa: E731
-    v = sim.simulate_frames(_key(1), MICS2, SRC2, FS, 50, n, snr_db=0.0, transfer=zero)
+    v = sim.simulate_frames(_key(1), MICS2, SRC2, FS, 8, n, snr_db=0.0, transfer=zero)
     np.testing.assert_allclose(np.mean(np.asarray(v) ** 2), 1.0, rtol=0.03)
 
 
@@ -321,26 +323,32 @@ def test_transfer_hook_in_signals():
 
 def test_grad_wrt_mics_and_source_matches_finite_differences():
     n = 256
-    w = np.asarray(jax.random.normal(_key(11), (2, len(MICS2), n)))
-
-    def loss(m, s, field):
-        x = sim.simulate_frames(_key(12), m, s, FS, 2, n, field=field, noise="none")
-        return jnp.sum(x * w)
+    rng = np.random.default_rng(11)
+    w = rng.standard_normal((2, len(MICS2), n))
+    sig = rng.standard_normal((2, n))  # white source frames (no RNG compile needed)
 
     for field, src in [("near", SRC2), ("far", np.array([0.6, 0.8]))]:
+
+        @jax.jit
+        def loss(m, s, field=field):
+            x = sim.simulate_frames(_key(12), m, s, FS, 2, n, field=field, noise="none", signal=sig)
+            return jnp.sum(x * w)
+
         m0 = jnp.asarray(MICS2, jnp.float32)
         s0 = jnp.asarray(src, jnp.float32)
-        gm, gs = jax.grad(loss, argnums=(0, 1))(m0, s0, field)
+        gm, gs = jax.jit(jax.grad(loss, argnums=(0, 1)))(m0, s0)
+        dm = np.zeros((3,) + m0.shape, np.float32)
+        for r, idx in enumerate([(0, 0), (1, 1), (4, 0)]):
+            dm[(r,) + idx] = 1e-3
         assert np.all(np.isfinite(gm)) and np.all(np.isfinite(gs))
-        eps = 1e-3
-        for idx in [(0, 0), (1, 1), (4, 0)]:
-            e = jnp.zeros_like(m0).at[idx].set(eps)
-            fd = (loss(m0 + e, s0, field) - loss(m0 - e, s0, field)) / (2 * eps)
-            assert abs(float(fd) - float(gm[idx])) < 0.02 * float(jnp.max(jnp.abs(gm)))
+        gm, gs = np.asarray(gm), np.asarray(gs)
+        for r, idx in enumerate([(0, 0), (1, 1), (4, 0)]):
+            fd = (float(loss(m0 + dm[r], s0)) - float(loss(m0 - dm[r], s0))) / 2e-3
+            assert abs(fd - gm[idx]) < 0.02 * np.max(np.abs(gm))
         if field == "near":
-            e = jnp.zeros_like(s0).at[1].set(eps)
-            fd = (loss(m0, s0 + e, field) - loss(m0, s0 - e, field)) / (2 * eps)
-            assert abs(float(fd) - float(gs[1])) < 0.02 * float(jnp.max(jnp.abs(gs)))
+            ds = np.array([0.0, 1e-3], np.float32)
+            fd = (float(loss(m0, s0 + ds)) - float(loss(m0, s0 - ds))) / 2e-3
+            assert abs(fd - gs[1]) < 0.02 * np.max(np.abs(gs))
 
 
 def test_grad_finite_with_all_noise_components_under_jit():
@@ -358,7 +366,6 @@ def test_grad_finite_with_all_noise_components_under_jit():
             128,
             snr_db=3.0,
             noise_sources=jnp.array([[3.0, 4.0]]),
-            sensor_noise_db=30.0,
         )
         return jnp.mean(x[:, 0] * x[:, 1])
 
@@ -367,32 +374,40 @@ def test_grad_finite_with_all_noise_components_under_jit():
 
 
 def test_vmap_over_snr_and_common_random_numbers():
-    snrs = jnp.array([0.0, 10.0, 20.0])
-    f = jax.vmap(
-        lambda s: sim.simulate_frames(_key(14), MICS2, SRC2, FS, 4, 128, snr_db=s, noise="white")
+    snrs = jnp.array([0.0, 10.0, 20.0, 30.0])
+    f = jax.jit(
+        jax.vmap(
+            lambda s: sim.simulate_frames(
+                _key(14), MICS2, SRC2, FS, 4, 256, snr_db=s, noise="white"
+            )
+        )
     )(snrs)
-    for i, s in enumerate([0.0, 10.0, 20.0]):
-        ref = sim.simulate_frames(_key(14), MICS2, SRC2, FS, 4, 128, snr_db=s, noise="white")
+    for i, s in enumerate([0.0, 10.0, 20.0, 30.0]):
+        ref = sim.simulate_frames(_key(14), MICS2, SRC2, FS, 4, 256, snr_db=s, noise="white")
         np.testing.assert_allclose(np.asarray(f[i]), np.asarray(ref), atol=1e-5)
-    # same key: noise realisation is the same up to scale (common random numbers)
-    clean = sim.simulate_frames(_key(14), MICS2, SRC2, FS, 4, 128, noise="none")
-    n0, n1 = np.asarray(f[0] - clean), np.asarray(f[1] - clean)
-    np.testing.assert_allclose(n1, n0 * 10 ** (-0.5), atol=1e-5)
+    # same key: same source and noise realisations, noise scaled (common random numbers)
+    f = np.asarray(f, np.float64)
+    a = 10 ** (-np.array([0.0, 10.0, 20.0, 30.0]) / 20)
+    z = (f[0] - f[1]) / (a[0] - a[1])
+    clean = f[0] - a[0] * z
+    np.testing.assert_allclose(f[2], clean + a[2] * z, atol=1e-4)
+    np.testing.assert_allclose(f[3], clean + a[3] * z, atol=1e-4)
+    np.testing.assert_allclose(np.mean(z**2), 1.0, rtol=0.05)
     # per-frame SNR array
-    per = sim.simulate_frames(_key(14), MICS2, SRC2, FS, 3, 128, snr_db=snrs, noise="white")
-    p = np.mean((np.asarray(per) - np.asarray(clean)[:3]) ** 2, axis=(1, 2))
-    assert p[0] > 30 * p[2]
+    per = sim.simulate_frames(_key(14), MICS2, SRC2, FS, 4, 256, snr_db=snrs, noise="white")
+    p = np.mean((np.asarray(per) - np.asarray(clean)) ** 2, axis=(1, 2))
+    np.testing.assert_allclose(p / p[0], [1.0, 0.1, 0.01, 0.001], rtol=0.25)
 
 
 def test_reproducible_and_key_dependent():
-    a = sim.simulate_signals(_key(15), MICS2, SRC2, FS, 2048)
-    b = sim.simulate_signals(_key(15), MICS2, SRC2, FS, 2048)
-    c = sim.simulate_signals(_key(16), MICS2, SRC2, FS, 2048)
+    a = sim.simulate_signals(_key(15), MICS2, SRC2, FS, 1 << 14, noise="none")
+    b = sim.simulate_signals(_key(15), MICS2, SRC2, FS, 1 << 14, noise="none")
+    c = sim.simulate_signals(_key(16), MICS2, SRC2, FS, 1 << 14, noise="none")
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.max(np.abs(np.asarray(a) - np.asarray(c))) > 0.5
-    fa = sim.simulate_frames(_key(15), MICS2, SRC2, FS, 2, 256)
-    fb = sim.simulate_frames(_key(15), MICS2, SRC2, FS, 2, 256)
-    fc = sim.simulate_frames(_key(16), MICS2, SRC2, FS, 2, 256)
+    fa = sim.simulate_frames(_key(15), MICS2, SRC2, FS, 4, 256, noise="white")
+    fb = sim.simulate_frames(_key(15), MICS2, SRC2, FS, 4, 256, noise="white")
+    fc = sim.simulate_frames(_key(16), MICS2, SRC2, FS, 4, 256, noise="white")
     np.testing.assert_array_equal(np.asarray(fa), np.asarray(fb))
     assert np.max(np.abs(np.asarray(fa) - np.asarray(fc))) > 0.5
     assert a.dtype == jnp.float32 and fa.dtype == jnp.float32

@@ -279,8 +279,9 @@ def _check_transfer(transfer, n_mics: int, n_bins: int | None):
             f"transfer must be None, a callable (freqs, mics, source) -> (M, F), or a complex "
             f"array of shape {want} (M = {n_mics}); got shape {shp}"
         )
-    _check_finite("transfer", jnp.abs(jnp.asarray(transfer)) if not _is_tracer(transfer) else 0)
-    return None, jnp.asarray(transfer, dtype=jnp.complex64)
+    if not _is_tracer(transfer) and not np.all(np.isfinite(np.asarray(transfer))):
+        raise ValueError("transfer must contain only finite values")
+    return None, transfer
 
 
 # ----------------------------------------------------------------------------
@@ -441,7 +442,7 @@ def _transfer_response(transfer_fn, transfer_arr, freqs, mics, source, fs):
         return jnp.asarray(transfer_fn(freqs, mics, source), jnp.complex64)
     if transfer_arr is None:
         return None
-    h = jnp.atleast_2d(transfer_arr)
+    h = jnp.atleast_2d(jnp.asarray(transfer_arr, jnp.complex64))
     if h.shape[-1] == freqs.shape[0]:
         return h
     ft = jnp.linspace(0.0, fs / 2.0, h.shape[-1])
@@ -630,7 +631,7 @@ def _frames_spectra(
     return x
 
 
-def simulate_spectra(
+def _frames_impl(
     key: jax.Array,
     mics,
     source,
@@ -651,16 +652,6 @@ def simulate_spectra(
     reference=None,
     c: float = SPEED_OF_SOUND,
 ) -> jax.Array:
-    """rfft spectra of ``n_frames`` independent simulated frames.
-
-    Same model and arguments as :func:`simulate_frames`; returns what
-    ``jnp.fft.rfft(simulate_frames(...), axis=-1)`` would (DC and Nyquist bins
-    real), without the inverse FFT, for ``vinejax.srp.srp_map_from_spectra``.
-
-    Returns:
-      ``(n_frames, M, frame_len // 2 + 1)`` complex64, unnormalised rfft
-      convention (a unit-variance white frame has ``E|X(k)|^2 = frame_len``).
-    """
     _check_positive("fs", fs)
     _check_positive("n_frames", n_frames, integer=True, minimum=1)
     _check_positive("frame_len", frame_len, integer=True, minimum=2)
@@ -711,6 +702,59 @@ def simulate_spectra(
         diffuse_dim=int(diffuse_dim),
         transfer_fn=transfer_fn,
         c=float(c),
+    )
+
+
+def simulate_spectra(
+    key: jax.Array,
+    mics,
+    source,
+    fs: float,
+    n_frames: int,
+    frame_len: int = 2048,
+    *,
+    snr_db=13.0,
+    field: str = "near",
+    noise: str = "diffuse",
+    diffuse_dim: int | None = None,
+    sensor_noise_db=None,
+    noise_sources=None,
+    noise_source_fraction=0.5,
+    noise_source_weights=None,
+    signal=None,
+    transfer=None,
+    reference=None,
+    c: float = SPEED_OF_SOUND,
+) -> jax.Array:
+    """rfft spectra of ``n_frames`` independent simulated frames.
+
+    Same model and arguments as :func:`simulate_frames`; returns what
+    ``jnp.fft.rfft(simulate_frames(...), axis=-1)`` would (DC and Nyquist bins
+    real), without the inverse FFT, for ``vinejax.srp.srp_map_from_spectra``.
+
+    Returns:
+      ``(n_frames, M, frame_len // 2 + 1)`` complex64, unnormalised rfft
+      convention (a unit-variance white frame has ``E|X(k)|^2 = frame_len``).
+    """
+    return _frames_impl(
+        key,
+        mics,
+        source,
+        fs,
+        n_frames,
+        frame_len,
+        snr_db=snr_db,
+        field=field,
+        noise=noise,
+        diffuse_dim=diffuse_dim,
+        sensor_noise_db=sensor_noise_db,
+        noise_sources=noise_sources,
+        noise_source_fraction=noise_source_fraction,
+        noise_source_weights=noise_source_weights,
+        signal=signal,
+        transfer=transfer,
+        reference=reference,
+        c=c,
     )
 
 
@@ -792,7 +836,7 @@ def simulate_frames(
     Returns:
       ``(L, M, N)`` float32 frames.
     """
-    x = simulate_spectra(
+    x = _frames_impl(
         key,
         mics,
         source,
