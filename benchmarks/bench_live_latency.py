@@ -93,6 +93,7 @@ def main() -> int:
         "zero_dropped": s["dropped_frames"] == 0 and pst.packets_lost == 0,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
         "python": platform.python_version(),
+        "load_average_1min_end": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     }
     rows = [
         ("stream (s)", f"{seconds:.0f}"),
