@@ -20,7 +20,10 @@ So a (virtual) microphone at the reference point receives exactly the source
 signal ``s``, whose power ``P_s`` is 1 for the default unit-variance white
 Gaussian source (or ``mean(signal**2)`` for a given ``signal``). The ambient
 noise has total power ``P_s * 10**(-snr_db / 10)`` at the reference point; this
-is the paper's SNR. Ambient noise is
+is the paper's SNR (source and noise are both spectrally white here, so the
+broadband ratio equals the paper's A-weighted one; a ``transfer`` response is
+applied after, like the vine body acting on a field the sound level meter
+measured in free air). Ambient noise is
 
 * ``noise="diffuse"``: a homogeneous isotropic field (same power at every
   microphone) with the spatial coherence of spherically isotropic noise,
@@ -50,9 +53,13 @@ Two synthesis paths:
   Delays are *circular* within a frame: exact fractional delays of a periodic
   band-limited frame.
 
-Randomness: an explicit ``jax.random`` key. Each component draws from its own
-sub-key (``fold_in(key, i)``), so the same key gives the same source and noise
-realisations whatever the SNR or the other components (common random numbers).
+Randomness: an explicit ``jax.random`` key. Each component (source, background
+field, directional sources, sensor noise) draws from its own sub-key
+(``fold_in(key, i)``), so with the same key the realisations do not change with
+the SNR or with which other components are on (common random numbers; the
+source frames of :func:`simulate_frames` also stay the same across geometries
+with the same frame shape). The two synthesis paths draw different
+realisations of the same model.
 
 Microphone position error: simulate with the *true* array and localize with
 :func:`perturb_mics` of it (or the reverse).
