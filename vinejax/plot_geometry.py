@@ -137,6 +137,9 @@ def plot_array(
             ax.annotate(
                 txt, pos[i], xytext=(6, 6), textcoords="offset points", fontsize=8, zorder=6
             )
+    if azimuth_rays:
+        ax.set_xlim(-1.15 * r, 1.15 * r)
+        ax.set_ylim(-1.15 * r, 1.15 * r)
     ax.set_aspect("equal")
     ax.grid(True, lw=0.3, alpha=0.5)
     ax.set_xlabel("x (m)")
