@@ -9,7 +9,8 @@ Examples::
     vinejax geometry list
 
 The JSON written by ``--json`` / ``--out`` is an object with key ``"mics"`` (M x D
-positions, m), which other commands accept as ``--mics FILE``.
+positions, m), which other commands accept as ``--mics FILE`` (for ``paper-shapes`` it is
+``{"arrays": {name: object}}``, one object per shape).
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def _build(name: str, args: argparse.Namespace, params: dict[str, Any]):
 def _table(array, times=None) -> str:
     import numpy as np
 
-    pos = np.asarray(array.positions(), dtype=np.float64)
+    pos = np.round(np.asarray(array.positions(), dtype=np.float64), 4) + 0.0  # no "-0.0000"
     rank = np.empty(array.n_mics, dtype=int)
     rank[array.deploy_order()] = np.arange(array.n_mics)
     axes = "xyz"[: array.dim]
