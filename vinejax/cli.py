@@ -79,4 +79,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # `python -m vinejax.cli`: run the importable module's main, so CommandError raised by
+    # commands (which import vinejax.cli) is the class caught here.
+    from vinejax.cli import main as _main
+
+    sys.exit(_main())
