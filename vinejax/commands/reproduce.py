@@ -1,0 +1,103 @@
+"""``vinejax reproduce [EXPERIMENT...]``: rerun the paper's experiments in simulation.
+
+Examples::
+
+    vinejax reproduce --quick                      # all six, 20 frames per condition
+    vinejax reproduce placement-ff config-ff --out out/repro
+    vinejax reproduce --room 6 5 3 --rt60 0.3      # add a reverberant run (2nd column)
+    vinejax reproduce --room-only --room 6 5 3     # only the reverberant run
+
+Writes ``REPORT.md`` (one table per experiment: paper value | vinejax value), the
+figures ``fig5_placement_ff.png`` ... ``fig10_demo.png`` and ``results.json`` to
+``--out`` (default ``reproduce_out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+_EXPERIMENTS = ("placement-ff", "placement-nf", "config-ff", "config-nf", "distance", "demo")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the command's arguments."""
+    parser.add_argument(
+        "experiments",
+        nargs="*",
+        metavar="EXPERIMENT",
+        help="experiments to run (default all): " + ", ".join(_EXPERIMENTS),
+    )
+    parser.add_argument("--quick", action="store_true", help="20 frames per condition")
+    parser.add_argument("--out", default="reproduce_out", help="output directory")
+    parser.add_argument("--frames", type=int, help="frames per condition (default 300)")
+    parser.add_argument(
+        "--room",
+        nargs=3,
+        type=float,
+        metavar=("LX", "LY", "LZ"),
+        help="also run in a reverberant shoebox room of this size (m), e.g. 6 5 3",
+    )
+    parser.add_argument("--rt60", type=float, default=0.3, help="room RT60 in s (0.3)")
+    parser.add_argument(
+        "--room-only", action="store_true", help="skip the anechoic run (needs --room)"
+    )
+    parser.add_argument(
+        "--mic-sigma",
+        type=float,
+        default=0.015,
+        help="assumed-position error per coordinate in m (0.015; 0 for exact positions)",
+    )
+    parser.add_argument(
+        "--no-placement-physics",
+        action="store_true",
+        help="ignore the wall/body/tail acoustic models (all mics in free field)",
+    )
+    parser.add_argument(
+        "--plane-wave",
+        action="store_true",
+        help="far-field experiments with ideal plane waves instead of a speaker at 2 m",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the reproduction and write the report; prints the report path."""
+    from vinejax.cli import CommandError
+    from vinejax.reproduce import Settings, quick_settings, run_experiments, write_report
+
+    bad = [e for e in args.experiments if e not in _EXPERIMENTS]
+    if bad:
+        raise CommandError(f"unknown experiment {bad[0]!r}: choose from {', '.join(_EXPERIMENTS)}")
+    if args.room_only and args.room is None:
+        raise CommandError("--room-only needs --room LX LY LZ")
+    overrides = {
+        "mic_sigma": args.mic_sigma,
+        "placement_physics": not args.no_placement_physics,
+        "far_source": "plane" if args.plane_wave else "point",
+        "seed": args.seed,
+        "rt60": args.rt60,
+    }
+    if args.frames is not None:
+        overrides["n_frames"] = args.frames
+        overrides["batch"] = min(100, args.frames)
+    try:
+        base = quick_settings(**overrides) if args.quick else Settings(**overrides).validate()
+        names = list(args.experiments) or None
+        progress = not args.no_progress
+        anechoic = None if args.room_only else run_experiments(names, base, progress=progress)
+        room = None
+        if args.room is not None:
+            import dataclasses
+
+            rs = dataclasses.replace(base, room=tuple(args.room)).validate()
+            room = run_experiments(names, rs, progress=progress)
+    except (ValueError, ImportError) as exc:
+        raise CommandError(str(exc)) from None
+    if anechoic is None:
+        anechoic, room = room, None
+    path = write_report(anechoic, args.out, room_results=room, figures=not args.no_figures)
+    n_ok = sum(f["holds"] for f in anechoic["findings"])
+    print(f"{path}: {n_ok}/{len(anechoic['findings'])} paper findings reproduced")
+    return 0
