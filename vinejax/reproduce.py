@@ -413,17 +413,28 @@ class _Context:
         self.models: dict = {}
 
     def array(self, key):
-        """(VineArray, true mics (M, 2), assumed mics (M, 2)) of a build."""
+        """(VineArray, true mics (M, 2), assumed mics (M, 2)) of a build.
+
+        The assumed positions carry one position-error draw per array build; deployment
+        stages of the demo reuse the draw of the full array (same microphones).
+        """
         import jax
 
         from vinejax.simulate import perturb_mics
 
         if key not in self.arrays:
-            arr = _array_for(key)
-            true = np.asarray(arr.positions(), np.float64)
-            k = jax.random.fold_in(self.key, 7919 + len(self.arrays))
-            assumed = np.asarray(perturb_mics(k, true, self.s.mic_sigma), np.float64)
-            self.arrays[key] = (arr, true, assumed)
+            full = _final_array(key[0], key[1])
+            if key[2] != full.n_mics:  # a deployment stage: the same mics as the full build
+                from vinejax import eversion
+
+                idx = eversion.stage_arrays(full, counts=[key[2]])[0].indices
+                _, f_true, f_assumed = self.array((key[0], key[1], full.n_mics))
+                self.arrays[key] = (_array_for(key), f_true[idx], f_assumed[idx])
+            else:
+                true = np.asarray(full.positions(), np.float64)
+                k = jax.random.fold_in(self.key, 7919 + len(self.arrays))
+                assumed = np.asarray(perturb_mics(k, true, self.s.mic_sigma), np.float64)
+                self.arrays[key] = (full, true, assumed)
         return self.arrays[key]
 
     def grid(self, name: str, centre: np.ndarray):
