@@ -1,0 +1,205 @@
+"""Tests of the differentiable design objective (vinejax.design.objective)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vinejax import geometry, peaks, srp
+from vinejax.design import (
+    DesignParams,
+    ObjectiveConfig,
+    PathSpec,
+    ScenarioSpec,
+    draw_scenarios,
+    init_from_preset,
+    make_objective,
+    pair_maps,
+    params_to_mics,
+    soft_errors,
+    stage_setup,
+    synthesize_band,
+)
+from vinejax.simulate import propagation, simulate_spectra
+
+TINY = dict(
+    band=(500.0, 1500.0),
+    bin_step=4,
+    near_extent=1.6,
+    near_resolution=0.1,
+    far_step_deg=6.0,
+    stages=(2, 3),
+    stage_weights=(0.3, 0.7),
+)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    spec = ScenarioSpec(
+        n_near=4, n_far=2, near_distance=(0.4, 0.7), snr_db=(10.0, 10.0), mic_sigma=0.01
+    )
+    scen = draw_scenarios(spec, 3, seed=3)
+    cfg = ObjectiveConfig(**TINY)
+    obj = make_objective(scen, spec, cfg, chunk=4)
+    ps = PathSpec(n_mics=3, lead=0.0, tail=0.05, seg_length=0.15, kappa_max=6.0)
+
+    def f(v, h, beta):
+        return obj.fn(params_to_mics(DesignParams(v, h), ps), beta)[0]
+
+    vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
+    return spec, scen, cfg, obj, ps, vg
+
+
+def test_gradient_finite_and_matches_finite_differences(tiny):
+    _, _, _, _, ps, vg = tiny
+    p0 = init_from_preset("circle-arc", ps)
+    v0, h0 = p0.v, p0.heading
+    val, (gv, gh) = vg(v0, h0, 15.0)
+    assert np.isfinite(float(val))
+    assert np.all(np.isfinite(np.asarray(gv))) and np.isfinite(float(gh))
+    assert float(jnp.linalg.norm(gv)) > 0
+    rng = np.random.default_rng(0)
+    d = jnp.asarray(rng.standard_normal(v0.shape), jnp.float32)
+    d = d / jnp.linalg.norm(d)
+    eps = 2e-3  # small: the min-max normalisation has kinks where the argmax cell switches
+    fp = float(vg(v0 + eps * d, h0, 15.0)[0])
+    fm = float(vg(v0 - eps * d, h0, 15.0)[0])
+    fd = (fp - fm) / (2 * eps)
+    an = float(jnp.dot(gv, d))
+    assert abs(fd - an) <= 0.15 * abs(an) + 2e-3, (fd, an)
+    hp = float(vg(v0, h0 + eps, 15.0)[0])
+    hm = float(vg(v0, h0 - eps, 15.0)[0])
+    assert abs((hp - hm) / (2 * eps) - float(gh)) <= 0.15 * abs(float(gh)) + 2e-3
+
+
+def test_soft_error_tends_to_hard_argmax_error():
+    rng = np.random.default_rng(1)
+    grid = jnp.asarray(
+        np.stack(np.meshgrid(np.linspace(-1, 1, 21), np.linspace(-1, 1, 21)), -1).reshape(-1, 2),
+        jnp.float32,
+    )
+    maps = jnp.asarray(rng.standard_normal((8, grid.shape[0])), jnp.float32)
+    truth = jnp.asarray(rng.uniform(-1, 1, (8, 2)), jnp.float32)
+    hard_est, _ = peaks.argmax(maps, grid)
+    hard = np.linalg.norm(np.asarray(hard_est - truth), axis=-1)
+    gaps = []
+    for beta in (5.0, 50.0, 500.0, 5000.0):
+        for form in ("gibbs", "expected_distance", "mean"):
+            soft = np.asarray(soft_errors(maps, grid, truth, beta, form=form, directions=False))
+            if form == "gibbs":
+                gaps.append(np.max(np.abs(soft - hard)))
+            if beta == 5000.0:
+                np.testing.assert_allclose(soft, hard, atol=2e-3)
+    assert gaps[0] > gaps[-1] and gaps[-1] < 2e-3
+    # far field: angles
+    fgrid = jnp.asarray(
+        np.stack([np.cos(np.arange(60) * np.pi / 30), np.sin(np.arange(60) * np.pi / 30)], -1),
+        jnp.float32,
+    )
+    fmaps = jnp.asarray(rng.standard_normal((5, 60)), jnp.float32)
+    u = jnp.asarray([[1.0, 0.0]] * 5, jnp.float32)
+    est, _ = peaks.argmax(fmaps, fgrid)
+    hard = np.arccos(np.clip(np.asarray(est) @ np.array([1.0, 0.0]), -1, 1))
+    soft = np.asarray(soft_errors(fmaps, fgrid, u, 5000.0, form="gibbs", directions=True))
+    np.testing.assert_allclose(soft, hard, atol=2e-3)
+
+
+def test_gibbs_form_penalizes_bimodal_map():
+    grid = jnp.asarray([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]], jnp.float32)
+    truth = jnp.asarray([0.0, 0.0], jnp.float32)
+    bimodal = jnp.asarray([1.0, 0.0, 1.0], jnp.float32)  # mirror peaks, mean at the truth
+    mean_err = float(soft_errors(bimodal, grid, truth, 50.0, form="mean", directions=False))
+    gibbs = float(soft_errors(bimodal, grid, truth, 50.0, form="gibbs", directions=False))
+    assert mean_err < 1e-3 and gibbs > 0.9
+
+
+def test_band_synthesis_matches_simulator_phases():
+    mics = jnp.asarray(geometry.preset("circle", n_mics=4).positions())
+    src = jnp.asarray([0.6, 0.3], jnp.float32)
+    bins = np.arange(30, 140, 7)
+    freqs = jnp.asarray(bins * 44100.0 / 2048, jnp.float32)
+    key = jax.random.PRNGKey(0)
+    mine = synthesize_band(
+        key,
+        mics,
+        src,
+        jnp.float32(0.0),
+        freqs,
+        nfft=2048,
+        field="near",
+        noise="none",
+        mixing=None,
+        noise_sources=jnp.zeros((0, 2)),
+        noise_source_fraction=0.5,
+        sensor_noise_db=None,
+        c=343.0,
+    )
+    ref = simulate_spectra(key, mics, src, 44100.0, 1, 2048, noise="none", reference=jnp.zeros(2))[
+        0
+    ][:, bins]
+    # source-only frames: the PHAT cross-spectra do not depend on the source draw
+    a = srp.phat(mine)
+    b = srp.phat(ref)
+    np.testing.assert_allclose(
+        np.asarray(a[1:] * jnp.conj(a[:1])), np.asarray(b[1:] * jnp.conj(b[:1])), atol=2e-4
+    )
+    # power: E|X_m|^2 = N (g_m^2 + noise) like an rfft of unit-variance white noise
+    x = jax.vmap(
+        lambda k: synthesize_band(
+            k,
+            mics,
+            src,
+            jnp.float32(0.0),
+            freqs,
+            nfft=2048,
+            field="near",
+            noise="white",
+            mixing=None,
+            noise_sources=jnp.zeros((0, 2)),
+            noise_source_fraction=0.5,
+            sensor_noise_db=None,
+            c=343.0,
+        )
+    )(jax.random.split(key, 400))
+    _, gain = propagation(mics, src, field="near", reference=jnp.zeros(2))
+    power = np.asarray(jnp.mean(jnp.abs(x) ** 2, axis=(0, 2))) / 2048
+    np.testing.assert_allclose(power, np.asarray(gain) ** 2 + 1.0, rtol=0.1)
+
+
+def test_pair_maps_equal_core_exact_map():
+    rng = np.random.default_rng(2)
+    mics = jnp.asarray(rng.uniform(-0.4, 0.4, (4, 2)), jnp.float32)
+    grid = jnp.asarray(rng.uniform(-1, 1, (50, 2)), jnp.float32)
+    spec = jnp.asarray(
+        rng.standard_normal((3, 4, 1025)) + 1j * rng.standard_normal((3, 4, 1025)), jnp.complex64
+    )
+    band = (300.0, 3000.0)
+    bins = srp.band_bins(2048, 44100.0, band)
+    omega = jnp.asarray(2 * np.pi * bins * 44100.0 / 2048, jnp.float32)
+    mine = pair_maps(spec[..., bins], mics, grid, omega, field="near", c=343.0).sum(1)
+    ref = srp.srp_map_from_spectra(spec, mics, grid, 44100.0, 2048, field="near", band=band)
+    np.testing.assert_allclose(np.asarray(mine), np.asarray(ref), atol=2e-3)
+
+
+def test_stage_setup_and_bad_input():
+    masks, w = stage_setup(5, (2, 5), (1.0, 3.0))
+    np.testing.assert_array_equal(masks, [[1, 1, 0, 0, 0], [1, 1, 1, 1, 1]])
+    np.testing.assert_allclose(w, [0.25, 0.75])
+    with pytest.raises(ValueError, match="stage_weights"):
+        stage_setup(5, (2, 5), (0.0, 0.0))
+    with pytest.raises(ValueError, match="stages"):
+        stage_setup(5, (1, 5), None)
+    with pytest.raises(ValueError, match="weights are zero"):
+        ObjectiveConfig(near_weight=0.0, far_weight=0.0)
+    with pytest.raises(ValueError, match="stage_weights"):
+        ObjectiveConfig(stages=(3, 4), stage_weights=(0.0, 0.0))
+    with pytest.raises(ValueError, match="empty"):
+        ScenarioSpec(n_near=0, n_far=0)
+    with pytest.raises(ValueError, match="form"):
+        ObjectiveConfig(form="median")
+    spec = ScenarioSpec(n_near=0, n_far=3)
+    scen = draw_scenarios(spec, 3)
+    with pytest.raises(ValueError, match="near-field"):
+        make_objective(scen, spec, ObjectiveConfig(near_weight=1.0, far_weight=0.0))

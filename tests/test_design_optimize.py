@@ -1,0 +1,94 @@
+"""Path parameterisation, constraints and the optimizer (vinejax.design.optimize, study)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vinejax import geometry
+from vinejax.cli import main as cli_main
+from vinejax.design import (
+    DesignParams,
+    ObjectiveConfig,
+    OptimizerConfig,
+    PathSpec,
+    ScenarioSpec,
+    draw_scenarios,
+    init_from_preset,
+    make_objective,
+    optimize,
+    params_to_array,
+    params_to_mics,
+    penalties,
+    study_from_dict,
+)
+
+
+@pytest.mark.parametrize("name", ["linear", "circle-arc", "semicircle"])
+def test_init_from_preset_reproduces_the_preset(name):
+    ps = PathSpec(n_mics=5)
+    mics = np.asarray(params_to_mics(init_from_preset(name, ps), ps))
+    ref = np.asarray(geometry.preset(name, n_mics=5).positions())
+    np.testing.assert_allclose(mics, ref - ref.mean(0), atol=1e-4)
+
+
+def test_infeasible_and_bad_input():
+    with pytest.raises(ValueError, match="kappa_max"):
+        init_from_preset("circle-arc", PathSpec(n_mics=5, kappa_max=2.0))
+    with pytest.raises(ValueError, match="bodies"):
+        init_from_preset("double-linear", PathSpec(n_mics=5))
+    with pytest.raises(ValueError, match="circle-arc"):
+        init_from_preset("circle", PathSpec(n_mics=5))
+    with pytest.raises(ValueError, match="workspace"):
+        PathSpec(bounds=((0.5, 0.5), (2.0, 2.0)))
+    with pytest.raises(ValueError, match="side"):
+        PathSpec(side=0.0)
+    with pytest.raises(ValueError, match="no starts"):
+        OptimizerConfig(init=(), n_random=0)
+    base = {"name": "x", "path": {"n_mics": 5}, "scenarios": {"n_near": 4}}
+    with pytest.raises(ValueError, match="unknown"):
+        study_from_dict({**base, "bogus": 1})
+    with pytest.raises(ValueError, match="held out"):
+        study_from_dict({**base, "evaluation": {"seed": 0}})
+    with pytest.raises(ValueError, match="unknown path keys"):
+        study_from_dict({**base, "path": {"n_mic": 5}})
+    assert cli_main(["design", "--config", "/nonexistent/study.toml"]) == 2
+
+
+def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
+    spec = ScenarioSpec(
+        n_near=6, near_distance=(0.5, 0.9), snr_db=(10.0, 10.0), noise="white", mic_sigma=0.01
+    )
+    scen = draw_scenarios(spec, 4, seed=11)
+    cfg = ObjectiveConfig(
+        band=(400.0, 2000.0),
+        bin_step=4,
+        near_extent=2.0,
+        near_resolution=0.125,
+        beta_start=15.0,
+        beta_end=15.0,
+    )
+    obj = make_objective(scen, spec, cfg, chunk=6)
+    ps = PathSpec(n_mics=4, lead=0.0, seg_length=0.15, kappa_max=8.0)
+    start = init_from_preset("linear", ps)
+    start = DesignParams(start.v + 0.05, start.heading)  # off the symmetric point
+    res = optimize(
+        obj,
+        ps,
+        [start],
+        ["linear"],
+        OptimizerConfig(steps=8, lr=0.15, anneal_frac=0.0, patience=100),
+        progress=False,
+    )
+    loss = np.asarray(res.history["objective"])[:, 0]
+    assert loss[-1] < 0.9 * loss[0], loss
+    final = DesignParams(jnp.asarray(res.final.v[0]), jnp.asarray(res.final.heading[0]))
+    arr = params_to_array(final, ps)
+    checks = geometry.check_constraints(arr, kappa_max=ps.kappa_max * (1 + 1e-5))
+    assert checks["max_curvature"] <= ps.kappa_max * (1 + 1e-5)
+    assert float(penalties(final, ps)["clearance"]) < 1e-6
+    gaps = np.diff(np.asarray(arr.mic_s))
+    np.testing.assert_allclose(gaps, ps.spacing, atol=1e-6)  # fixed arc spacing
+    assert len(res.history["beta"]) == res.steps_run
+    assert np.all(np.isfinite(np.asarray(res.history["grad_norm"])))

@@ -1,0 +1,581 @@
+"""Batch evaluation of many array geometries with the real (hard-argmax) localizer.
+
+``evaluate(geometries, scenarios, spec)`` simulates every scenario for every
+geometry with the shared simulator (:func:`vinejax.simulate.simulate_spectra`,
+true microphones = nominal + position error, diffuse / directional noise), turns
+the spectra into frames and localizes them with exactly the core's fast path
+(:func:`vinejax.srp.make_localizer`: zero-padded GCC-PHAT, per-geometry lag
+table, linear lag interpolation, grid argmax, optional quadratic refinement), for
+every eversion stage (a stage keeps the pairs of its deployed microphones).
+
+Structure (for sharding, issue 7): :func:`evaluate_arrays` is one pure, jitted
+function of arrays -- ``(geometry batch (B, M, 2), stage masks (T, M), scenario
+arrays)`` -> error arrays -- with static settings only. Geometries are processed
+one after another (``lax.map``) and scenarios in chunks of ``chunk`` frames, so
+memory is bounded by one chunk of one geometry; the B axis is embarrassingly
+parallel and can be sharded with ``jax.sharding`` without changing the code.
+
+Frames of reference: each geometry is translated so its microphone centroid is
+at the origin (the scenarios' frame, see :mod:`vinejax.design.scenarios`); the
+near-field grid is fixed there (default: the paper's 3 m x 3 m at 5 cm, 3600
+points), also for partial arrays during eversion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax import grids as _grids
+from vinejax import peaks as _peaks
+from vinejax import srp as _srp
+from vinejax.simulate import simulate_spectra
+
+from .objective import stage_setup
+from .scenarios import ScenarioSet, ScenarioSpec
+
+__all__ = [
+    "EvalConfig",
+    "EvalResult",
+    "as_mics_batch",
+    "evaluate",
+    "evaluate_arrays",
+    "summarize_errors",
+    "simulate_scenario_frames",
+    "make_frame_localizer",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Settings of the hard-argmax evaluation (defaults = the core's localizer).
+
+    Attributes:
+      fs, frame_len: sample rate (Hz) and frame length (samples).
+      band: ``"auto"`` (the core's default, :func:`vinejax.srp.auto_band`), None (all
+        bins) or ``(fmin, fmax)`` Hz.
+      interp: GCC lag oversampling (core default 1).
+      refine: quadratic sub-grid refinement (core default True).
+      near_extent, near_resolution, near_center: near-field grid (m), relative to
+        the full array's centroid (default 3 m x 3 m at 5 cm = 3600 points).
+      far_step_deg: far-field azimuth grid step (degrees).
+      stages: microphone counts to evaluate (None: the full array only).
+      near_outlier: near-field error counted as an outlier (m).
+      far_outlier_deg: far-field error counted as an outlier (degrees).
+      chunk: frames per block (memory bound).
+      c: speed of sound (m/s).
+    """
+
+    fs: float = 44100.0
+    frame_len: int = 2048
+    band: tuple[float, float] | str | None = "auto"
+    interp: int = 1
+    refine: bool = True
+    near_extent: float | tuple[float, float] = 3.0
+    near_resolution: float = 0.05
+    near_center: tuple[float, float] = (0.0, 0.0)
+    far_step_deg: float = 1.0
+    stages: tuple[int, ...] | None = None
+    near_outlier: float = 0.3
+    far_outlier_deg: float = 10.0
+    chunk: int = 32
+    c: float = _srp.SPEED_OF_SOUND
+
+    def __post_init__(self) -> None:
+        if self.band is not None and not isinstance(self.band, str):
+            object.__setattr__(self, "band", tuple(float(b) for b in self.band))
+            _srp.band_bins(int(self.frame_len), float(self.fs), self.band)
+        elif self.band is not None and self.band != "auto":
+            raise ValueError(f"band must be None, 'auto' or (fmin, fmax) Hz; got {self.band!r}")
+        if self.stages is not None:
+            object.__setattr__(self, "stages", tuple(int(s) for s in self.stages))
+        if isinstance(self.near_extent, list):
+            object.__setattr__(self, "near_extent", tuple(self.near_extent))
+        object.__setattr__(self, "near_center", tuple(float(v) for v in self.near_center))
+        if int(self.chunk) != self.chunk or self.chunk < 1:
+            raise ValueError(f"chunk must be a positive integer; got {self.chunk!r}")
+        if not (self.near_outlier > 0 and self.far_outlier_deg > 0):
+            raise ValueError("near_outlier (m) and far_outlier_deg must be > 0")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EvalConfig:
+        """Build from a TOML/JSON table; unknown keys raise ValueError naming them."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - fields)
+        if unknown:
+            raise ValueError(f"unknown evaluation keys {unknown}; allowed: {sorted(fields)}")
+        return cls(**d)
+
+    def near_grid(self) -> np.ndarray:
+        return _grids.near_grid_2d(self.near_extent, self.near_resolution, self.near_center)
+
+    def far_grid(self) -> np.ndarray:
+        return _grids.azimuth_grid(self.far_step_deg)
+
+
+class EvalResult(NamedTuple):
+    """Errors of :func:`evaluate` (numpy).
+
+    Attributes:
+      names: B geometry labels.
+      stages: T microphone counts.
+      near_error: ``(B, T, Sn)`` position errors (m).
+      far_error: ``(B, T, Sf)`` azimuth errors (degrees).
+      near_estimate: ``(B, T, Sn, 2)`` estimates (m). far_estimate: ``(B, T, Sf, 2)`` unit vectors.
+      table: list of dict rows (one per geometry and stage) with summary statistics.
+    """
+
+    names: list[str]
+    stages: list[int]
+    near_error: np.ndarray
+    far_error: np.ndarray
+    near_estimate: np.ndarray
+    far_estimate: np.ndarray
+    table: list[dict[str, Any]]
+
+
+def as_mics_batch(geometries: Any) -> tuple[np.ndarray, list[str]]:
+    """Normalise geometries to a centred ``(B, M, 2)`` float32 batch and names.
+
+    Accepts a ``(M, 2)`` or ``(B, M, 2)`` array, a :class:`~vinejax.geometry.VineArray`,
+    or a dict / list of those (dict keys become names). All must share M.
+    """
+    from vinejax.geometry import VineArray
+
+    if isinstance(geometries, dict | list | tuple) and len(geometries) == 0:
+        raise ValueError("geometries is empty: pass at least one array")
+    if isinstance(geometries, dict):
+        names, items = list(geometries), list(geometries.values())
+    elif isinstance(geometries, VineArray):
+        names, items = [geometries.name], [geometries]
+    elif (
+        isinstance(geometries, list | tuple)
+        and geometries
+        and (isinstance(geometries[0], VineArray) or np.ndim(geometries[0]) == 2)
+    ):
+        items = list(geometries)
+        names = [getattr(g, "name", f"geometry{i}") for i, g in enumerate(items)]
+    else:
+        arr = np.asarray(geometries, dtype=np.float64)
+        if arr.ndim == 2:
+            arr = arr[None]
+        if arr.ndim != 3 or arr.size == 0:
+            raise ValueError(
+                f"geometries must be (M, 2), (B, M, 2), a VineArray or a dict/list of them; "
+                f"got shape {arr.shape}"
+            )
+        items = list(arr)
+        names = [f"geometry{i}" for i in range(arr.shape[0])]
+    if not items:
+        raise ValueError("geometries is empty: pass at least one array")
+    if any(np.size(g) == 0 for g in items if not isinstance(g, VineArray)):
+        raise ValueError("geometries is empty: pass at least one (M, 2) array")
+    mics = [np.asarray(g.positions() if isinstance(g, VineArray) else g, np.float64) for g in items]
+    shapes = {m.shape for m in mics}
+    if len(shapes) != 1:
+        raise ValueError(f"all geometries must have the same (M, 2) shape; got {sorted(shapes)}")
+    m0 = mics[0]
+    if m0.ndim != 2 or m0.shape[1] != 2 or m0.shape[0] < 2:
+        raise ValueError(f"each geometry must be (M, 2) with M >= 2 (planar); got {m0.shape}")
+    batch = np.stack(mics)
+    if not np.all(np.isfinite(batch)):
+        raise ValueError("geometries contain NaN or inf")
+    batch = batch - batch.mean(axis=1, keepdims=True)
+    return batch.astype(np.float32), [str(n) for n in names]
+
+
+def _sim_kwargs(spec: ScenarioSpec, scen: ScenarioSet) -> dict[str, Any]:
+    ns = scen.noise_sources if scen.noise_sources.shape[0] else None
+    return dict(
+        noise=spec.noise,
+        diffuse_dim=spec.diffuse_dim,
+        noise_sources=ns,
+        noise_source_fraction=spec.noise_source_fraction,
+        sensor_noise_db=spec.sensor_noise_db,
+    )
+
+
+def simulate_scenario_frames(
+    mics: jax.Array,
+    source: jax.Array,
+    snr: jax.Array,
+    keys: jax.Array,
+    err: jax.Array,
+    *,
+    spec: ScenarioSpec,
+    noise_sources: jax.Array | None,
+    field: str,
+    fs: float,
+    frame_len: int,
+    c: float,
+) -> jax.Array:
+    """``(C, M, N)`` frames of C scenarios for one nominal geometry (jit/vmap-able).
+
+    The true array is ``mics + mic_sigma * err``; SNR and delays are referenced to
+    the origin (the nominal centroid).
+    """
+
+    def one(s, r, k, e):
+        x = simulate_spectra(
+            k,
+            mics + spec.mic_sigma * e,
+            s,
+            fs,
+            1,
+            frame_len,
+            snr_db=r,
+            field=field,
+            noise=spec.noise,
+            diffuse_dim=spec.diffuse_dim,
+            noise_sources=noise_sources,
+            noise_source_fraction=spec.noise_source_fraction,
+            sensor_noise_db=spec.sensor_noise_db,
+            reference=jnp.zeros((2,), jnp.float32),
+            c=c,
+        )
+        return jnp.fft.irfft(x[0], n=frame_len, axis=-1).astype(jnp.float32)
+
+    return jax.vmap(one)(source, snr, keys, err)
+
+
+def band_mask(
+    mics: np.ndarray,
+    grid: np.ndarray,
+    field: str,
+    *,
+    fs: float,
+    frame_len: int,
+    band: tuple[float, float] | str | None,
+    c: float,
+) -> np.ndarray:
+    """``(F,)`` 0/1 rfft-bin mask of the band the core localizer would use.
+
+    ``band="auto"`` resolves like :func:`vinejax.srp.auto_band` (per geometry for
+    far-field grids, whose alias-free band depends on the aperture).
+    """
+    if isinstance(band, str):
+        if band != "auto":
+            raise ValueError(f"band must be None, 'auto' or (fmin, fmax) Hz; got {band!r}")
+        band = _srp.auto_band(grid, mics, field, fs, c)
+    bins = _srp.band_bins(frame_len, fs, band)
+    mask = np.zeros(frame_len // 2 + 1, np.float32)
+    mask[bins] = 1.0
+    return mask
+
+
+def make_frame_localizer(
+    mics: jax.Array,
+    grid: jax.Array,
+    pair_w: jax.Array,
+    mask: jax.Array,
+    *,
+    fs: float,
+    frame_len: int,
+    field: str,
+    interp: int,
+    c: float,
+    refine: Any,
+):
+    """Stage-aware version of the core's fast localizer for one geometry (traceable).
+
+    Same computation as :func:`vinejax.srp.make_localizer` (``method="fast"``):
+    PHAT cross-spectra restricted to the band ``mask`` (``(F,)``, or ``(T, F)`` for
+    one band per stage), zero-padded inverse
+    FFT normalised so an ideal pair peaks at 1, linear interpolation at each
+    pair's TDOA, grid argmax and quadratic refinement (``refine``: a
+    :class:`vinejax.peaks.RefineTable` or None). Stage ``t`` sums only the pairs
+    with ``pair_w[t] = 1``, which equals the core localizer run on the deployed
+    sub-array with the same grid.
+
+    Returns ``f(frames (C, M, N)) -> (estimates (T, C, D), index (T, C))``.
+    """
+    pairs = _srp.pair_indices(mics.shape[0])
+    n_out = interp * frame_len
+    tau = _srp.near_delays(mics, grid, c) if field == "near" else _srp.far_delays(mics, grid, c)
+    tdoa = tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]  # (G, P)
+    pos = tdoa * (fs * interp)
+    i0f = jnp.floor(pos)
+    frac = (pos - i0f).astype(jnp.float32)
+    i0 = i0f.astype(jnp.int32)
+    base = (jnp.arange(pairs.shape[0], dtype=jnp.int32) * n_out)[None, :]
+    idx0 = base + jnp.mod(i0, n_out)
+    idx1 = base + jnp.mod(i0 + 1, n_out)
+    per_stage = mask.ndim == 2  # (T, F): one band per stage (far field, band="auto")
+    n_bins = jnp.sum(mask, axis=-1)
+
+    def run(frames):
+        status = _srp.frame_status(frames)
+        clean = jnp.where(jnp.isfinite(frames), frames, 0.0).astype(jnp.float32)
+        xt = _srp.phat(_srp.spectra(clean))
+        cross = xt[:, pairs[:, 0], :] * jnp.conj(xt[:, pairs[:, 1], :])  # (C, P, F)
+        if per_stage:
+            cross = cross[None] * mask[:, None, None, :]  # (T, C, P, F)
+            scale = (n_out / (2.0 * n_bins))[:, None, None, None]
+        else:
+            cross = cross * mask
+            scale = n_out / (2.0 * n_bins)
+        gcc = jnp.fft.irfft(cross, n=n_out, axis=-1) * scale
+        flat = gcc.reshape(*gcc.shape[:-2], -1)
+        r0 = jnp.take(flat, idx0, axis=-1)  # (..., C, G, P)
+        r1 = jnp.take(flat, idx1, axis=-1)
+        vals = r0 + frac * (r1 - r0)
+        if per_stage:
+            maps = jnp.einsum("tcgp,tp->tcg", vals, pair_w)
+        else:
+            maps = jnp.einsum("cgp,tp->tcg", vals, pair_w)  # (T, C, G)
+        est, idx = _peaks.argmax(maps, grid)
+        if refine is not None:
+            est = _peaks.quadratic_refine(maps, grid, idx, refine, directions=(field == "far"))
+        est = jnp.where((status == 0)[None, :, None], est, 0.0)
+        return est, idx
+
+    return run
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("spec", "field", "fs", "frame_len", "interp", "c", "chunk"),
+)
+def evaluate_arrays(
+    mics_batch: jax.Array,
+    band_masks: jax.Array,
+    stage_masks: jax.Array,
+    grid: jax.Array,
+    source: jax.Array,
+    snr: jax.Array,
+    keys: jax.Array,
+    err: jax.Array,
+    noise_sources: jax.Array | None,
+    refine: Any,
+    *,
+    spec: ScenarioSpec,
+    field: str,
+    fs: float,
+    frame_len: int,
+    interp: int,
+    c: float,
+    chunk: int,
+) -> tuple[jax.Array, jax.Array]:
+    """Pure jitted core of :func:`evaluate` for one field (no Python-side state).
+
+    Args:
+      mics_batch: ``(B, M, 2)`` centred nominal geometries.
+      band_masks: ``(B, F)`` 0/1 rfft-bin masks (:func:`band_mask`), one per geometry,
+        or ``(B, T, F)`` with one per stage (the core's auto band depends on the
+        deployed aperture in the far field).
+      stage_masks: ``(T, M)`` 0/1 deployed-microphone masks.
+      grid: ``(G, 2)`` candidates (positions or unit vectors).
+      source, snr, keys, err: scenario arrays ``(S, 2)``, ``(S,)``, ``(S, 2)``, ``(S, M, 2)``.
+      noise_sources: ``(Q, 2)`` or None.
+      refine: :class:`vinejax.peaks.RefineTable` of the grid, or None.
+      spec, field, fs, frame_len, interp, c, chunk: static settings.
+
+    Returns:
+      ``(estimates (B, T, S, 2), errors (B, T, S))``; errors in metres (near) or
+      radians (far).
+    """
+    n = source.shape[0]
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+
+    def padded(a):
+        a = jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) if pad else a
+        return a.reshape(n_chunks, chunk, *a.shape[1:])
+
+    pairs = _srp.pair_indices(mics_batch.shape[1])
+    pair_w = stage_masks[:, pairs[:, 0]] * stage_masks[:, pairs[:, 1]]
+
+    def per_geometry(args):
+        mics, bmask = args
+        loc = make_frame_localizer(
+            mics,
+            grid,
+            pair_w,
+            bmask,
+            fs=fs,
+            frame_len=frame_len,
+            field=field,
+            interp=interp,
+            c=c,
+            refine=refine,
+        )
+
+        def block(xs):
+            s, r, k, e = xs
+            frames = simulate_scenario_frames(
+                mics,
+                s,
+                r,
+                k,
+                e,
+                spec=spec,
+                noise_sources=noise_sources,
+                field=field,
+                fs=fs,
+                frame_len=frame_len,
+                c=c,
+            )
+            return loc(frames)[0]  # (T, C, 2)
+
+        est = jax.lax.map(block, (padded(source), padded(snr), padded(keys), padded(err)))
+        return jnp.moveaxis(est, 0, 1).reshape(stage_masks.shape[0], n_chunks * chunk, 2)[:, :n]
+
+    est = jax.lax.map(per_geometry, (mics_batch, band_masks))  # (B, T, S, 2)
+    if field == "near":
+        errors = jnp.sqrt(jnp.sum((est - source) ** 2, axis=-1))
+    else:
+        cosang = jnp.sum(est * source, axis=-1) / jnp.maximum(
+            jnp.sqrt(jnp.sum(est * est, axis=-1)), 1e-12
+        )
+        errors = jnp.arccos(jnp.clip(cosang, -1.0, 1.0))
+    return est, errors
+
+
+def summarize_errors(errors: np.ndarray, outlier: float) -> dict[str, float]:
+    """mean, median, RMSE, p90 and outlier rate of a 1-D error array."""
+    e = np.asarray(errors, dtype=np.float64).ravel()
+    if e.size == 0:
+        return {
+            "n": 0,
+            "mean": math.nan,
+            "median": math.nan,
+            "rmse": math.nan,
+            "p90": math.nan,
+            "outlier_rate": math.nan,
+        }
+    return {
+        "n": int(e.size),
+        "mean": float(e.mean()),
+        "median": float(np.median(e)),
+        "rmse": float(np.sqrt(np.mean(e * e))),
+        "p90": float(np.quantile(e, 0.9)),
+        "outlier_rate": float(np.mean(e > outlier)),
+    }
+
+
+def evaluate(
+    geometries: Any,
+    scenarios: ScenarioSet,
+    spec: ScenarioSpec,
+    config: EvalConfig | None = None,
+    *,
+    stage_order: Sequence[int] | None = None,
+) -> EvalResult:
+    """Hard-argmax localization errors of many geometries on one scenario set.
+
+    Args:
+      geometries: see :func:`as_mics_batch` (``(B, M, 2)``, VineArrays, dict of them).
+      scenarios: a :class:`ScenarioSet` drawn for M microphones.
+      spec: the :class:`ScenarioSpec` it was drawn from (noise model, mic error).
+      config: :class:`EvalConfig` (default: core localizer, paper grid, full array).
+      stage_order: deployment order of the microphones (default ``0..M-1``).
+
+    Returns:
+      :class:`EvalResult` with per-scenario errors and a summary table
+      (near errors in m, far errors in degrees).
+    """
+    config = EvalConfig() if config is None else config
+    if not isinstance(scenarios, ScenarioSet):
+        raise ValueError(f"scenarios must be a ScenarioSet; got {type(scenarios).__name__}")
+    if scenarios.n_near + scenarios.n_far == 0:
+        raise ValueError("scenarios is empty: draw at least one near- or far-field scenario")
+    batch, names = as_mics_batch(geometries)
+    n_mics = batch.shape[1]
+    if scenarios.n_mics != n_mics:
+        raise ValueError(
+            f"scenarios were drawn for {scenarios.n_mics} microphones but the geometries have "
+            f"{n_mics}: draw_scenarios(spec, n_mics={n_mics}, ...)"
+        )
+    masks, _ = stage_setup(n_mics, config.stages, None, stage_order)
+    stages = [int(s) for s in masks.sum(axis=1)]
+    ns = scenarios.noise_sources if scenarios.noise_sources.shape[0] else None
+    common = dict(
+        spec=spec,
+        fs=float(config.fs),
+        frame_len=int(config.frame_len),
+        interp=int(config.interp),
+        c=float(config.c),
+        chunk=int(config.chunk),
+    )
+    out = {}
+    for field, grid, src, snr, keys, err in (
+        (
+            "near",
+            config.near_grid(),
+            scenarios.near_source,
+            scenarios.near_snr,
+            scenarios.near_keys,
+            scenarios.near_mic_err,
+        ),
+        (
+            "far",
+            config.far_grid(),
+            scenarios.far_direction,
+            scenarios.far_snr,
+            scenarios.far_keys,
+            scenarios.far_mic_err,
+        ),
+    ):
+        if src.shape[0] == 0:
+            out[field] = (
+                np.zeros((len(names), len(stages), 0, 2)),
+                np.zeros((len(names), len(stages), 0)),
+            )
+            continue
+        refine = _peaks.refine_table(grid, directions=(field == "far")) if config.refine else None
+        bmasks = np.stack(
+            [
+                [
+                    band_mask(
+                        m[masks[t] > 0],  # the deployed sub-array, as the core would see it
+                        grid,
+                        field,
+                        fs=config.fs,
+                        frame_len=config.frame_len,
+                        band=config.band,
+                        c=config.c,
+                    )
+                    for t in range(masks.shape[0])
+                ]
+                for m in batch
+            ]
+        )  # (B, T, F)
+        if np.all(bmasks == bmasks[:, :1]):
+            bmasks = bmasks[:, 0]  # same band for every stage: one GCC per frame
+        est, e = evaluate_arrays(
+            jnp.asarray(batch),
+            jnp.asarray(bmasks),
+            jnp.asarray(masks),
+            jnp.asarray(grid),
+            src,
+            snr,
+            keys,
+            err,
+            ns,
+            refine,
+            field=field,
+            **common,
+        )
+        out[field] = (np.asarray(est), np.asarray(e))
+    near_est, near_err = out["near"]
+    far_est, far_err = out["far"]
+    far_deg = np.rad2deg(far_err)
+    table = []
+    for b, name in enumerate(names):
+        for t, st in enumerate(stages):
+            row: dict[str, Any] = {"geometry": name, "n_mics": st}
+            if scenarios.n_near:
+                for k, v in summarize_errors(near_err[b, t], config.near_outlier).items():
+                    row[f"near_{k}"] = v
+            if scenarios.n_far:
+                for k, v in summarize_errors(far_deg[b, t], config.far_outlier_deg).items():
+                    row[f"far_{k}"] = v
+            table.append(row)
+    return EvalResult(names, stages, near_err, far_deg, near_est, far_est, table)

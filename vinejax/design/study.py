@@ -1,0 +1,541 @@
+"""Design studies: a TOML file describing one optimisation, and the code that runs it.
+
+A study file (see ``design/*.toml``) has the tables ``[path]`` (:class:`PathSpec`),
+``[scenarios]`` (:class:`ScenarioSpec`, the training distribution and its size per
+step), ``[objective]`` (:class:`ObjectiveConfig`), ``[optimizer]``
+(:class:`OptimizerConfig`) and ``[evaluation]`` (held-out evaluation:
+``n_near``, ``n_far``, ``seed``, ``n_val_near``, ``n_val_far``, ``presets`` and
+any :class:`EvalConfig` key), plus top-level ``name``, ``description`` and ``seed``.
+
+:func:`run_study` optimises, picks the restart with the lowest hard-argmax error
+on a *validation* draw (seed + 1), then evaluates it against the paper presets on
+a *held-out* draw (the evaluation seed), and writes into the output folder:
+
+* ``best_path.json`` -- the optimised array (:func:`vinejax.geometry.array_to_dict`;
+  key ``mics`` is what ``--mics``-taking commands read);
+* ``history.json`` -- per-step loss, objective terms, penalties, beta, lr;
+* ``evaluation.json`` / ``evaluation.md`` -- the held-out table vs the presets;
+* ``design.png`` -- the path, its SRP maps for two held-out sources, the loss curves;
+* ``summary.json`` -- timings, targets reached, settings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax import geometry as _geo
+
+from .evaluate import EvalConfig, evaluate
+from .objective import ObjectiveConfig, make_objective
+from .optimize import (
+    DesignParams,
+    OptimizerConfig,
+    PathSpec,
+    init_from_preset,
+    optimize,
+    params_to_array,
+    params_to_mics,
+    params_to_path,
+    penalties,
+    random_inits,
+)
+from .scenarios import ScenarioSpec, draw_scenarios
+
+__all__ = ["Study", "load_study", "study_from_dict", "run_study", "PAPER_PRESETS", "EXTRA_PRESETS"]
+
+#: The paper's four shapes (geometry presets), always in the comparison.
+PAPER_PRESETS = ("linear", "double-linear", "circle", "sinusoid")
+#: Extra reference shapes at the design spacing.
+EXTRA_PRESETS = ("circle-arc", "semicircle")
+#: The paper shape at the design (0.30 m) arc spacing, where the preset differs.
+SAME_SPACING = {"circle": "circle-arc"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A parsed study file."""
+
+    name: str
+    description: str
+    seed: int
+    path: PathSpec
+    scenarios: ScenarioSpec
+    objective: ObjectiveConfig
+    optimizer: OptimizerConfig
+    evaluation: EvalConfig
+    n_eval_near: int
+    n_eval_far: int
+    eval_seed: int
+    n_val_near: int
+    n_val_far: int
+    presets: tuple[str, ...]
+    raw: dict
+
+
+def study_from_dict(d: dict[str, Any]) -> Study:
+    """Parse a study table (as loaded from TOML); bad keys or values raise ValueError."""
+    allowed = {
+        "name",
+        "description",
+        "seed",
+        "path",
+        "scenarios",
+        "objective",
+        "optimizer",
+        "evaluation",
+    }
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise ValueError(f"unknown study keys {unknown}; allowed: {sorted(allowed)}")
+    if "name" not in d:
+        raise ValueError("the study needs a top-level 'name'")
+    seed = int(d.get("seed", 0))
+    path = PathSpec.from_dict(d.get("path", {}))
+    scen = ScenarioSpec.from_dict(d.get("scenarios", {}))
+    obj = ObjectiveConfig.from_dict(d.get("objective", {}))
+    opt = OptimizerConfig.from_dict(d.get("optimizer", {}))
+    ev = dict(d.get("evaluation", {}))
+    n_eval_near = int(ev.pop("n_near", 400 if scen.n_near else 0))
+    n_eval_far = int(ev.pop("n_far", 200 if scen.n_far else 0))
+    eval_seed = int(ev.pop("seed", seed + 1000))
+    n_val_near = int(ev.pop("n_val_near", min(n_eval_near, 128)))
+    n_val_far = int(ev.pop("n_val_far", min(n_eval_far, 64)))
+    presets = tuple(ev.pop("presets", PAPER_PRESETS + EXTRA_PRESETS))
+    missing = [p for p in PAPER_PRESETS if p not in presets]
+    if missing:
+        raise ValueError(f"evaluation.presets must include the paper presets; missing {missing}")
+    if eval_seed == seed or eval_seed == seed + 1:
+        raise ValueError(
+            f"evaluation.seed ({eval_seed}) must differ from the training seed ({seed}) and the "
+            f"validation seed ({seed + 1}): the evaluation must be held out"
+        )
+    if "stages" not in ev and obj.stages is not None:
+        ev["stages"] = list(obj.stages)
+    evaluation = EvalConfig.from_dict(
+        {k: (tuple(v) if isinstance(v, list) else v) for k, v in ev.items()}
+    )
+    if n_eval_near + n_eval_far == 0:
+        raise ValueError("the held-out evaluation set is empty: set evaluation.n_near or n_far")
+    return Study(
+        name=str(d["name"]),
+        description=str(d.get("description", "")),
+        seed=seed,
+        path=path,
+        scenarios=scen,
+        objective=obj,
+        optimizer=opt,
+        evaluation=evaluation,
+        n_eval_near=n_eval_near,
+        n_eval_far=n_eval_far,
+        eval_seed=eval_seed,
+        n_val_near=n_val_near,
+        n_val_far=n_val_far,
+        presets=presets,
+        raw=d,
+    )
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and parse a study TOML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"study file {str(p)!r} does not exist")
+    with p.open("rb") as fh:
+        try:
+            d = tomllib.load(fh)
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"study file {str(p)!r} is not valid TOML: {exc}") from None
+    return study_from_dict(d)
+
+
+def _weighted_metric(res, weights: np.ndarray, obj: ObjectiveConfig) -> np.ndarray:
+    """``(B,)`` stage-weighted hard-argmax metric: near (m) and far (rad) mean errors."""
+    total = np.zeros(len(res.names))
+    if res.near_error.shape[-1]:
+        total += obj.near_weight * np.einsum("t,bt->b", weights, res.near_error.mean(-1))
+    if res.far_error.shape[-1]:
+        total += obj.far_weight * np.einsum("t,bt->b", weights, np.deg2rad(res.far_error).mean(-1))
+    return total
+
+
+def _stage_weights(study: Study, stages: list[int]) -> np.ndarray:
+    obj_st = list(study.objective.stages or (study.path.n_mics,))
+    w_obj = np.asarray(study.objective.stage_weights or [1.0] * len(obj_st), np.float64)
+    w = np.array([w_obj[obj_st.index(s)] if s in obj_st else 0.0 for s in stages])
+    if w.sum() <= 0:
+        w = np.array([1.0 if s == study.path.n_mics else 0.0 for s in stages])
+    return w / w.sum()
+
+
+def _ordered(arr: _geo.VineArray) -> np.ndarray:
+    """Centred positions in deployment order (what evaluate's stage masks assume)."""
+    pos = np.asarray(arr.positions(), np.float64)[arr.deploy_order()]
+    return pos - pos.mean(axis=0)
+
+
+def run_study(
+    study: Study,
+    out_dir: str | Path | None,
+    *,
+    progress: bool = True,
+    steps: int | None = None,
+    log=print,
+) -> dict[str, Any]:
+    """Run a study end to end (see the module docstring); returns the summary dict."""
+    t_start = time.perf_counter()
+    ps, spec = study.path, study.scenarios
+    opt_cfg = (
+        study.optimizer if steps is None else dataclasses.replace(study.optimizer, steps=steps)
+    )
+    m = ps.n_mics
+    # --- starts (infeasible presets raise here, before any heavy work)
+    inits, labels = [], []
+    for name in opt_cfg.init:
+        inits.append(init_from_preset(name, ps))
+        labels.append(name)
+    inits += random_inits(jax.random.PRNGKey(opt_cfg.seed), ps, opt_cfg.n_random)
+    labels += [f"random{i}" for i in range(opt_cfg.n_random)]
+    # --- objective on the training draw (common random numbers)
+    train = draw_scenarios(spec, m, study.seed)
+    obj = make_objective(train, spec, study.objective)
+    log(
+        f"[{study.name}] {len(inits)} starts, {spec.n_near} near + {spec.n_far} far scenarios/step,"
+        f" {obj.config.bins().size} bins, stages {[int(x) for x in obj.masks.sum(1)]}"
+    )
+    res = optimize(obj, ps, inits, labels, opt_cfg, progress=progress)
+    t_opt = time.perf_counter() - t_start
+    # --- select the restart by hard-argmax error on a validation draw
+    val_spec = dataclasses.replace(
+        spec,
+        n_near=study.n_val_near if spec.n_near else 0,
+        n_far=study.n_val_far if spec.n_far else 0,
+    )
+    val = draw_scenarios(val_spec, m, study.seed + 1)
+    cand = {}
+    for r, lab in enumerate(labels):
+        for kind, params in (("best", res.best), ("final", res.final)):
+            p = DesignParams(params.v[r], params.heading[r])
+            pen = {k: float(v) for k, v in penalties(p, ps).items()}
+            if pen["clearance"] > 1e-6 or pen["workspace"] > 1e-6:
+                continue  # infeasible iterate
+            cand[f"{lab}/{kind}"] = p
+    if not cand:
+        raise ValueError(
+            "no restart satisfies the constraints (self-intersection or workspace) at the end: "
+            "raise clearance_weight/workspace_weight, loosen the constraints or add starts"
+        )
+    names = list(cand)
+    val_res = evaluate(
+        {n: np.asarray(params_to_mics(cand[n], ps)) for n in names},
+        val,
+        val_spec,
+        study.evaluation,
+    )
+    w_val = _stage_weights(study, val_res.stages)
+    metric = _weighted_metric(val_res, w_val, study.objective)
+    pick = names[int(np.argmin(metric))]
+    best = cand[pick]
+    array = params_to_array(best, ps, name=f"optimized-{study.name}")
+    checks = _geo.check_constraints(
+        array,
+        kappa_max=ps.kappa_max * (1 + 1e-5),
+        clearance=ps.clearance if ps.clearance > 0 else None,
+        bounds=None,
+    )
+    if ps.bounds is not None:  # the workspace is in the base frame (not centred)
+        base = _geo.vine_array(
+            params_to_path(DesignParams(jnp.asarray(best.v), jnp.asarray(best.heading)), ps),
+            ps.mic_s,
+            placement=ps.placement,
+            side=ps.side,
+        )
+        _geo.check_workspace(base, ps.bounds[0], ps.bounds[1], margin=0.5 * ps.diameter)
+    log(
+        f"[{study.name}] picked {pick} (validation metric {metric.min():.4f}); "
+        f"optimisation {t_opt:.1f} s, {res.steps_run} steps"
+    )
+    # --- held-out evaluation against the presets
+    ev_spec = dataclasses.replace(spec, n_near=study.n_eval_near, n_far=study.n_eval_far)
+    held = draw_scenarios(ev_spec, m, study.eval_seed)
+    geos = {"optimized": _ordered(array)}
+    skipped = {}
+    for name in study.presets:
+        try:
+            arr = _geo.preset(name, n_mics=m, spacing=ps.spacing, placement=ps.placement)
+        except ValueError as exc:  # e.g. 7 mics at 0.30 m do not fit on the 0.33 m circle
+            if name in PAPER_PRESETS:
+                raise
+            skipped[name] = str(exc)
+            log(f"[{study.name}] preset {name!r} skipped: {exc}")
+            continue
+        geos[name] = _ordered(arr)
+    t_eval0 = time.perf_counter()
+    ev = evaluate(geos, held, ev_spec, study.evaluation)
+    t_eval = time.perf_counter() - t_eval0
+    w_ev = _stage_weights(study, ev.stages)
+    summary = _summarize(
+        study, ev, w_ev, res, pick, checks, t_opt, t_eval, time.perf_counter() - t_start
+    )
+    summary["skipped_presets"] = skipped
+    if out_dir is not None:
+        _write_outputs(Path(out_dir), study, array, res, ev, summary, held, ev_spec)
+        summary["total_s_with_outputs"] = time.perf_counter() - t_start
+        (Path(out_dir) / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    return summary
+
+
+def _summarize(study, ev, w, res, pick, checks, t_opt, t_eval, t_total) -> dict[str, Any]:
+    full = study.path.n_mics
+    rows = {(r["geometry"], r["n_mics"]): r for r in ev.table}
+    geos = ev.names
+
+    def weighted(g, key):
+        vals = [rows[(g, s)].get(key, math.nan) for s in ev.stages]
+        return float(np.dot(w, vals))
+
+    per = {}
+    for g in geos:
+        d = {}
+        if ev.near_error.shape[-1]:
+            d["near_mean_full"] = rows[(g, full)]["near_mean"] if (g, full) in rows else math.nan
+            d["near_mean_weighted"] = weighted(g, "near_mean")
+        if ev.far_error.shape[-1]:
+            d["far_mean_full_deg"] = rows[(g, full)]["far_mean"] if (g, full) in rows else math.nan
+            d["far_mean_weighted_deg"] = weighted(g, "far_mean")
+        per[g] = d
+    targets: dict[str, Any] = {}
+    presets = [g for g in geos if g != "optimized"]
+    # "same microphone count and spacing": the paper's circle at the design spacing is
+    # 'circle-arc'; the 'circle' preset spreads the mics uniformly (larger aperture) and
+    # is reported separately.
+    same = [SAME_SPACING.get(g, g) if SAME_SPACING.get(g, g) in geos else g for g in PAPER_PRESETS]
+    same = [g for g in same if g in geos]
+    groups = {
+        "paper_presets_same_spacing": same,
+        "paper_presets": [g for g in PAPER_PRESETS if g in geos],
+        "all_presets": presets,
+    }
+    for key in (
+        "near_mean_weighted",
+        "near_mean_full",
+        "far_mean_weighted_deg",
+        "far_mean_full_deg",
+    ):
+        if key not in per["optimized"]:
+            continue
+        o = per["optimized"][key]
+        for gname, members in groups.items():
+            best_p = min(members, key=lambda g: per[g][key])
+            targets[f"{key}:beats_all_{gname}"] = bool(all(o < per[g][key] for g in members))
+            targets[f"{key}:reduction_vs_best_of_{gname}"] = float(1 - o / per[best_p][key])
+            targets[f"{key}:best_of_{gname}"] = best_p
+    for circ in ("circle", "circle-arc"):
+        if "far_mean_full_deg" in per["optimized"] and circ in per:
+            targets[f"far_mean_full_deg:no_worse_than_{circ}"] = bool(
+                per["optimized"]["far_mean_full_deg"] <= per[circ]["far_mean_full_deg"]
+            )
+    return {
+        "study": study.name,
+        "description": study.description,
+        "picked_start": pick,
+        "steps_run": res.steps_run,
+        "stopped_early": res.stopped_early,
+        "stage_weights": dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True)),
+        "optimization_s": t_opt,
+        "evaluation_s": t_eval,
+        "total_s": t_total,
+        "constraints": checks,
+        "per_geometry": per,
+        "targets": targets,
+        "held_out": {
+            "seed": study.eval_seed,
+            "n_near": study.n_eval_near,
+            "n_far": study.n_eval_far,
+        },
+        "machine": {"devices": [str(d) for d in jax.devices()]},
+    }
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def evaluation_markdown(ev, summary: dict[str, Any]) -> str:
+    """The held-out evaluation table as Markdown."""
+    has_near = ev.near_error.shape[-1] > 0
+    has_far = ev.far_error.shape[-1] > 0
+    head = ["geometry", "mics"]
+    if has_near:
+        head += ["near mean (m)", "near median (m)", "near RMSE (m)", "near outliers"]
+    if has_far:
+        head += ["far mean (deg)", "far median (deg)", "far RMSE (deg)", "far outliers"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in ev.table:
+        cells = [r["geometry"], str(r["n_mics"])]
+        if has_near:
+            cells += [
+                f"{r['near_mean']:.3f}",
+                f"{r['near_median']:.3f}",
+                f"{r['near_rmse']:.3f}",
+                f"{100 * r['near_outlier_rate']:.1f}%",
+            ]
+        if has_far:
+            cells += [
+                f"{r['far_mean']:.2f}",
+                f"{r['far_median']:.2f}",
+                f"{r['far_rmse']:.2f}",
+                f"{100 * r['far_outlier_rate']:.1f}%",
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Stage-weighted (weights " + json.dumps(summary["stage_weights"]) + "):")
+    lines.append("")
+    lines.append("| geometry | " + " | ".join(next(iter(summary["per_geometry"].values()))) + " |")
+    lines.append("|---|" + "---|" * len(next(iter(summary["per_geometry"].values()))))
+    for g, d in summary["per_geometry"].items():
+        lines.append(f"| {g} | " + " | ".join(f"{v:.4g}" for v in d.values()) + " |")
+    lines.append("")
+    lines.append("Targets: " + json.dumps(_jsonable(summary["targets"])))
+    return "\n".join(lines) + "\n"
+
+
+def _write_outputs(out, study, array, res, ev, summary, held, ev_spec) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    d = _geo.array_to_dict(
+        array,
+        study=study.name,
+        kappa_max=study.path.kappa_max,
+        picked_start=summary["picked_start"],
+        note="microphone centroid at the origin, +x = growth direction of the paper presets",
+    )
+    (out / "best_path.json").write_text(json.dumps(d, indent=2))
+    hist = dict(res.history)
+    hist["labels"] = res.labels
+    (out / "history.json").write_text(json.dumps(_jsonable(hist)))
+    (out / "evaluation.json").write_text(
+        json.dumps(_jsonable({"table": ev.table, "summary": summary}), indent=2)
+    )
+    (out / "evaluation.md").write_text(
+        f"# {study.name}: held-out evaluation (seed {study.eval_seed})\n\n{study.description}\n\n"
+        + evaluation_markdown(ev, summary)
+    )
+    try:
+        _figure(out / "design.png", study, array, res, held, ev_spec)
+    except Exception as exc:  # a plotting failure must not lose the results
+        (out / "design_png_error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
+
+
+def _figure(path, study, array, res, held, ev_spec) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vinejax import simulate, srp
+
+    cfg = study.evaluation
+    mics = np.asarray(array.positions(), np.float64)
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.5))
+    ax = axes[0]
+    _, line = _geo.centerline(array.paths[0], 200)
+    line = np.asarray(line)
+    ax.plot(line[:, 0], line[:, 1], "-", color="0.6", lw=6, alpha=0.5, label="vine body")
+    ax.plot(mics[:, 0], mics[:, 1], "o", color="C3", label="microphones")
+    for i, p in enumerate(mics):
+        ax.annotate(str(i + 1), p, textcoords="offset points", xytext=(4, 4))
+    ax.set_aspect("equal")
+    ax.set_title("optimised path (base at the tail end)")
+    ax.legend(loc="best", fontsize=8)
+    maps_done = 0
+    panels = [("near", mics.shape[0]), ("far", mics.shape[0]), ("near", 3)]
+    for field, n_use in panels:
+        n = held.n_near if field == "near" else held.n_far
+        if n == 0 or maps_done >= 2:
+            continue
+        i = 0
+        src = held.near_source[i] if field == "near" else held.far_direction[i]
+        key = held.near_keys[i] if field == "near" else held.far_keys[i]
+        snr = held.near_snr[i] if field == "near" else held.far_snr[i]
+        frames = simulate.simulate_frames(
+            key,
+            jnp.asarray(mics, jnp.float32),
+            src,
+            cfg.fs,
+            1,
+            cfg.frame_len,
+            snr_db=snr,
+            field=field,
+            noise=ev_spec.noise,
+            diffuse_dim=ev_spec.diffuse_dim,
+            noise_sources=held.noise_sources if held.noise_sources.shape[0] else None,
+            reference=jnp.zeros(2),
+        )
+        grid = cfg.near_grid() if field == "near" else cfg.far_grid()
+        band = "auto" if cfg.band == "auto" else cfg.band
+        loc = srp.make_localizer(
+            mics[:n_use],
+            grid,
+            cfg.fs,
+            frame_len=cfg.frame_len,
+            field=field,
+            band=band,
+            return_map=True,
+        )
+        est = loc(frames[:, :n_use])
+        m = np.asarray(est.map[0])
+        ax = axes[1 + maps_done]
+        if field == "near":
+            nx = len(np.unique(grid[:, 0]))
+            ny = len(np.unique(grid[:, 1]))
+            img = m.reshape(nx, ny).T
+            ax.imshow(
+                img,
+                origin="lower",
+                extent=[grid[:, 0].min(), grid[:, 0].max(), grid[:, 1].min(), grid[:, 1].max()],
+            )
+            ax.plot(mics[:n_use, 0], mics[:n_use, 1], "wo", ms=4)
+            s = np.asarray(src)
+            e = np.asarray(est.estimate[0])
+            ax.plot(*s, "r+", ms=14, mew=2, label="source")
+            ax.plot(*e, "wx", ms=10, mew=2, label="estimate")
+            ax.set_title(f"near-field SRP map, {n_use} mics, {float(snr):.1f} dB")
+        else:
+            az = np.rad2deg(np.arctan2(grid[:, 1], grid[:, 0]))
+            o = np.argsort(az)
+            ax.plot(az[o], m[o])
+            ax.axvline(np.rad2deg(np.arctan2(src[1], src[0])), color="r", label="source")
+            ax.set_xlabel("azimuth (deg)")
+            ax.set_title(f"far-field SRP map, {float(snr):.1f} dB")
+        ax.legend(loc="best", fontsize=8)
+        maps_done += 1
+    ax = axes[3]
+    loss = np.asarray(res.history["objective"])
+    for r, lab in enumerate(res.labels):
+        ax.plot(loss[:, r], label=lab)
+    ax.set_xlabel("step")
+    ax.set_ylabel("soft objective")
+    ax.set_yscale("log")
+    ax.set_title("loss history (beta annealed)")
+    ax.legend(fontsize=7)
+    fig.suptitle(f"{study.name}: {study.description}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
