@@ -178,6 +178,18 @@ def main() -> int:
             f"{d['optimization_s']:.1f} s, held-out evaluation {d['evaluation_s']:.1f} s, "
             f"{d['steps_run']} steps; target <= 300 s)"
         )
+    else:  # report the committed CLI run of the study instead of rerunning it
+        summ = Path("design/results/study1_5mic_near_13db/summary.json")
+        if summ.is_file():
+            d = json.loads(summ.read_text())
+            res["design_from_committed_run"] = {
+                "study": d["study"],
+                "total_s": d["total_s"],
+                "optimization_s": d["optimization_s"],
+                "evaluation_s": d["evaluation_s"],
+                "steps_run": d["steps_run"],
+                "target_s": 300,
+            }
     res["machine"]["loadavg_end"] = os.getloadavg()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2))

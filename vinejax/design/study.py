@@ -46,7 +46,6 @@ from .optimize import (
     params_to_array,
     params_to_mics,
     params_to_path,
-    penalties,
     random_inits,
 )
 from .scenarios import ScenarioSpec, draw_scenarios
@@ -158,6 +157,22 @@ def load_study(path: str | Path) -> Study:
     return study_from_dict(d)
 
 
+def _feasible(p: DesignParams, ps: PathSpec) -> bool:
+    """Whether a parameter set passes the geometry module's constraint checks."""
+    p = DesignParams(jnp.asarray(p.v), jnp.asarray(p.heading))
+    try:
+        base = _geo.vine_array(
+            params_to_path(p, ps), ps.mic_s, placement=ps.placement, side=ps.side
+        )
+        if ps.clearance > 0:
+            _geo.check_clearance(base, ps.clearance)
+        if ps.bounds is not None:
+            _geo.check_workspace(base, ps.bounds[0], ps.bounds[1], margin=0.5 * ps.diameter)
+    except ValueError:
+        return False
+    return True
+
+
 def _weighted_metric(res, weights: np.ndarray, obj: ObjectiveConfig) -> np.ndarray:
     """``(B,)`` stage-weighted hard-argmax metric: near (m) and far (rad) mean errors."""
     total = np.zeros(len(res.names))
@@ -225,9 +240,8 @@ def run_study(
     for r, lab in enumerate(labels):
         for kind, params in (("best", res.best), ("final", res.final)):
             p = DesignParams(params.v[r], params.heading[r])
-            pen = {k: float(v) for k, v in penalties(p, ps).items()}
-            if pen["clearance"] > 1e-6 or pen["workspace"] > 1e-6:
-                continue  # infeasible iterate
+            if not _feasible(p, ps):
+                continue  # infeasible iterate (self-intersection or workspace)
             cand[f"{lab}/{kind}"] = p
     if not cand:
         raise ValueError(
