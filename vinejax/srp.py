@@ -412,6 +412,194 @@ def _fast_map(spec, mics, grid, fs, nfft, bins, field, c, interp):
     return _lookup(gcc, idx0, idx1, frac)
 
 
+# ------------------------------------------------ fast method, real-time path (fixed geometry)
+#
+# Same functional as _gcc + _lookup (linear interpolation of the interp-times
+# oversampled GCC at each pair's TDOA), restructured for XLA:CPU, where small
+# ops are dominated by per-op overhead (measured on one core, see
+# benchmarks/bench_srp.py):
+#
+# * Only the lags inside the geometry's TDOA window are ever read (about
+#   +-d_max fs interp / c), so the GCC is evaluated only there: for narrow
+#   bands a (P, 2K) x (2K, L) matmul with a precomputed DFT basis of the band
+#   bins (cheaper than P zero-padded irffts, whose plan set-up alone costs
+#   ~20 us per call on XLA:CPU); for wide bands the irfft as before, then the
+#   window columns. The DFT is periodic in the lag, so wrap-around is the same.
+# * Linear interpolation reads a value table and a slope table at one index
+#   (g[i] + frac * (g[i+1] - g[i])), one 1-D gather per pair, unrolled over the
+#   pairs: ~3x faster than two flat (G, P) gathers and a reduction over P.
+# * argmax as max + first index of the max (two vectorized reductions instead
+#   of a variadic one), frame status with one finiteness reduction.
+# * Batches run per frame (vmap) in chunks of _CHUNK frames (lax.map), so the
+#   per-chunk working set stays in cache.
+
+#: Frames per chunk of the batched real-time path (cache-sized working set).
+_CHUNK = 16
+
+
+class _WindowTable(NamedTuple):
+    """Lag-window operands of the real-time fast path for one geometry.
+
+    ``lags`` are the lag indices (units of ``1 / (interp fs)``) the window
+    covers (``-W..W``, ``L = 2 W + 1``), ``idx`` flat indices into the ``(P, L)``
+    window GCC and ``frac`` the interpolation weights, both ``(P, G)``. ``basis``
+    is ``(2, K, W + 1)``: cosines and sines of the band bins ``k0..k1-1`` at lags
+    ``0..W`` (scaled by ``1/K``, bins outside the band zeroed), or None when the
+    irfft is cheaper.
+    """
+
+    k0: int
+    k1: int
+    lags: np.ndarray
+    basis: jax.Array | None
+    idx: jax.Array
+    frac: jax.Array
+
+
+def _np_window_table(mics, grid, field, c, pairs, fs, interp, nfft, bins) -> _WindowTable:
+    """:class:`_WindowTable` of a fixed geometry (float64 numpy, once per localizer).
+
+    The integer lags and weights are those of :func:`_np_lag_table`; only the
+    indexing differs (window-relative instead of wrapped into ``interp * nfft``).
+    """
+    m = np.asarray(mics, np.float64)
+    g = np.asarray(grid, np.float64)
+    if field == "near":
+        tau = np.sqrt(np.sum((g[:, None, :] - m[None]) ** 2, axis=-1) + 1e-12) / c
+    else:
+        tau = -(g @ m.T) / c
+    tdoa = tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]  # (G, P)
+    pos = tdoa * (fs * interp)
+    i0 = np.floor(pos)
+    frac = (pos - i0).astype(np.float32)
+    i0 = i0.astype(np.int64)
+    # symmetric window -W..W: the GCC's cosine part is even in the lag and its
+    # sine part odd, so the DFT needs only lags 0..W (half the matmul)
+    w = max(-int(i0.min()), int(i0.max()) + 1)
+    lags = np.arange(-w, w + 1)
+    idx = (np.arange(pairs.shape[0])[:, None] * lags.size + (i0 + w).T).astype(np.int32)
+    k0, k1 = int(bins[0]), int(bins[-1]) + 1
+    n_out = interp * nfft
+    # cost model (XLA:CPU, one core): matmul ~15 GMAC/s for these skinny shapes;
+    # irfft ~20 us set-up + ~1.7 ns per output sample and log2 level
+    p = pairs.shape[0]
+    dft_us = p * 2 * (k1 - k0) * (w + 1) / 15e3
+    fft_us = 20.0 + p * n_out * np.log2(n_out) * 1.7e-3
+    basis = None
+    if dft_us <= fft_us:
+        kk = np.arange(k0, k1)
+        keep = np.isin(kk, bins).astype(np.float64)[:, None] / bins.size
+        ph = 2 * np.pi * np.outer(kk, np.arange(w + 1)) / n_out
+        basis = jnp.asarray(np.stack([np.cos(ph) * keep, np.sin(ph) * keep]), jnp.float32)
+    return _WindowTable(k0, k1, lags, basis, jnp.asarray(idx), jnp.asarray(frac.T.copy()))
+
+
+def _gcc_window(spec, pairs, bins, nfft, interp, table: _WindowTable):
+    """GCC-PHAT of every pair at the window lags: ``(..., M, F) -> (..., P, L)``.
+
+    Equals ``_gcc(spec, pairs, bins, nfft, interp)[..., table.lags % (interp * nfft)]``.
+    """
+    if table.basis is None:
+        gcc = _gcc(spec, pairs, bins, nfft, interp)
+        return jnp.take(gcc, jnp.asarray(table.lags % (interp * nfft)), axis=-1)
+    # phat() on the band slice, with the eps of the full spectrum's mean power
+    p = spec.real**2 + spec.imag**2
+    eps2 = 1e-12 * jnp.mean(p, axis=-1, keepdims=True) + 1e-20
+    s = spec[..., table.k0 : table.k1]
+    xt = s * jax.lax.rsqrt(p[..., table.k0 : table.k1] + eps2)
+    a, b = xt[..., pairs[:, 0], :], xt[..., pairs[:, 1], :]
+    # a conj(b) = re + j im;  g(l) = sum_k re cos(w_k l) - im sin(w_k l) = E(l) - O(l)
+    re = a.real * b.real + a.imag * b.imag
+    im = a.imag * b.real - a.real * b.imag
+    even, odd = re @ table.basis[0], im @ table.basis[1]  # lags 0..W
+    w = even.shape[-1] - 1
+    return jnp.concatenate([jnp.flip(even + odd, axis=-1)[..., :w], even - odd], axis=-1)
+
+
+def _gather1(flat, idx):
+    """``flat[idx]`` for a 1-D operand, in-bounds promised (indices are precomputed)."""
+    dn = jax.lax.GatherDimensionNumbers(
+        offset_dims=(), collapsed_slice_dims=(0,), start_index_map=(0,)
+    )
+    return jax.lax.gather(
+        flat, idx[..., None], dn, (1,), mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS
+    )
+
+
+def _lookup_window(gw, idx, frac):
+    """Linearly interpolated pair sum of one frame's window GCC ``(P, L)``: ``(G,)``.
+
+    Same arithmetic as :func:`_lookup` (``r0 + frac * (r1 - r0)`` summed over
+    the pairs).
+    """
+    slope = jnp.concatenate([gw[:, 1:] - gw[:, :-1], jnp.zeros_like(gw[:, :1])], axis=-1)
+    val, slope = gw.reshape(-1), slope.reshape(-1)
+    acc = None
+    for p in range(idx.shape[0]):
+        r = _gather1(val, idx[p]) + frac[p] * _gather1(slope, idx[p])
+        acc = r if acc is None else acc + r
+    return acc
+
+
+def _first_argmax(m):
+    """``jnp.argmax(m, -1)`` (first maximum; first NaN if any) as two vectorized reductions."""
+    mx = jnp.max(m, axis=-1, keepdims=True)
+    iota = jax.lax.broadcasted_iota(jnp.int32, m.shape, m.ndim - 1)
+    hit = (m == mx) | jnp.isnan(m)
+    return jnp.min(jnp.where(hit, iota, m.shape[-1]), axis=-1).astype(jnp.int32)
+
+
+def _fast_status(frames):
+    """:func:`frame_status` with one finiteness reduction (``x - x`` is NaN only for inf/NaN)."""
+    bad = jnp.isnan(jnp.sum(frames - frames, axis=(-1, -2)))
+    energy = jnp.sum(frames * frames, axis=-1)  # finite frames: equals the sanitized energy
+    active = jnp.sum(energy > 1e-30 * frames.shape[-1], axis=-1)
+    return jnp.where(bad, 1, jnp.where(active < 2, 2, 0)).astype(jnp.int32)
+
+
+def _finish_fast(m, grid, status, field, rtable, with_map, batched):
+    """:func:`_finish` (identical results); batched (vmapped) maps use :func:`_first_argmax`,
+    ~2x faster than XLA:CPU's variadic argmax over ``(B, G)``, single maps ``jnp.argmax``."""
+    idx = _first_argmax(m) if batched else jnp.argmax(m, axis=-1).astype(jnp.int32)
+    est = jnp.take(grid, idx, axis=0)
+    if rtable is not None:
+        est = _peaks.quadratic_refine(m, grid, idx, rtable, directions=(field == "far"))
+    power = jnp.take_along_axis(m, idx[..., None], axis=-1)[..., 0]
+    valid = status == 0
+    est = jnp.where(valid[..., None], est, 0.0)
+    return Estimate(est, idx, jnp.where(valid, power, 0.0), valid, status, m if with_map else None)
+
+
+def _fast_localize_one(
+    frame, grid, pairs, bins, n, interp, table, field, rtable, with_map, batched
+):
+    """Real-time fast path for one frame ``(M, N)``: :class:`Estimate` with scalar fields."""
+    status = _fast_status(frame)
+    spec = spectra(_sanitize(frame).astype(jnp.float32))
+    gw = _gcc_window(spec, pairs, bins, n, interp, table)
+    m = _lookup_window(gw, table.idx, table.frac)
+    return _finish_fast(m, grid, status, field, rtable, with_map, batched)
+
+
+def _fast_localize(frames, grid, pairs, bins, n, interp, table, field, rtable, with_map):
+    """Real-time fast path for ``(..., M, N)`` frames (vmap in chunks of :data:`_CHUNK`)."""
+
+    def one(f, batched=True):
+        return _fast_localize_one(
+            f, grid, pairs, bins, n, interp, table, field, rtable, with_map, batched
+        )
+
+    if frames.ndim == 2:
+        return one(frames, batched=False)
+    lead = frames.shape[:-2]
+    flat = frames.reshape(-1, *frames.shape[-2:])
+    if flat.shape[0] <= _CHUNK:
+        out = jax.vmap(one)(flat)
+    else:
+        out = jax.lax.map(one, flat, batch_size=_CHUNK)
+    return jax.tree_util.tree_map(lambda a: a.reshape(*lead, *a.shape[1:]), out)
+
+
 # --------------------------------------------------------------------------- public maps
 
 
@@ -660,16 +848,19 @@ def make_localizer(
     rtable = _peaks.refine_table(np.asarray(grid), directions=(field == "far")) if refine else None
     m_count = mics.shape[0]
     if method == "fast":
-        table = _np_lag_table(np.asarray(mics), np.asarray(grid), field, c, pairs, fs, interp, n)
+        table = _np_window_table(
+            np.asarray(mics), np.asarray(grid), field, c, pairs, fs, interp, n, bins
+        )
 
     @jax.jit
     def run(frames):
+        if method == "fast":
+            return _fast_localize(
+                frames, grid, pairs, bins, n, interp, table, field, rtable, return_map
+            )
         status = frame_status(frames)
         spec = spectra(_sanitize(frames).astype(jnp.float32))
-        if method == "fast":
-            m = _lookup(_gcc(spec, pairs, bins, n, interp), *table)
-        else:
-            m = _exact_map(spec, mics, grid, fs, n, bins, field, c, 1024)
+        m = _exact_map(spec, mics, grid, fs, n, bins, field, c, 1024)
         return _finish(m, grid, status, field, rtable, return_map)
 
     def localizer(frames) -> Estimate:
