@@ -12,11 +12,11 @@ from vinejax.cli import main
 from vinejax.simulate import simulate_spectra
 
 SMALL = dict(
-    n_frames=10,
-    batch=10,
-    snrs=(-10.0, 0.0, 10.0, 20.0),
-    azimuths=(-180.0, -120.0, -60.0, 0.0, 60.0, 120.0),
-    distances=(0.5, 0.9, 1.4, 2.8),
+    n_frames=16,
+    batch=4,  # a new assumed-position draw every 4 frames: 4 draws per condition
+    snrs=(-10.0, 10.0),
+    azimuths=(-120.0, -60.0, 60.0, 120.0),  # off the linear array's axis
+    distances=(0.5, 0.9, 1.4),
     demo_sweep=(),
 )
 
@@ -64,10 +64,15 @@ def test_report_tables_figures_and_json(results, tmp_path):
     for f in reproduce._FIG_FILES.values():
         assert (tmp_path / f).stat().st_size > 10_000
     data = json.loads((tmp_path / "results.json").read_text())
-    assert data["anechoic"]["settings"]["n_frames"] == 10
+    assert data["anechoic"]["settings"]["n_frames"] == 16
     assert {f["finding"] for f in data["anechoic"]["findings"]} == {
         f["finding"] for f in results["findings"]
     }
+    # the report can be rewritten from the JSON alone
+    out2 = tmp_path / "again"
+    args = ["reproduce", "--report-only", str(tmp_path / "results.json"), "--out", str(out2)]
+    assert main([*args, "--no-figures"]) == 0
+    assert (out2 / "REPORT.md").read_text().count("| group |") == text.count("| group |")
 
 
 def test_default_conditions_follow_the_paper():
@@ -103,6 +108,7 @@ def test_room_run_end_to_end():
     pytest.importorskip("pyroomacoustics")
     s = reproduce.quick_settings(
         **{**SMALL, "n_frames": 6, "batch": 6, "distances": (0.5, 5.8)},
+        distance_resolution=0.1,
         room=(6.0, 5.0, 3.0),
         room_max_order=3,
     )

@@ -34,15 +34,21 @@ tuned to the paper's numbers):
   broadband ratio); microphone self-noise 16 dB below the ambient (ICS-43434: 29 dB(A)
   equivalent input noise vs the lab's 45 dB(A));
 * microphone position error: the localizer assumes positions perturbed by
-  ``mic_sigma`` (1.5 cm per coordinate), one draw per array build, as a mounting offset;
+  ``mic_sigma`` (1.5 cm per coordinate), a new draw for every block of ``batch`` (100)
+  frames, i.e. a Monte Carlo over the unknown mounting offsets (deployment stages share
+  the draw of the full array);
 * optional reverberant room (:mod:`vinejax.room`, image-source method): the source is
   rendered with the room impulse responses; the ambient stays the diffuse + directional
   model (a room's noise field is already diffuse).
 
 Grids: far field a 1-degree azimuth circle (360 directions); near field the paper's
 3 m x 3 m / 5 cm grid centred on the array centre (3600 points); the distance experiment
-needs a grid containing the 5.8 m source: 12 m x 12 m at 10 cm (14 400 points; 5 cm would
-be 57 600 points and about 4x slower), with the localizer's quadratic sub-grid refinement.
+needs a grid containing the 5.8 m source: 12 m x 12 m at 5 cm, centred on the array
+(57 600 points, about 4x the cost of a 10 cm grid; a 10 cm grid misses the sharp peak of
+sources within 0.2 m of a microphone). Every grid uses the quadratic sub-grid refinement,
+and the SRP band is vinejax's anti-aliasing band for the grid (``band="auto"``,
+:func:`vinejax.srp.auto_band`; the paper does not state its band; ``band=None`` gives
+the full band, which on these grids aliases for sources near the array).
 
 Use :func:`run_experiments` and :func:`write_report`, or ``vinejax reproduce``.
 """
@@ -158,6 +164,10 @@ class Settings:
       nf_extent, nf_resolution: near-field grid (m).
       distance_extent, distance_resolution: grid of the distance experiment (m).
       ff_step_deg: far-field azimuth grid step (degrees).
+      band: SRP band: ``"auto"`` (default: vinejax's anti-aliasing band for the grid,
+        :func:`vinejax.srp.auto_band`, up to 3.4 kHz on a 5 cm grid), None (full band:
+        a 5 cm grid then misses the sharp peak of sources near the array) or
+        ``(fmin, fmax)`` Hz.
       batch: frames per localizer call (fixed shape: one compilation per geometry).
       seed: base random seed.
     """
@@ -185,8 +195,9 @@ class Settings:
     nf_extent: float = 3.0
     nf_resolution: float = 0.05
     distance_extent: float = 12.0
-    distance_resolution: float = 0.10
+    distance_resolution: float = 0.05
     ff_step_deg: float = 1.0
+    band: Any = "auto"
     batch: int = 100
     seed: int = 0
 
@@ -413,28 +424,10 @@ class _Context:
         self.models: dict = {}
 
     def array(self, key):
-        """(VineArray, true mics (M, 2), assumed mics (M, 2)) of a build.
-
-        The assumed positions carry one position-error draw per array build; deployment
-        stages of the demo reuse the draw of the full array (same microphones).
-        """
-        import jax
-
-        from vinejax.simulate import perturb_mics
-
+        """(VineArray, true mics (M, 2), None) of a build (demo stages: first n deployed)."""
         if key not in self.arrays:
-            full = _final_array(key[0], key[1])
-            if key[2] != full.n_mics:  # a deployment stage: the same mics as the full build
-                from vinejax import eversion
-
-                idx = eversion.stage_arrays(full, counts=[key[2]])[0].indices
-                _, f_true, f_assumed = self.array((key[0], key[1], full.n_mics))
-                self.arrays[key] = (_array_for(key), f_true[idx], f_assumed[idx])
-            else:
-                true = np.asarray(full.positions(), np.float64)
-                k = jax.random.fold_in(self.key, 7919 + len(self.arrays))
-                assumed = np.asarray(perturb_mics(k, true, self.s.mic_sigma), np.float64)
-                self.arrays[key] = (full, true, assumed)
+            arr = _array_for(key)
+            self.arrays[key] = (arr, np.asarray(arr.positions(), np.float64), None)
         return self.arrays[key]
 
     def grid(self, name: str, centre: np.ndarray):
@@ -452,17 +445,57 @@ class _Context:
             self.grids[gkey] = np.asarray(g, np.float32)
         return self.grids[gkey]
 
-    def localizer(self, key, field: str, grid_name: str):
-        from vinejax import srp
+    def locator(self, key, field: str, grid_name: str):
+        """Jitted ``f(frames (B, M, N), assumed_mics (M, 2)) -> estimates (B, 2)``.
 
-        lkey = (key, field, grid_name)
+        The SRP map (``vinejax.srp.srp_map``, fast method) takes the microphone positions
+        as a traced argument, so every position-error draw reuses one compilation per
+        (grid, field, M); the peak is refined like ``make_localizer`` does
+        (``vinejax.peaks.quadratic_refine``).
+        """
+        import jax
+        import jax.numpy as jnp
+
+        from vinejax import peaks, srp
+
+        centre = _demo_centre() if key[0] == "semicircle" else np.zeros(2)
+        lkey = (grid_name, field, tuple(np.round(centre, 6)))
         if lkey not in self.localizers:
-            _, _, assumed = self.array(key)
-            centre = _demo_centre() if key[0] == "semicircle" else np.zeros(2)
-            g = self.grid(grid_name, centre)
-            loc = srp.make_localizer(assumed, g, self.s.fs, frame_len=self.s.frame_len, field=field)
-            self.localizers[lkey] = loc
+            g_np = self.grid(grid_name, centre)
+            table = peaks.refine_table(g_np, directions=(field == "far"))
+            g = jnp.asarray(g_np)
+            fs = self.s.fs
+            band = self.s.band
+            if band == "auto":
+                band = srp.auto_band(g_np, self.array(key)[1], field, fs)
+
+            @jax.jit
+            def run(frames, mics):
+                m = srp.srp_map(frames, mics, g, fs, field=field, method="fast", band=band)
+                _, idx = peaks.argmax(m, g)
+                if table is None:
+                    return jnp.take(g, idx, axis=0)
+                return peaks.quadratic_refine(m, g, idx, table, directions=(field == "far"))
+
+            self.localizers[lkey] = run
         return self.localizers[lkey]
+
+    def assumed(self, key, draw_key) -> np.ndarray:
+        """Assumed positions ``(M, 2)``: true positions plus one position-error draw.
+
+        Deployment stages take the draw of the full array (the same microphones).
+        """
+        from vinejax.simulate import perturb_mics
+
+        full_key = (key[0], key[1], _final_array(key[0], key[1]).n_mics)
+        _, true, _ = self.array(full_key)
+        pert = np.asarray(perturb_mics(draw_key, true, self.s.mic_sigma), np.float64)
+        if key == full_key:
+            return pert
+        from vinejax import eversion
+
+        idx = eversion.stage_arrays(_final_array(key[0], key[1]), counts=[key[2]])[0].indices
+        return pert[idx]
 
     def model(self, key, field: str):
         from vinejax.placement import placement_model
@@ -551,25 +584,29 @@ def _scene_spectra(
     return spec, info
 
 
-def _localize(cond: Condition, ctx: _Context, spec) -> tuple[np.ndarray, np.ndarray]:
-    """Estimates ``(L, 2)`` and validity ``(L,)`` for the condition's spectra."""
+def _localize(cond: Condition, ctx: _Context, spec, key) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates ``(L, 2)`` and validity ``(L,)``; each block of ``batch`` frames is
+    localized with its own draw of the assumed-position error (Monte Carlo over the
+    unknown mounting offsets)."""
+    import jax
     import jax.numpy as jnp
 
     s = ctx.s
-    loc = ctx.localizer(cond.array_key, cond.field, cond.grid)
+    run = ctx.locator(cond.array_key, cond.field, cond.grid)
     frames = jnp.fft.irfft(spec, n=s.frame_len, axis=-1).astype(jnp.float32)
-    ests, valid = [], []
-    b = s.batch
+    ests = []
+    # the 57 600-point distance grid: smaller calls keep the (B, G, P) gather in memory
+    b = min(s.batch, 25) if cond.grid == "distance" else s.batch
     n_total = frames.shape[0]
     for i in range(0, n_total, b):
         chunk = frames[i : i + b]
         pad = b - chunk.shape[0]
         if pad:
             chunk = jnp.concatenate([chunk, jnp.zeros((pad,) + chunk.shape[1:], chunk.dtype)])
-        e = loc(chunk)
-        ests.append(np.asarray(e.estimate)[: b - pad])
-        valid.append(np.asarray(e.valid)[: b - pad])
-    return np.concatenate(ests), np.concatenate(valid)
+        mics = ctx.assumed(cond.array_key, jax.random.fold_in(key, 50_000 + i // s.batch))
+        ests.append(np.asarray(run(chunk, jnp.asarray(mics, jnp.float32)))[: b - pad])
+    est = np.concatenate(ests)
+    return est, np.all(np.isfinite(est), axis=-1)
 
 
 def _errors(cond: Condition, est: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -698,7 +735,7 @@ def run_experiments(
                     continue
             spec, info = _scene_spectra(cond, ctx, key, c_scene)
             entry.update(info)
-            est, valid = _localize(cond, ctx, spec)
+            est, valid = _localize(cond, ctx, spec, key)
             err, az = _errors(cond, est)
             summ = summarize(err, valid=valid)
             entry.update(summ)
@@ -775,10 +812,15 @@ def _aggregate(name: str, pooled) -> dict[str, Any]:
 
 def _cond_means(exp: dict, group: str, variant: str = "main") -> dict[float, float]:
     return {
-        c["x"]: c["mean"]
+        c["x"]: _num(c["mean"])
         for c in exp["conditions"]
         if c["group"] == group and c.get("variant") == variant and "mean" in c
     }
+
+
+def _num(v: Any) -> float:
+    """float, with None (a NaN read back from JSON) as NaN."""
+    return float("nan") if v is None else float(v)
 
 
 def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
@@ -803,7 +845,7 @@ def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         )
 
     def g(exp, group, stat="all"):
-        return ex[exp]["groups"].get(group, {}).get(stat, {}).get("mean", float("nan"))
+        return _num(ex[exp]["groups"].get(group, {}).get(stat, {}).get("mean"))
 
     if "placement-ff" in ex:
         w, b, t = (g("placement-ff", p) for p in PLACEMENTS)
@@ -820,9 +862,9 @@ def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
             "pressurized body beats wall above 0 dB (paper 0.51 vs 1.49 deg)",
             ba < wa,
             f"SNR > 0 dB mean: body {ba:.2f} deg, wall {wa:.2f} deg",
-            "in the model the closed tube's interior field is resonant (lossless limp "
-            "membrane), which distorts phase more than the outside surface does; the "
-            "paper's 'uniform barrier' picture is not what a mass-loaded cylinder gives",
+            "a limp LDPE tube is not a uniform barrier: its interior field is resonant "
+            "(lossless membrane model), which distorts phases about as much as the tube's "
+            "shadow does for wall capsules, so body and wall come out alike",
         )
         for p in ("wall", "body"):
             cm = _cond_means(ex["placement-ff"], p)
@@ -843,7 +885,9 @@ def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
             "wall is the best placement in the near field",
             w < min(b, t),
             f"all-SNR mean: wall {w:.3f} m, body {b:.3f} m, tail {t:.3f} m",
-            "the mounting models do not penalise the body in the near field",
+            "in the models body and wall capsules see similar phase distortion (the body's "
+            "interior field is resonant, the wall's shadowed side diffracted), so they "
+            "perform alike; the paper's large near-field body penalty is not reproduced",
         )
         add(
             "placement-nf",
@@ -900,7 +944,11 @@ def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
             "circle is the best configuration in the near field",
             min(vals, key=vals.get) == "circle",
             ", ".join(f"{k} {v:.3f} m" for k, v in vals.items()),
-            "at 0.5 m the elongated shapes have enough curvature information in the model",
+            "the wall-mounted circle's capsules sit 6.5 cm outside the 0.33 m loop (radius "
+            "0.395 m), so the 0.5 m source passes within about 0.1 m of a capsule, where the "
+            "1.5 cm position error, the tube's shadowing of the capsules facing away and the "
+            "grid's anti-aliasing band (3.4 kHz on 5 cm) weigh most; the sinusoid spreads its "
+            "capsules over 0.96 m and is hurt less",
         )
         d, si = vals["double-linear"], vals["sinusoid"]
         add(
@@ -908,12 +956,14 @@ def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
             "double linear and sinusoid perform comparably (paper: within 5 %)",
             max(d, si) < 2 * min(d, si),
             f"double {d:.3f} m, sinusoid {si:.3f} m",
-            "the two shapes' apertures differ more in the presets than on the robot",
+            "the double-linear preset puts its capsules on the outer sides of two fibers "
+            "0.27 m apart (wall mounts), a short 0.6 m x 0.27 m aperture with collinear "
+            "rows; the robot's exact interleaving is not given in the paper",
         )
     if "distance" in ex:
         cm = _cond_means(ex["distance"], "circle")
         rm = {
-            c["x"]: c["rmse"]
+            c["x"]: _num(c["rmse"])
             for c in ex["distance"]["conditions"]
             if "rmse" in c and c.get("variant") == "main"
         }
@@ -959,13 +1009,21 @@ def check_findings(results: dict[str, Any]) -> list[dict[str, Any]]:
         )
         add(
             "demo",
-            "little gain beyond three microphones (paper: 0.216 -> 0.299 -> 0.281 m)",
-            min(st[4], st[5]) > 0.5 * st[3],
-            f"4 and 5 mics vs 3: {st[4] / st[3]:.2f}x, {st[5] / st[3]:.2f}x"
-            if st[3] > 0
-            else "n/a",
-            "in simulation more microphones keep helping: the paper's plateau is not pure "
-            "geometry (fewer frames, the linear end, hardware effects)",
+            "a fourth microphone does not help (paper: 0.216 -> 0.299 m)",
+            st[4] >= 0.8 * st[3],
+            f"3 -> 4 mics: {st[3]:.3f} -> {st[4]:.3f} m",
+            "for this source direction the fourth microphone adds aperture without a "
+            "competing ambiguity in the model",
+        )
+        add(
+            "demo",
+            "the fifth microphone (straight end) does not help either (paper: 0.299 -> 0.281 m)",
+            st[5] >= 0.8 * st[4],
+            f"4 -> 5 mics: {st[4]:.3f} -> {st[5]:.3f} m",
+            "in simulation the fifth microphone closes the aperture and keeps helping; the "
+            "paper's plateau is not explained by geometry alone (its later stages had fewer "
+            "frames, and hardware effects such as the microphones' real positions during "
+            "eversion are not modelled)",
         )
     return out
 
@@ -1101,6 +1159,9 @@ def _describe_settings(s: dict) -> str:
         + f", assumed-position error {100 * s['mic_sigma']:.1f} cm per coordinate, far-field "
         f"source = {s['far_source']}, placement physics "
         + ("on" if s["placement_physics"] else "off")
+        + f", SRP band {s.get('band') or 'full'}, near-field grid {s['nf_extent']:g} m / "
+        f"{100 * s['nf_resolution']:g} cm, distance grid {s['distance_extent']:g} m / "
+        f"{100 * s['distance_resolution']:g} cm, far-field grid {s['ff_step_deg']:g} deg"
         + f", {room}, seed {s['seed']}."
     )
 

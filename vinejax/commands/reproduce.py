@@ -60,12 +60,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (0)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--notes", metavar="FILE.md", help="append this markdown (e.g. a discussion) to the report"
+    )
+    parser.add_argument(
+        "--report-only",
+        metavar="RESULTS.json",
+        help="rewrite the report and figures from a results.json of an earlier run",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the reproduction and write the report; prints the report path."""
     from vinejax.cli import CommandError
-    from vinejax.reproduce import Settings, quick_settings, run_experiments, write_report
+    from vinejax.reproduce import (
+        Settings,
+        check_findings,
+        quick_settings,
+        run_experiments,
+        write_report,
+    )
+
+    if args.report_only:
+        import json
+
+        try:
+            with open(args.report_only) as fh:
+                data = json.load(fh)
+            anechoic, room = data["anechoic"], data.get("room")
+        except (OSError, ValueError, KeyError) as exc:
+            raise CommandError(f"cannot read results from {args.report_only}: {exc}") from None
+        for res in (anechoic, room):
+            if res is not None:
+                res["findings"] = check_findings(res)
+        path = write_report(
+            anechoic, args.out, room_results=room, figures=not args.no_figures, notes=_notes(args)
+        )
+        print(path)
+        return 0
 
     bad = [e for e in args.experiments if e not in _EXPERIMENTS]
     if bad:
@@ -97,7 +129,21 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     if anechoic is None:
         anechoic, room = room, None
-    path = write_report(anechoic, args.out, room_results=room, figures=not args.no_figures)
+    path = write_report(
+        anechoic, args.out, room_results=room, figures=not args.no_figures, notes=_notes(args)
+    )
     n_ok = sum(f["holds"] for f in anechoic["findings"])
     print(f"{path}: {n_ok}/{len(anechoic['findings'])} paper findings reproduced")
     return 0
+
+
+def _notes(args: argparse.Namespace) -> str | None:
+    from vinejax.cli import CommandError
+
+    if not args.notes:
+        return None
+    try:
+        with open(args.notes) as fh:
+            return fh.read()
+    except OSError as exc:
+        raise CommandError(f"cannot read --notes {args.notes}: {exc}") from None
