@@ -95,6 +95,11 @@ __all__ = [
     "simulate_frames",
     "simulate_spectra",
     "perturb_mics",
+    "PLACEMENT_MODELS",
+    "PlacementModel",
+    "placement_model",
+    "mass_law_transmission",
+    "cylinder_response",
 ]
 
 SPEED_OF_SOUND = 343.0
@@ -1128,3 +1133,15 @@ def perturb_mics(key: jax.Array, mics, sigma) -> jax.Array:
     mics = jnp.asarray(mics, jnp.float32)
     sigma = jnp.asarray(sigma, jnp.float32)
     return mics + sigma * jax.random.normal(key, mics.shape, jnp.float32)
+
+
+# The paper's mounting models (wall / pressurized body / tail, issue 4) are part of the
+# simulator's surface: pass a PlacementModel as ``transfer=``. They live in their own module
+# (vinejax.placement, numpy only) to keep the tube acoustics apart from propagation.
+from vinejax.placement import (  # noqa: E402
+    PLACEMENT_MODELS,
+    PlacementModel,
+    cylinder_response,
+    mass_law_transmission,
+    placement_model,
+)
