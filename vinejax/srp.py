@@ -864,7 +864,10 @@ def make_localizer(
         return _finish(m, grid, status, field, rtable, return_map)
 
     def localizer(frames) -> Estimate:
-        frames = jnp.asarray(frames)
+        # numpy input goes straight to the jitted call: jnp.asarray first costs ~75 us
+        # per frame on one core, jit's own transfer ~15 us
+        if not isinstance(frames, jax.Array):
+            frames = np.asarray(frames)
         _check_frames(frames)
         if frames.shape[-2] != m_count:
             raise ValueError(
