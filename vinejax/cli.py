@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: subcommand name -> (module, one-line help)
@@ -59,7 +60,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _persistent_compilation_cache() -> None:
+    """Let JAX reuse compiled localizers across CLI runs (saves ~1.5 s per run).
+
+    Set through JAX's environment options so nothing imports JAX here;
+    ``VINEJAX_COMPILATION_CACHE=0`` turns it off, ``VINEJAX_CACHE_DIR`` moves it.
+    """
+    if os.environ.get("VINEJAX_COMPILATION_CACHE", "1") == "0":
+        return
+    base = os.environ.get("VINEJAX_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "vinejax", "jax"
+    )
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", base)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
 def main(argv: list[str] | None = None) -> int:
+    _persistent_compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

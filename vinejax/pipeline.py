@@ -93,6 +93,8 @@ def localize(
     c: float = _srp.SPEED_OF_SOUND,
     refine: bool = True,
     batch: int = 256,
+    search: str = "exhaustive",
+    search_options: dict | None = None,
 ) -> LocalizationResult:
     """Localize every frame of a multichannel recording.
 
@@ -105,6 +107,8 @@ def localize(
       frame, hop: frame length and hop in samples (paper: 2048 and 2048).
       method, band, c, refine: see :func:`vinejax.srp.localize_frames`.
       batch: frames per jitted call (one compilation serves all batches).
+      search, search_options: ``"coarse-to-fine"`` for large 3D / sphere grids,
+        see :func:`vinejax.srp.make_localizer`.
 
     Returns:
       :class:`LocalizationResult`.
@@ -132,6 +136,8 @@ def localize(
         band=band,
         c=c,
         refine=refine,
+        search=search,
+        search_options=search_options,
     )
     n = frames.shape[0]
     batch = max(1, min(int(batch), n))
@@ -152,5 +158,5 @@ def localize(
         valid=valid,
         reasons=reasons,
         field=field,
-        grid=np.asarray(grid),
+        grid=grid if search == "coarse-to-fine" else np.asarray(grid),
     )

@@ -65,6 +65,7 @@ __all__ = [
 SPEED_OF_SOUND = 343.0
 FIELDS = ("near", "far")
 METHODS = ("fast", "exact")
+SEARCHES = ("exhaustive", "coarse-to-fine")
 
 #: Meaning of ``Estimate.status`` codes.
 STATUS_MESSAGES = {
@@ -811,11 +812,21 @@ def make_localizer(
     interp: int = 1,
     refine: bool = True,
     return_map: bool = False,
+    search: str = "exhaustive",
+    search_options: dict | None = None,
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted localizer for a fixed geometry (the real-time path).
 
     The lag table (fast method) is computed once here, so each call does only
     the FFTs, the cross-spectra, one gather and the peak search.
+
+    ``search="coarse-to-fine"`` hands the same arguments to
+    :func:`vinejax.hierarchical.make_hierarchical_localizer` (band-limited coarse
+    level, finer levels around the best cells, sub-grid refinement) for large
+    3D grids and sphere grids; ``grid`` may then also be a
+    :class:`vinejax.hierarchical.Lattice` (an implicit Cartesian grid that is
+    never materialized) and ``search_options`` holds its extra keywords
+    (``levels``, ``keep``, ...).
 
     Args:
       mics: ``(M, D)`` microphone positions (m).
@@ -828,6 +839,27 @@ def make_localizer(
       ``f(frames (..., M, N)) -> Estimate``. Frames with NaN/inf samples or
       fewer than two active channels come back with ``valid=False``.
     """
+    if search not in SEARCHES:
+        raise ValueError(f"search must be 'exhaustive' or 'coarse-to-fine', got {search!r}")
+    if search == "coarse-to-fine":
+        from vinejax.hierarchical import make_hierarchical_localizer
+
+        return make_hierarchical_localizer(
+            mics,
+            grid,
+            fs,
+            frame_len=frame_len,
+            field=field,
+            method=method,
+            band=band,
+            c=c,
+            interp=interp,
+            refine=refine,
+            return_map=return_map,
+            **(search_options or {}),
+        )
+    if search_options:
+        raise ValueError("search_options only apply to search='coarse-to-fine'")
     mics = jnp.asarray(mics, dtype=jnp.float32)
     grid = jnp.asarray(grid, dtype=jnp.float32)
     _check_fs(fs)
