@@ -28,6 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="frequency band in Hz (default: the band the grid resolves without aliasing)",
     )
     p.add_argument("--method", choices=("fast", "exact"), default="fast")
+    p.add_argument(
+        "--search",
+        choices=("exhaustive", "coarse-to-fine"),
+        default="exhaustive",
+        help="coarse-to-fine: hierarchical search for large 3D / sphere grids",
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per frame")
 
 
