@@ -411,6 +411,41 @@ def _climb(patch_best, centers, values, done, steps: int):
     return centers, values
 
 
+def _select_peaks(cand, m, patch_shape, k: int):
+    """The ``k`` best distinct local maxima of ``K`` lattice patches.
+
+    Args:
+      cand: ``(K, A, D)`` integer lattice coordinates of the patch points.
+      m: ``(K, A)`` map values.
+      patch_shape: the ``D``-dimensional shape of one patch (``prod = A``).
+      k: number of maxima to return.
+
+    Returns:
+      ``(centers (k, D), values (k,))``; a point is a local maximum when it is
+      >= its ``3^D`` neighbours inside its patch; duplicates (overlapping
+      patches) are skipped.
+    """
+    kk = m.shape[0]
+    mm = m.reshape(kk, *patch_shape)
+    window = (1,) + (3,) * len(patch_shape)
+    pooled = jax.lax.reduce_window(
+        mm, -jnp.inf, jax.lax.max, window, (1,) * len(window), "SAME"
+    ).reshape(kk, -1)
+    score = jnp.where(m >= pooled, m, -jnp.inf).reshape(-1)
+    flat = cand.reshape(-1, cand.shape[-1])
+    n_top = min(3 * k, score.shape[0])
+    vals, idx = jax.lax.top_k(score, n_top)
+    pts = flat[idx]  # (n_top, D)
+    same = jnp.all(pts[:, None, :] == pts[None, :, :], axis=-1)
+    earlier = jnp.tril(same, k=-1).any(axis=1)  # a better copy exists
+    vals = jnp.where(earlier, -jnp.inf, vals)
+    v, j = jax.lax.top_k(vals, k)
+    # if fewer than k distinct maxima exist, fall back to the best one
+    ok = jnp.isfinite(v)
+    j = jnp.where(ok, j, 0)
+    return pts[j], jnp.where(ok, v, vals[0])
+
+
 def _local_peaks_lattice(m, shape):
     """Mask of points that are >= all their ``3^D`` neighbours on a lattice map."""
     mm = m.reshape(shape)
@@ -526,6 +561,7 @@ def make_hierarchical_localizer(
     coarse_oversample: float = 8.0,
     max_filter: int = 0,
     climb: int = 4,
+    climb_radius: int | None = None,
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted coarse-to-fine localizer (same contract as :func:`srp.make_localizer`).
 
@@ -570,6 +606,8 @@ def make_hierarchical_localizer(
         ``climb`` patches per beam and level (1 disables the hill climb). This
         follows peaks that the coarser, band-limited level placed a few cells
         off (elongated near-field peaks of small arrays).
+      climb_radius: half-width, in steps of the level's spacing, of the patches
+        evaluated while climbing; None: the same patch as the first one.
 
     Returns:
       ``f(frames (..., M, N)) -> Estimate`` with ``estimate (..., D)`` (a fine
@@ -612,6 +650,8 @@ def make_hierarchical_localizer(
         raise ValueError(f"coarse_oversample must be a number >= 2, got {coarse_oversample!r}")
     if int(climb) != climb or climb < 1:
         raise ValueError(f"climb must be an integer >= 1 (patches per level), got {climb!r}")
+    if climb_radius is not None and (int(climb_radius) != climb_radius or climb_radius < 1):
+        raise ValueError(f"climb_radius must be None or an integer >= 1, got {climb_radius!r}")
     if int(max_filter) != max_filter or max_filter < 0:
         raise ValueError(f"max_filter must be a non-negative integer (lags), got {max_filter!r}")
     n = int(frame_len)
@@ -669,6 +709,7 @@ def make_hierarchical_localizer(
             coarse_oversample,
             max_filter,
             int(climb),
+            climb_radius,
         )
     if field == "far":
         norms = np.linalg.norm(pts, axis=1)
@@ -692,6 +733,7 @@ def make_hierarchical_localizer(
         coarse_oversample,
         max_filter,
         int(climb),
+        climb_radius,
     )
 
 
@@ -775,6 +817,7 @@ def _lattice_localizer(
     oversample,
     max_filter,
     climb,
+    climb_radius,
 ):
     counts = np.asarray(lat.counts)
     dim = lat.dim
@@ -813,12 +856,18 @@ def _lattice_localizer(
     table0 = None if method == "exact" else ev.static_table(coarse_pts, 0)
     coarse_int = jnp.asarray(coarse_int)
     k0 = min(keep, coarse_int.shape[0])
-    offsets = []
+
+    def cube(r, step):
+        ax = step * np.arange(-r, r + 1)
+        mesh = np.meshgrid(*([ax] * dim), indexing="ij")
+        return jnp.asarray(np.stack([m.ravel() for m in mesh], -1), jnp.int32)
+
+    offsets, climb_offsets, patch_shapes = [], [], []
     for l in range(1, len(strides)):
         r = int(math.ceil(margin * strides[l - 1] / strides[l] - 1e-9))
-        ax = strides[l] * np.arange(-r, r + 1)
-        mesh = np.meshgrid(*([ax] * dim), indexing="ij")
-        offsets.append(jnp.asarray(np.stack([m.ravel() for m in mesh], -1), jnp.int32))
+        offsets.append(cube(r, strides[l]))
+        patch_shapes.append((2 * r + 1,) * dim)
+        climb_offsets.append(cube(r if climb_radius is None else climb_radius, strides[l]))
     rtable = _peaks.refine_table(ref * res) if refine else None
     do_refine = rtable is not None and lat.size >= rtable.neighbors.shape[1]
     if do_refine:
@@ -846,17 +895,28 @@ def _lattice_localizer(
             centers = coarse_int[sel]  # (K, D)
             for l in range(1, last + 1):
 
-                def patch_best(ctr, l=l):
-                    cand = jnp.clip(ctr[:, None, :] + offsets[l - 1][None], 0, hi)  # (K, A, D)
+                def patch_eval(ctr, offs, l=l):
+                    cand = jnp.clip(ctr[:, None, :] + offs[None], 0, hi)  # (K, A, D)
                     m = ev.evaluate(spec, gccs[l], position(cand.reshape(-1, dim)), l)
-                    m = m.reshape(cand.shape[:2])
+                    return cand, m.reshape(cand.shape[:2])
+
+                def patch_best(ctr, offs, pe=patch_eval):
+                    cand, m = pe(ctr, offs)
                     j = jnp.argmax(m, axis=1)
                     new = jnp.take_along_axis(cand, j[:, None, None], axis=1)[:, 0]
                     return new, jnp.max(m, axis=1)
 
-                new, val = patch_best(centers)
-                done = jnp.all(new == centers, axis=-1)
-                centers, val = _climb(patch_best, new, val, done, climb)
+                # the K best local maxima over all first patches become the beams
+                cand, m = patch_eval(centers, offsets[l - 1])
+                centers, val = _select_peaks(cand, m, patch_shapes[l - 1], k0)
+                done = jnp.zeros(centers.shape[:1], bool)
+                centers, val = _climb(
+                    lambda c, o=climb_offsets[l - 1], pb=patch_best: pb(c, o),
+                    centers,
+                    val,
+                    done,
+                    climb,
+                )
             j = jnp.argmax(val)
             best, power = centers[j], val[j]
         index = jnp.sum(best * flat_strides).astype(jnp.int32)
@@ -901,6 +961,7 @@ def _explicit_localizer(
     oversample,
     max_filter,
     climb,
+    climb_radius,
 ):
     g = pts.shape[0]
     d_local = pts.shape[1] - (1 if field == "far" else 0)
@@ -943,7 +1004,15 @@ def _explicit_localizer(
         for l in range(1, len(sizes))
     ]
     self_links = [
-        jnp.asarray(_links(level_pts[l], level_pts[l], scale * spacings[l - 1]))
+        jnp.asarray(
+            _links(
+                level_pts[l],
+                level_pts[l],
+                scale * spacings[l - 1]
+                if climb_radius is None
+                else (climb_radius + 0.5) * spacings[l],
+            )
+        )
         for l in range(1, len(sizes))
     ]
     jpts = [jnp.asarray(p) for p in level_pts]
