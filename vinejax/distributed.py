@@ -1,0 +1,319 @@
+"""Sharded batch evaluation and design restarts across devices and hosts.
+
+Nothing here is a scheduler: the work is split with JAX's own machinery.
+
+* :func:`make_mesh` builds a :class:`jax.sharding.Mesh` with the axes
+  ``("geometries", "scenarios")`` over every device JAX sees -- the local
+  devices of one process (N GPUs, or N CPU "devices" with
+  ``XLA_FLAGS=--xla_force_host_platform_device_count=N``), or all devices of a
+  cluster after :func:`initialize` (``jax.distributed.initialize``) ran in every
+  process.
+* :func:`evaluate_arrays` runs the pure jitted core of
+  :func:`vinejax.design.evaluate` (:func:`vinejax.design.evaluate_arrays`) under
+  :func:`jax.shard_map` (a drop-in with a leading ``mesh`` argument): each
+  device gets a block of geometries (and optionally a block of scenarios) as a
+  slice of a globally sharded array
+  (:class:`~jax.sharding.NamedSharding`, :class:`~jax.sharding.PartitionSpec`),
+  computes exactly what the single-device run computes for those rows, and the
+  results are gathered (all hosts receive the full result). Batches are padded
+  to a multiple of the mesh axis by repeating the last row; the padding is cut
+  off again.
+* Device memory is bounded twice: inside each device by the ``chunk`` frames of
+  :class:`vinejax.design.EvalConfig` (``evaluate_arrays`` maps geometries one by
+  one and scenarios in chunks), and across the batch by ``block`` (geometries
+  per sharded call), so a sweep of millions of geometries never holds more
+  than one block on the devices.
+* :func:`shard_leading` / :func:`gather` put any batched pytree (e.g. the
+  stacked design restarts) on the mesh and back; a jitted, vmapped function
+  called with such inputs runs sharded (GSPMD) with identical results.
+
+Every function works unchanged on one CPU (a 1x1 mesh), on N local devices and
+on several hosts (see ``docs/scaling.md``). ``vinejax.design.evaluate`` gains the
+same ability by calling :func:`evaluate_arrays` here when given a mesh.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+__all__ = [
+    "GEOMETRY_AXIS",
+    "SCENARIO_AXIS",
+    "initialize",
+    "make_mesh",
+    "pad_leading",
+    "put",
+    "gather",
+    "shard_leading",
+    "evaluate_arrays",
+]
+
+GEOMETRY_AXIS = "geometries"
+SCENARIO_AXIS = "scenarios"
+
+
+# --------------------------------------------------------------------------- set-up
+
+
+def initialize(
+    coordinator_address: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+    **kwargs: Any,
+) -> bool:
+    """Join a multi-host JAX cluster (``jax.distributed.initialize``), once per process.
+
+    Call it in every process before any other JAX call. With no arguments JAX
+    auto-detects SLURM / Open MPI / TPU / Kubernetes environments; otherwise
+    give the coordinator ``"host:port"``, the number of processes and this
+    process' rank (or set ``VINEJAX_COORDINATOR``, ``VINEJAX_NUM_PROCESSES``,
+    ``VINEJAX_PROCESS_ID``).
+
+    Returns:
+      True if this call initialized the cluster, False if it already was.
+    """
+    if jax.distributed.is_initialized():
+        return False
+    env = os.environ
+    coordinator_address = coordinator_address or env.get("VINEJAX_COORDINATOR")
+    if num_processes is None and "VINEJAX_NUM_PROCESSES" in env:
+        num_processes = int(env["VINEJAX_NUM_PROCESSES"])
+    if process_id is None and "VINEJAX_PROCESS_ID" in env:
+        process_id = int(env["VINEJAX_PROCESS_ID"])
+    if num_processes is not None and (int(num_processes) != num_processes or num_processes < 1):
+        raise ValueError(f"num_processes must be a positive integer, got {num_processes!r}")
+    if process_id is not None and num_processes is not None and not 0 <= process_id < num_processes:
+        raise ValueError(
+            f"process_id must be in [0, num_processes={num_processes}), got {process_id!r}"
+        )
+    jax.distributed.initialize(
+        coordinator_address=coordinator_address,
+        num_processes=num_processes,
+        process_id=process_id,
+        **kwargs,
+    )
+    return True
+
+
+def make_mesh(
+    geometries: int | None = None,
+    scenarios: int = 1,
+    *,
+    devices: Sequence[jax.Device] | None = None,
+) -> Mesh:
+    """A 2-D device mesh ``(geometries, scenarios)``.
+
+    Args:
+      geometries: devices along the geometry (batch) axis; default: all devices
+        divided by ``scenarios``.
+      scenarios: devices along the scenario axis (default 1: scenarios replicated).
+      devices: devices to use (default ``jax.devices()``: every device of every
+        process after :func:`initialize`).
+
+    Returns:
+      :class:`jax.sharding.Mesh` with axis names ``("geometries", "scenarios")``.
+    """
+    devs = list(jax.devices() if devices is None else devices)
+    if not devs:
+        raise ValueError("devices is empty: give at least one device")
+    if int(scenarios) != scenarios or scenarios < 1:
+        raise ValueError(f"scenarios must be a positive integer (devices), got {scenarios!r}")
+    if geometries is None:
+        if len(devs) % scenarios:
+            raise ValueError(
+                f"{len(devs)} devices cannot be split into a scenarios axis of {scenarios}:"
+                " choose a divisor of the device count"
+            )
+        geometries = len(devs) // scenarios
+    if int(geometries) != geometries or geometries < 1:
+        raise ValueError(f"geometries must be a positive integer (devices), got {geometries!r}")
+    if geometries * scenarios != len(devs):
+        raise ValueError(
+            f"mesh {geometries} x {scenarios} needs {geometries * scenarios} devices but"
+            f" {len(devs)} are given: make the product equal the device count"
+        )
+    grid = np.asarray(devs, dtype=object).reshape(int(geometries), int(scenarios))
+    return Mesh(grid, (GEOMETRY_AXIS, SCENARIO_AXIS))
+
+
+# --------------------------------------------------------------------------- arrays
+
+
+def pad_leading(x, multiple: int):
+    """Pad the leading axis of ``x`` to a multiple of ``multiple`` by repeating the last row.
+
+    Returns:
+      ``(padded (ceil(n / multiple) * multiple, ...), n)`` (numpy).
+    """
+    x = np.asarray(x)
+    if x.ndim == 0:
+        raise ValueError("cannot pad a scalar: the array needs a leading (batch) axis")
+    n = x.shape[0]
+    if n == 0:
+        raise ValueError("cannot shard an empty batch (leading axis of length 0)")
+    pad = (-n) % int(multiple)
+    if pad:
+        x = np.concatenate([x, np.repeat(x[-1:], pad, axis=0)], axis=0)
+    return x, n
+
+
+def put(x, mesh: Mesh, spec: P) -> jax.Array:
+    """Place a host array (the same full value in every process) on the mesh.
+
+    Uses :func:`jax.make_array_from_callback`, so in a multi-host run each
+    process only transfers the shards its own devices hold.
+    """
+    x = np.asarray(x)
+    sharding = NamedSharding(mesh, spec)
+    return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+
+def gather(x) -> np.ndarray:
+    """Fetch a (possibly multi-host) sharded array as one numpy array on every process."""
+    if jax.process_count() == 1:
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def shard_leading(tree, mesh: Mesh, axes: str | tuple[str, ...] = (GEOMETRY_AXIS, SCENARIO_AXIS)):
+    """Shard every leaf of a batched pytree along its leading axis over ``axes``.
+
+    For design restarts: ``params = shard_leading(stack_params(inits), mesh)``
+    then the jitted, vmapped optimizer step runs each restart on the device
+    holding it. The leading axis is padded (last restart repeated) to a
+    multiple of the devices on ``axes``.
+
+    Returns:
+      ``(sharded tree, n)`` with ``n`` the original leading size; cut results
+      with ``gather(x)[:n]``.
+    """
+    axes = (axes,) if isinstance(axes, str) else tuple(axes)
+    size = math.prod(mesh.shape[a] for a in axes)
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    if not leaves:
+        raise ValueError("tree has no array leaves to shard")
+    ns = {np.shape(leaf)[0] if np.ndim(leaf) else None for leaf in leaves}
+    if len(ns) != 1 or None in ns:
+        raise ValueError(f"all leaves need the same leading (batch) axis; got sizes {sorted(ns)}")
+    out, n = [], None
+    for leaf in leaves:
+        padded, n = pad_leading(leaf, size)
+        out.append(put(padded, mesh, P(axes)))
+    return jax.tree_util.tree_unflatten(treedef, out), n
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def _check_mesh(mesh: Mesh) -> None:
+    if not isinstance(mesh, Mesh) or set(mesh.axis_names) != {GEOMETRY_AXIS, SCENARIO_AXIS}:
+        raise ValueError(
+            "mesh must be a jax.sharding.Mesh with axes ('geometries', 'scenarios'):"
+            " build it with vinejax.distributed.make_mesh()"
+        )
+
+
+def evaluate_arrays(
+    mesh: Mesh,
+    mics_batch,
+    band_masks,
+    stage_masks,
+    grid,
+    source,
+    snr,
+    keys,
+    err,
+    noise_sources,
+    refine,
+    *,
+    block: int | None = None,
+    **static: Any,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`vinejax.design.evaluate_arrays` sharded over ``mesh``; numpy results.
+
+    Geometries (``mics_batch``, ``band_masks``) are split along the mesh's
+    ``"geometries"`` axis and scenarios (``source``, ``snr``, ``keys``, ``err``)
+    along ``"scenarios"``; stage masks, grid, noise sources and refinement
+    tables are replicated. Each device runs the unchanged jitted function on its
+    block, so the result equals the single-device call row for row.
+
+    Args:
+      mesh: from :func:`make_mesh`.
+      mics_batch ... refine, static: exactly the arguments of
+        :func:`vinejax.design.evaluate_arrays` (``band_masks`` ``(B, F)`` or
+        ``(B, T, F)``).
+      block: geometries per sharded call (default all): device memory holds
+        one block; blocks are concatenated on the host.
+
+    Returns:
+      ``(estimates (B, T, S, 2), errors (B, T, S))`` numpy arrays.
+    """
+    from vinejax.design import evaluate_arrays as _evaluate_arrays
+
+    _check_mesh(mesh)
+    n_geo, n_scen = mesh.shape[GEOMETRY_AXIS], mesh.shape[SCENARIO_AXIS]
+    mics_batch, band_masks = np.asarray(mics_batch), np.asarray(band_masks)
+    if band_masks.shape[0] != mics_batch.shape[0]:
+        raise ValueError(
+            f"band_masks has {band_masks.shape[0]} rows but mics_batch {mics_batch.shape[0]}"
+            " geometries: give one band mask per geometry"
+        )
+    b_total = mics_batch.shape[0]
+    if block is None:
+        block = b_total
+    if int(block) != block or block < 1:
+        raise ValueError(f"block must be a positive integer (geometries per call), got {block!r}")
+    block = int(math.ceil(block / n_geo) * n_geo)
+    scen = [pad_leading(a, n_scen) for a in (source, snr, keys, err)]
+    s = scen[0][1]
+    stage_masks = jnp.asarray(stage_masks)
+    grid = jnp.asarray(grid)
+
+    def part(mb_, bm_, src_, snr_, keys_, err_):
+        return _evaluate_arrays(
+            mb_,
+            bm_,
+            stage_masks,
+            grid,
+            src_,
+            snr_,
+            keys_,
+            err_,
+            noise_sources,
+            refine,
+            **static,
+        )
+
+    g, sc = P(GEOMETRY_AXIS), P(SCENARIO_AXIS)
+    fn = jax.jit(
+        jax.shard_map(
+            part,
+            mesh=mesh,
+            in_specs=(g, g, sc, sc, sc, sc),
+            out_specs=(
+                P(GEOMETRY_AXIS, None, SCENARIO_AXIS, None),
+                P(GEOMETRY_AXIS, None, SCENARIO_AXIS),
+            ),
+            check_vma=False,
+        )
+    )
+    scen_args = [put(a, mesh, sc) for a, _ in scen]
+    ests, errs = [], []
+    for start in range(0, b_total, block):
+        mb, b = pad_leading(mics_batch[start : start + block], block)
+        bm, _ = pad_leading(band_masks[start : start + block], block)
+        est, errors = fn(put(mb, mesh, g), put(bm, mesh, g), *scen_args)
+        ests.append(gather(est)[:b, :, :s])
+        errs.append(gather(errors)[:b, :, :s])
+    return np.concatenate(ests), np.concatenate(errs)
