@@ -4,9 +4,12 @@
 geometry with the shared simulator (:func:`vinejax.simulate.simulate_spectra`,
 true microphones = nominal + position error, diffuse / directional noise), turns
 the spectra into frames and localizes them with exactly the core's fast path
-(:func:`vinejax.srp.make_localizer`: zero-padded GCC-PHAT, per-geometry lag
-table, linear lag interpolation, grid argmax, optional quadratic refinement), for
-every eversion stage (a stage keeps the pairs of its deployed microphones).
+(:func:`vinejax.srp.make_localizer`'s real-time path: GCC-PHAT evaluated only at
+the lags of the TDOA window by a band-DFT matmul, per-geometry value + slope lag
+table built from the traced positions, linear lag interpolation, grid argmax,
+optional quadratic refinement), for every eversion stage (a stage keeps the
+pairs of its deployed microphones). The lag window is padded to the largest of
+the batch (:func:`lag_window`), so one compiled function serves every geometry.
 
 Structure (for sharding, issue 7): :func:`evaluate_arrays` is one pure, jitted
 function of arrays -- ``(geometry batch (B, M, 2), stage masks (T, M), scenario
@@ -47,6 +50,8 @@ __all__ = [
     "as_mics_batch",
     "evaluate",
     "evaluate_arrays",
+    "lag_window",
+    "band_range",
     "summarize_errors",
     "simulate_scenario_frames",
     "make_frame_localizer",
@@ -270,6 +275,63 @@ def band_mask(
     return mask
 
 
+def lag_window(mics_batch: np.ndarray, *, fs: float, interp: int, c: float) -> int:
+    """Static half-width ``W`` (lag samples) of the TDOA lag window of a geometry batch.
+
+    Every pair's TDOA satisfies ``|tau_k - tau_l| <= ||r_k - r_l|| / c`` in both
+    fields (triangle inequality, Cauchy-Schwarz), so with ``d_max`` the largest
+    microphone distance in the batch, ``W = ceil(d_max fs interp / c) + 1``
+    covers every grid point's lags ``i0`` and ``i0 + 1`` of every geometry and
+    every sub-array (with one lag of margin for float32 rounding).
+
+    Args:
+      mics_batch: ``(B, M, D)`` or ``(M, D)`` concrete microphone positions (m).
+      fs, interp, c: sample rate (Hz), lag oversampling, speed of sound (m/s).
+
+    Returns:
+      ``W >= 1``; the window holds ``L = 2 W + 1`` lags ``-W..W``.
+    """
+    m = np.asarray(mics_batch, np.float64)
+    if m.ndim == 2:
+        m = m[None]
+    if m.ndim != 3 or not np.all(np.isfinite(m)):
+        raise ValueError(f"mics_batch must be finite (B, M, D) positions; got shape {m.shape}")
+    d = np.sqrt(np.sum((m[:, :, None] - m[:, None]) ** 2, axis=-1))
+    return int(math.ceil(float(d.max()) * fs * interp / c)) + 1
+
+
+def band_range(band_masks: np.ndarray) -> tuple[int, int]:
+    """Static ``(k0, k1)``: the rfft bins ``k0..k1-1`` covering every nonzero of the masks."""
+    nz = np.nonzero(np.any(np.asarray(band_masks).reshape(-1, np.shape(band_masks)[-1]), 0))[0]
+    if nz.size == 0:
+        raise ValueError("band_masks are all zero: every band needs at least one bin")
+    return int(nz[0]), int(nz[-1]) + 1
+
+
+def _window_basis(mask, k0, k1, window, n_out):
+    """``(..., 2, K, W + 1)`` cosines / sines of bins ``k0..k1-1`` at lags ``0..W``, scaled
+    by ``mask / sum(mask)`` (the 1/K normalisation of the core; ``mask`` ``(..., F)``)."""
+    ph = 2 * np.pi * np.outer(np.arange(k0, k1), np.arange(window + 1)) / n_out
+    cs = jnp.asarray(np.stack([np.cos(ph), np.sin(ph)]), jnp.float32)  # (2, K, W + 1)
+    keep = mask[..., k0:k1] / jnp.sum(mask, axis=-1, keepdims=True)  # (..., K)
+    return cs * keep[..., None, :, None]
+
+
+def _window_gcc(spec, pairs, k0, k1, basis):
+    """GCC-PHAT of every pair at lags ``-W..W`` (as :func:`vinejax.srp._gcc_window`, with a
+    traced basis, optionally one per stage): ``(M, F) -> (..., P, 2 W + 1)``."""
+    p = spec.real**2 + spec.imag**2
+    eps2 = 1e-12 * jnp.mean(p, axis=-1, keepdims=True) + 1e-20
+    xt = spec[..., k0:k1] * jax.lax.rsqrt(p[..., k0:k1] + eps2)
+    a, b = xt[..., pairs[:, 0], :], xt[..., pairs[:, 1], :]
+    re = a.real * b.real + a.imag * b.imag
+    im = a.imag * b.real - a.real * b.imag
+    even = jnp.matmul(re, basis[..., 0, :, :])  # (..., P, W + 1)
+    odd = jnp.matmul(im, basis[..., 1, :, :])
+    w = even.shape[-1] - 1
+    return jnp.concatenate([jnp.flip(even + odd, axis=-1)[..., :w], even - odd], axis=-1)
+
+
 def make_frame_localizer(
     mics: jax.Array,
     grid: jax.Array,
@@ -282,67 +344,111 @@ def make_frame_localizer(
     interp: int,
     c: float,
     refine: Any,
+    window: int | None = None,
+    bins: tuple[int, int] | None = None,
 ):
     """Stage-aware version of the core's fast localizer for one geometry (traceable).
 
-    Same computation as :func:`vinejax.srp.make_localizer` (``method="fast"``):
-    PHAT cross-spectra restricted to the band ``mask`` (``(F,)``, or ``(T, F)`` for
-    one band per stage), zero-padded inverse
-    FFT normalised so an ideal pair peaks at 1, linear interpolation at each
-    pair's TDOA, grid argmax and quadratic refinement (``refine``: a
+    Same functional and arithmetic as :func:`vinejax.srp.make_localizer`
+    (``method="fast"``, its real-time lag-window path): PHAT cross-spectra in the
+    band ``mask`` (``(F,)``, or ``(T, F)`` for one band per stage), GCC evaluated
+    only at the lags ``-W..W`` of the TDOA window by a band-DFT matmul (even and
+    odd halves), normalised so an ideal pair peaks at 1, linear interpolation at
+    each pair's TDOA from a value + slope table (one gather per pair), grid
+    argmax and quadratic refinement (``refine``: a
     :class:`vinejax.peaks.RefineTable` or None). Stage ``t`` sums only the pairs
-    with ``pair_w[t] = 1``, which equals the core localizer run on the deployed
-    sub-array with the same grid.
+    with ``pair_w[t] = 1`` (``(T, P)``), which equals the core localizer run on the
+    deployed sub-array with the same grid. The lag table is built here from the
+    (possibly traced) ``mics`` ``(M, D)``.
 
-    Returns ``f(frames (C, M, N)) -> (estimates (T, C, D), index (T, C))``.
+    Args:
+      window: static lag half-width ``W`` (:func:`lag_window`, may exceed this
+        geometry's own: batches pad to their largest). None: computed from
+        ``mics`` (which must then be concrete); 0 selects the full-length
+        zero-padded irfft (periodic lags; no bound needed).
+      bins: static ``(k0, k1)`` bin range holding the mask's nonzeros
+        (:func:`band_range`); None: from ``mask`` if concrete, else all bins.
+
+    Returns:
+      ``f(frames (C, M, N)) -> (estimates (T, C, D), index (T, C))``.
     """
     pairs = _srp.pair_indices(mics.shape[0])
+    n_pairs = pairs.shape[0]
     n_out = interp * frame_len
+    n_freq = frame_len // 2 + 1
+    if window is None:
+        window = lag_window(np.asarray(mics), fs=fs, interp=interp, c=c)
+    if bins is None:
+        bins = band_range(np.asarray(mask)) if _srp._is_concrete(mask) else (1, n_freq - 1)
+    k0, k1 = int(bins[0]), int(bins[1])
     tau = _srp.near_delays(mics, grid, c) if field == "near" else _srp.far_delays(mics, grid, c)
-    tdoa = tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]  # (G, P)
+    tdoa = (tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]).T  # (P, G)
     pos = tdoa * (fs * interp)
     i0f = jnp.floor(pos)
     frac = (pos - i0f).astype(jnp.float32)
     i0 = i0f.astype(jnp.int32)
-    base = (jnp.arange(pairs.shape[0], dtype=jnp.int32) * n_out)[None, :]
-    idx0 = base + jnp.mod(i0, n_out)
-    idx1 = base + jnp.mod(i0 + 1, n_out)
+    if window > 0:  # window lags -W..W; clip only guards against a too small W
+        n_lags = 2 * window + 1
+        col = jnp.clip(i0 + window, 0, n_lags - 2)
+        basis = _window_basis(mask, k0, k1, window, n_out)
+    else:  # full periodic lag axis
+        n_lags = n_out
+        col = jnp.mod(i0, n_out)
+        n_bins = jnp.sum(mask, axis=-1)
     per_stage = mask.ndim == 2  # (T, F): one band per stage (far field, band="auto")
-    n_bins = jnp.sum(mask, axis=-1)
+    n_bands = mask.shape[0] if per_stage else 1
+    idx = (jnp.arange(n_pairs, dtype=jnp.int32)[:, None] * n_lags + col).astype(jnp.int32)
+    band_off = [b * n_pairs * n_lags for b in range(n_bands)]
+    n_stages = pair_w.shape[0]
+
+    def one(frame):
+        status = _srp._fast_status(frame)
+        spec = _srp.spectra(_srp._sanitize(frame).astype(jnp.float32))
+        if window > 0:
+            gw = _window_gcc(spec, pairs, k0, k1, basis)  # (P, L) or (T, P, L)
+            slope = jnp.concatenate([gw[..., 1:] - gw[..., :-1], jnp.zeros_like(gw[..., :1])], -1)
+        else:
+            xt = _srp.phat(spec)
+            cross = xt[pairs[:, 0], :] * jnp.conj(xt[pairs[:, 1], :])
+            cross = cross[None] * mask[:, None, :] if per_stage else cross * mask
+            scale = (n_out / (2.0 * n_bins))[..., None, None] if per_stage else n_out / (2 * n_bins)
+            gw = jnp.fft.irfft(cross, n=n_out, axis=-1) * scale
+            slope = jnp.roll(gw, -1, axis=-1) - gw
+        val, slope = gw.reshape(-1), slope.reshape(-1)
+        # per band, per pair: interpolated GCC at every grid point (G,)
+        r = [
+            [
+                _srp._gather1(val, idx[p] + off) + frac[p] * _srp._gather1(slope, idx[p] + off)
+                for p in range(n_pairs)
+            ]
+            for off in band_off
+        ]
+        ests, inds = [], []
+        for t in range(n_stages):  # one (G,) map per stage: a (T, G) map is ~2x slower
+            rt = r[t if per_stage else 0]
+            m = pair_w[t, 0] * rt[0]
+            for p in range(1, n_pairs):
+                m = m + pair_w[t, p] * rt[p]
+            ind = _srp._first_argmax(m)
+            est = jnp.take(grid, ind, axis=0)
+            if refine is not None:
+                est = _peaks.quadratic_refine(m, grid, ind, refine, directions=(field == "far"))
+            ests.append(est)
+            inds.append(ind)
+        est = jnp.where(status == 0, jnp.stack(ests), 0.0)
+        return est, jnp.stack(inds)
 
     def run(frames):
-        status = _srp.frame_status(frames)
-        clean = jnp.where(jnp.isfinite(frames), frames, 0.0).astype(jnp.float32)
-        xt = _srp.phat(_srp.spectra(clean))
-        cross = xt[:, pairs[:, 0], :] * jnp.conj(xt[:, pairs[:, 1], :])  # (C, P, F)
-        if per_stage:
-            cross = cross[None] * mask[:, None, None, :]  # (T, C, P, F)
-            scale = (n_out / (2.0 * n_bins))[:, None, None, None]
+        # per frame (vmap), in cache-sized chunks of frames like the core's batched path
+        if frames.shape[0] <= _srp._CHUNK:
+            est, ind = jax.vmap(one)(frames)  # (C, T, D), (C, T)
         else:
-            cross = cross * mask
-            scale = n_out / (2.0 * n_bins)
-        gcc = jnp.fft.irfft(cross, n=n_out, axis=-1) * scale
-        flat = gcc.reshape(*gcc.shape[:-2], -1)
-        r0 = jnp.take(flat, idx0, axis=-1)  # (..., C, G, P)
-        r1 = jnp.take(flat, idx1, axis=-1)
-        vals = r0 + frac * (r1 - r0)
-        if per_stage:
-            maps = jnp.einsum("tcgp,tp->tcg", vals, pair_w)
-        else:
-            maps = jnp.einsum("cgp,tp->tcg", vals, pair_w)  # (T, C, G)
-        est, idx = _peaks.argmax(maps, grid)
-        if refine is not None:
-            est = _peaks.quadratic_refine(maps, grid, idx, refine, directions=(field == "far"))
-        est = jnp.where((status == 0)[None, :, None], est, 0.0)
-        return est, idx
+            est, ind = jax.lax.map(one, frames, batch_size=_srp._CHUNK)
+        return jnp.moveaxis(est, 0, 1), jnp.moveaxis(ind, 0, 1)
 
     return run
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("spec", "field", "fs", "frame_len", "interp", "c", "chunk"),
-)
 def evaluate_arrays(
     mics_batch: jax.Array,
     band_masks: jax.Array,
@@ -362,6 +468,9 @@ def evaluate_arrays(
     interp: int,
     c: float,
     chunk: int,
+    window: int | None = None,
+    bins: tuple[int, int] | None = None,
+    _jitted: Any = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Pure jitted core of :func:`evaluate` for one field (no Python-side state).
 
@@ -376,11 +485,78 @@ def evaluate_arrays(
       noise_sources: ``(Q, 2)`` or None.
       refine: :class:`vinejax.peaks.RefineTable` of the grid, or None.
       spec, field, fs, frame_len, interp, c, chunk: static settings.
+      window, bins: static lag half-width (:func:`lag_window`) and bin range
+        (:func:`band_range`) shared by the batch; None: computed from
+        ``mics_batch`` / ``band_masks`` when they are concrete. Traced inputs
+        without them (e.g. under ``shard_map``) fall back to the slower
+        full-length irfft (same results); pass them as static keywords there.
 
     Returns:
       ``(estimates (B, T, S, 2), errors (B, T, S))``; errors in metres (near) or
       radians (far).
     """
+    if window is None:
+        concrete = _srp._is_concrete(mics_batch)
+        window = lag_window(np.asarray(mics_batch), fs=fs, interp=interp, c=c) if concrete else 0
+    if bins is None:
+        if _srp._is_concrete(band_masks):
+            bins = band_range(np.asarray(band_masks))
+        else:
+            bins = (1, int(frame_len) // 2)
+    return (_EVAL_JIT if _jitted is None else _jitted)(
+        mics_batch,
+        band_masks,
+        stage_masks,
+        grid,
+        source,
+        snr,
+        keys,
+        err,
+        noise_sources,
+        refine,
+        **_static(spec, field, fs, frame_len, interp, c, chunk, window, bins),
+    )
+
+
+def _static(spec, field, fs, frame_len, interp, c, chunk, window, bins) -> dict[str, Any]:
+    return dict(
+        spec=spec,
+        field=field,
+        fs=fs,
+        frame_len=frame_len,
+        interp=interp,
+        c=c,
+        chunk=chunk,
+        window=int(window),
+        bins=(int(bins[0]), int(bins[1])),
+    )
+
+
+_STATIC = ("spec", "field", "fs", "frame_len", "interp", "c", "chunk", "window", "bins")
+
+
+def _evaluate_arrays_impl(
+    mics_batch,
+    band_masks,
+    stage_masks,
+    grid,
+    source,
+    snr,
+    keys,
+    err,
+    noise_sources,
+    refine,
+    *,
+    spec,
+    field,
+    fs,
+    frame_len,
+    interp,
+    c,
+    chunk,
+    window,
+    bins,
+):
     n = source.shape[0]
     n_chunks = -(-n // chunk)
     pad = n_chunks * chunk - n
@@ -405,6 +581,8 @@ def evaluate_arrays(
             interp=interp,
             c=c,
             refine=refine,
+            window=window,
+            bins=bins,
         )
 
         def block(xs):
@@ -438,6 +616,20 @@ def evaluate_arrays(
     return est, errors
 
 
+_EVAL_JIT = jax.jit(_evaluate_arrays_impl, static_argnames=_STATIC)
+
+
+@functools.lru_cache(maxsize=4)
+def _evaluate_arrays_with(options: tuple[tuple[str, Any], ...]):
+    """:func:`evaluate_arrays` compiled with XLA ``compiler_options`` (cached per options)."""
+    jitted = jax.jit(_evaluate_arrays_impl, static_argnames=_STATIC, compiler_options=dict(options))
+
+    def run(*args, **kw):
+        return evaluate_arrays(*args, _jitted=jitted, **kw)
+
+    return run
+
+
 def summarize_errors(errors: np.ndarray, outlier: float) -> dict[str, float]:
     """mean, median, RMSE, p90 and outlier rate of a 1-D error array."""
     e = np.asarray(errors, dtype=np.float64).ravel()
@@ -467,6 +659,7 @@ def evaluate(
     config: EvalConfig | None = None,
     *,
     stage_order: Sequence[int] | None = None,
+    compiler_options: dict[str, Any] | None = None,
 ) -> EvalResult:
     """Hard-argmax localization errors of many geometries on one scenario set.
 
@@ -476,6 +669,10 @@ def evaluate(
       spec: the :class:`ScenarioSpec` it was drawn from (noise model, mic error).
       config: :class:`EvalConfig` (default: core localizer, paper grid, full array).
       stage_order: deployment order of the microphones (default ``0..M-1``).
+      compiler_options: XLA options for compiling the evaluation (``jax.jit``'s
+        ``compiler_options``), e.g. ``{"xla_backend_optimization_level": 0}``
+        compiles ~2x faster, which pays off for tiny problems (tests, smoke runs)
+        where compilation dominates; None (default) = :func:`evaluate_arrays` as is.
 
     Returns:
       :class:`EvalResult` with per-scenario errors and a summary table
@@ -503,6 +700,11 @@ def evaluate(
         interp=int(config.interp),
         c=float(config.c),
         chunk=int(config.chunk),
+    )
+    run = (
+        evaluate_arrays
+        if compiler_options is None
+        else _evaluate_arrays_with(tuple(sorted(compiler_options.items())))
     )
     out = {}
     for field, grid, src, snr, keys, err in (
@@ -549,7 +751,7 @@ def evaluate(
         )  # (B, T, F)
         if np.all(bmasks == bmasks[:, :1]):
             bmasks = bmasks[:, 0]  # same band for every stage: one GCC per frame
-        est, e = evaluate_arrays(
+        est, e = run(
             jnp.asarray(batch),
             jnp.asarray(bmasks),
             jnp.asarray(masks),
