@@ -1,6 +1,15 @@
-"""Tests of the differentiable design objective (vinejax.design.objective)."""
+"""Tests of the differentiable design objective (vinejax.design.objective).
+
+Cost model: at these tiny shapes the run time is XLA compilation, not arithmetic.
+So every test jits one function (built once per module where tests share it),
+PRNG draws over many keys go through ``lax.map`` (a batched threefry compiles
+~3x slower than an unbatched one), and test-owned jits use cheap XLA compile
+options (``FAST_COMPILE``).
+"""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +23,6 @@ from vinejax.design import (
     PathSpec,
     ScenarioSpec,
     draw_scenarios,
-    init_from_preset,
     make_objective,
     pair_maps,
     params_to_mics,
@@ -23,6 +31,13 @@ from vinejax.design import (
     synthesize_band,
 )
 from vinejax.simulate import propagation, simulate_spectra
+
+# XLA compile options for test-owned jits: LLVM backend optimisation off and the
+# classic (not MLIR) CPU fusion emitters. The function computed is the same (results
+# agree to float32 rounding); compiling is 3-4x faster, and at these tiny shapes
+# compiling is what the tests spend their time on.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+fast_jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE)
 
 TINY = dict(
     band=(500.0, 1500.0),
@@ -37,25 +52,34 @@ TINY = dict(
 
 @pytest.fixture(scope="module")
 def tiny():
+    # white noise: this test is about the gradient, not the noise field. 3 near
+    # scenarios in chunks of 2 keep the padded last chunk in the graph.
     spec = ScenarioSpec(
-        n_near=4, n_far=2, near_distance=(0.4, 0.7), snr_db=(10.0, 10.0), mic_sigma=0.01
+        n_near=3,
+        n_far=2,
+        near_distance=(0.4, 0.7),
+        snr_db=(10.0, 10.0),
+        noise="white",
+        mic_sigma=0.01,
     )
     scen = draw_scenarios(spec, 3, seed=3)
     cfg = ObjectiveConfig(**TINY)
-    obj = make_objective(scen, spec, cfg, chunk=4)
+    obj = make_objective(scen, spec, cfg, chunk=2)
     ps = PathSpec(n_mics=3, lead=0.0, tail=0.05, seg_length=0.15, kappa_max=6.0)
 
     def f(v, h, beta):
         return obj.fn(params_to_mics(DesignParams(v, h), ps), beta)[0]
 
-    vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
+    vg = fast_jit(jax.value_and_grad(f, argnums=(0, 1)))
     return spec, scen, cfg, obj, ps, vg
 
 
 def test_gradient_finite_and_matches_finite_differences(tiny):
     _, _, _, _, ps, vg = tiny
-    p0 = init_from_preset("circle-arc", ps)
-    v0, h0 = p0.v, p0.heading
+    # a generic curved, non-symmetric path (curvature 2.2-3.0 1/m, inside kappa_max),
+    # away from the kinks where the argmax cell of a map switches
+    v0 = jnp.asarray(0.45 + 0.08 * np.sin(np.arange(ps.n_segments) + 1.0), jnp.float32)
+    h0 = jnp.float32(-0.5)
     val, (gv, gh) = vg(v0, h0, 15.0)
     assert np.isfinite(float(val))
     assert np.all(np.isfinite(np.asarray(gv))) and np.isfinite(float(gh))
@@ -74,6 +98,11 @@ def test_gradient_finite_and_matches_finite_differences(tiny):
     assert abs((hp - hm) / (2 * eps) - float(gh)) <= 0.15 * abs(float(gh)) + 2e-3
 
 
+@functools.partial(fast_jit, static_argnames=("form", "directions"))
+def _soft(maps, grid, truth, beta, *, form, directions):
+    return soft_errors(maps, grid, truth, beta, form=form, directions=directions)
+
+
 def test_soft_error_tends_to_hard_argmax_error():
     rng = np.random.default_rng(1)
     grid = jnp.asarray(
@@ -87,7 +116,7 @@ def test_soft_error_tends_to_hard_argmax_error():
     gaps = []
     for beta in (5.0, 50.0, 500.0, 5000.0):
         for form in ("gibbs", "expected_distance", "mean"):
-            soft = np.asarray(soft_errors(maps, grid, truth, beta, form=form, directions=False))
+            soft = np.asarray(_soft(maps, grid, truth, beta, form=form, directions=False))
             if form == "gibbs":
                 gaps.append(np.max(np.abs(soft - hard)))
             if beta == 5000.0:
@@ -102,7 +131,7 @@ def test_soft_error_tends_to_hard_argmax_error():
     u = jnp.asarray([[1.0, 0.0]] * 5, jnp.float32)
     est, _ = peaks.argmax(fmaps, fgrid)
     hard = np.arccos(np.clip(np.asarray(est) @ np.array([1.0, 0.0]), -1, 1))
-    soft = np.asarray(soft_errors(fmaps, fgrid, u, 5000.0, form="gibbs", directions=True))
+    soft = np.asarray(_soft(fmaps, fgrid, u, 5000.0, form="gibbs", directions=True))
     np.testing.assert_allclose(soft, hard, atol=2e-3)
 
 
@@ -110,18 +139,13 @@ def test_gibbs_form_penalizes_bimodal_map():
     grid = jnp.asarray([[-1.0, 0.0], [0.0, 0.0], [1.0, 0.0]], jnp.float32)
     truth = jnp.asarray([0.0, 0.0], jnp.float32)
     bimodal = jnp.asarray([1.0, 0.0, 1.0], jnp.float32)  # mirror peaks, mean at the truth
-    mean_err = float(soft_errors(bimodal, grid, truth, 50.0, form="mean", directions=False))
-    gibbs = float(soft_errors(bimodal, grid, truth, 50.0, form="gibbs", directions=False))
+    mean_err = float(_soft(bimodal, grid, truth, 50.0, form="mean", directions=False))
+    gibbs = float(_soft(bimodal, grid, truth, 50.0, form="gibbs", directions=False))
     assert mean_err < 1e-3 and gibbs > 0.9
 
 
-def test_band_synthesis_matches_simulator_phases():
-    mics = jnp.asarray(geometry.preset("circle", n_mics=4).positions())
-    src = jnp.asarray([0.6, 0.3], jnp.float32)
-    bins = np.arange(30, 140, 7)
-    freqs = jnp.asarray(bins * 44100.0 / 2048, jnp.float32)
-    key = jax.random.PRNGKey(0)
-    mine = synthesize_band(
+def _band(key, mics, src, freqs, noise):
+    return synthesize_band(
         key,
         mics,
         src,
@@ -129,16 +153,34 @@ def test_band_synthesis_matches_simulator_phases():
         freqs,
         nfft=2048,
         field="near",
-        noise="none",
+        noise=noise,
         mixing=None,
         noise_sources=jnp.zeros((0, 2)),
         noise_source_fraction=0.5,
         sensor_noise_db=None,
         c=343.0,
     )
-    ref = simulate_spectra(key, mics, src, 44100.0, 1, 2048, noise="none", reference=jnp.zeros(2))[
-        0
-    ][:, bins]
+
+
+@functools.partial(fast_jit, static_argnames=("bins",))
+def _band_vs_simulator(key, mics, src, *, bins):
+    """Noise-free band synthesis, the simulator's spectra, and 400 white-noise frames."""
+    b = np.asarray(bins)
+    freqs = jnp.asarray(b * 44100.0 / 2048, jnp.float32)
+    mine = _band(key, mics, src, freqs, "none")
+    ref = simulate_spectra(key, mics, src, 44100.0, 1, 2048, noise="none", reference=jnp.zeros(2))
+    # lax.map, not vmap: same frames, one unbatched PRNG draw to compile
+    x = jax.lax.map(lambda k: _band(k, mics, src, freqs, "white"), jax.random.split(key, 400))
+    _, gain = propagation(mics, src, field="near", reference=jnp.zeros(2))
+    return mine, ref[0][:, b], x, gain
+
+
+def test_band_synthesis_matches_simulator_phases():
+    mics = jnp.asarray(geometry.preset("circle", n_mics=4).positions())
+    src = jnp.asarray([0.6, 0.3], jnp.float32)
+    mine, ref, x, gain = _band_vs_simulator(
+        jax.random.PRNGKey(0), mics, src, bins=tuple(range(30, 140, 7))
+    )
     # source-only frames: the PHAT cross-spectra do not depend on the source draw
     a = srp.phat(mine)
     b = srp.phat(ref)
@@ -146,24 +188,6 @@ def test_band_synthesis_matches_simulator_phases():
         np.asarray(a[1:] * jnp.conj(a[:1])), np.asarray(b[1:] * jnp.conj(b[:1])), atol=2e-4
     )
     # power: E|X_m|^2 = N (g_m^2 + noise) like an rfft of unit-variance white noise
-    x = jax.vmap(
-        lambda k: synthesize_band(
-            k,
-            mics,
-            src,
-            jnp.float32(0.0),
-            freqs,
-            nfft=2048,
-            field="near",
-            noise="white",
-            mixing=None,
-            noise_sources=jnp.zeros((0, 2)),
-            noise_source_fraction=0.5,
-            sensor_noise_db=None,
-            c=343.0,
-        )
-    )(jax.random.split(key, 400))
-    _, gain = propagation(mics, src, field="near", reference=jnp.zeros(2))
     power = np.asarray(jnp.mean(jnp.abs(x) ** 2, axis=(0, 2))) / 2048
     np.testing.assert_allclose(power, np.asarray(gain) ** 2 + 1.0, rtol=0.1)
 
@@ -178,8 +202,14 @@ def test_pair_maps_equal_core_exact_map():
     band = (300.0, 3000.0)
     bins = srp.band_bins(2048, 44100.0, band)
     omega = jnp.asarray(2 * np.pi * bins * 44100.0 / 2048, jnp.float32)
-    mine = pair_maps(spec[..., bins], mics, grid, omega, field="near", c=343.0).sum(1)
-    ref = srp.srp_map_from_spectra(spec, mics, grid, 44100.0, 2048, field="near", band=band)
+
+    @fast_jit
+    def both(spec, mics, grid):
+        mine = pair_maps(spec[..., bins], mics, grid, omega, field="near", c=343.0).sum(1)
+        ref = srp.srp_map_from_spectra(spec, mics, grid, 44100.0, 2048, field="near", band=band)
+        return mine, ref
+
+    mine, ref = both(spec, mics, grid)
     np.testing.assert_allclose(np.asarray(mine), np.asarray(ref), atol=2e-3)
 
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -23,6 +26,13 @@ from vinejax.design import (
     penalties,
     study_from_dict,
 )
+
+# XLA compile options for test-owned jits: LLVM backend optimisation off and the
+# classic (not MLIR) CPU fusion emitters. The function computed is the same (results
+# agree to float32 rounding); compiling is 3-4x faster, and at these tiny shapes
+# compiling is what the tests spend their time on.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+fast_jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE)
 
 
 @pytest.mark.parametrize("name", ["linear", "circle-arc", "semicircle"])
@@ -57,8 +67,10 @@ def test_infeasible_and_bad_input():
 
 
 def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
+    # tiny problem (4 near-field scenarios, white noise, 19 bins, 16 x 16 grid): the
+    # cost is compiling the optimizer step; chunks of one scenario compile fastest
     spec = ScenarioSpec(
-        n_near=6, near_distance=(0.5, 0.9), snr_db=(10.0, 10.0), noise="white", mic_sigma=0.01
+        n_near=4, near_distance=(0.5, 0.9), snr_db=(10.0, 10.0), noise="white", mic_sigma=0.01
     )
     scen = draw_scenarios(spec, 4, seed=11)
     cfg = ObjectiveConfig(
@@ -69,17 +81,18 @@ def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
         beta_start=15.0,
         beta_end=15.0,
     )
-    obj = make_objective(scen, spec, cfg, chunk=6)
+    obj = make_objective(scen, spec, cfg, chunk=1)
     ps = PathSpec(n_mics=4, lead=0.0, seg_length=0.15, kappa_max=8.0)
-    start = init_from_preset("linear", ps)
-    start = DesignParams(start.v + 0.05, start.heading)  # off the symmetric point
+    # the 'linear' preset is zero curvature along +x; nudged off the symmetric point
+    start = DesignParams(jnp.full((ps.n_segments,), 0.05, jnp.float32), jnp.float32(0.0))
     res = optimize(
         obj,
         ps,
         [start],
         ["linear"],
-        OptimizerConfig(steps=8, lr=0.15, anneal_frac=0.0, patience=100),
+        OptimizerConfig(steps=4, lr=0.15, anneal_frac=0.0, patience=100),
         progress=False,
+        compiler_options=FAST_COMPILE,  # same step, compiled 3-4x faster
     )
     loss = np.asarray(res.history["objective"])[:, 0]
     assert loss[-1] < 0.9 * loss[0], loss
@@ -87,7 +100,7 @@ def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
     arr = params_to_array(final, ps)
     checks = geometry.check_constraints(arr, kappa_max=ps.kappa_max * (1 + 1e-5))
     assert checks["max_curvature"] <= ps.kappa_max * (1 + 1e-5)
-    assert float(penalties(final, ps)["clearance"]) < 1e-6
+    assert float(fast_jit(penalties, static_argnums=1)(final, ps)["clearance"]) < 1e-6
     gaps = np.diff(np.asarray(arr.mic_s))
     np.testing.assert_allclose(gaps, ps.spacing, atol=1e-6)  # fixed arc spacing
     assert len(res.history["beta"]) == res.steps_run

@@ -25,6 +25,7 @@ the run stops early when no restart improved for ``patience`` steps.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -372,6 +373,7 @@ def optimize(
     *,
     progress: bool = True,
     callback: Callable[[int, dict], None] | None = None,
+    compiler_options: dict[str, Any] | None = None,
 ) -> OptResult:
     """Run the vmapped multi-start optimisation (see the module docstring).
 
@@ -382,6 +384,11 @@ def optimize(
       config: optimizer settings.
       progress: show a tqdm progress bar.
       callback: called as ``callback(step, record)`` after every step.
+      compiler_options: XLA options for compiling the step (``jax.jit``'s
+        ``compiler_options``), e.g. on CPU ``{"xla_backend_optimization_level": 0,
+        "xla_cpu_use_fusion_emitters": False}`` compiles 3-4x faster (slower code),
+        which pays off for tiny problems (tests, smoke runs) where compilation
+        dominates; None (default) = XLA's defaults.
     """
     params = stack_params(list(inits))
     n_r = params.v.shape[0]
@@ -408,7 +415,7 @@ def optimize(
         pen = penalties(p, spec)
         return loss + _penalty_total(pen, spec), (loss, aux, pen)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=compiler_options)
     def step(p, st, beta):
         (val, (loss, aux, pen)), g = jax.vmap(
             jax.value_and_grad(total, has_aux=True), in_axes=(0, None)
