@@ -562,13 +562,7 @@ def _finish_fast(m, grid, status, field, rtable, with_map, batched):
     """:func:`_finish` (identical results); batched (vmapped) maps use :func:`_first_argmax`,
     ~2x faster than XLA:CPU's variadic argmax over ``(B, G)``, single maps ``jnp.argmax``."""
     idx = _first_argmax(m) if batched else jnp.argmax(m, axis=-1).astype(jnp.int32)
-    est = jnp.take(grid, idx, axis=0)
-    if rtable is not None:
-        est = _peaks.quadratic_refine(m, grid, idx, rtable, directions=(field == "far"))
-    power = jnp.take_along_axis(m, idx[..., None], axis=-1)[..., 0]
-    valid = status == 0
-    est = jnp.where(valid[..., None], est, 0.0)
-    return Estimate(est, idx, jnp.where(valid, power, 0.0), valid, status, m if with_map else None)
+    return _estimate_at(m, grid, idx, status, field, rtable, with_map)
 
 
 def _fast_localize_one(
@@ -724,7 +718,12 @@ def srp_map_from_spectra(
 
 
 def _finish(m, grid, status, field, table, with_map):
-    est, idx = _peaks.argmax(m, grid)
+    return _estimate_at(m, grid, _peaks.argmax(m, grid)[1], status, field, table, with_map)
+
+
+def _estimate_at(m, grid, idx, status, field, table, with_map):
+    """:class:`Estimate` for maxima ``idx``: refined position, power, validity mask."""
+    est = jnp.take(grid, idx, axis=0)
     if table is not None:
         est = _peaks.quadratic_refine(m, grid, idx, table, directions=(field == "far"))
     power = jnp.take_along_axis(m, idx[..., None], axis=-1)[..., 0]
