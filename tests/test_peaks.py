@@ -105,3 +105,64 @@ def test_normalize_map_modes():
     np.testing.assert_allclose(np.asarray(peaks.normalize_map(m)), [[0, 0.25, 0.5, 1]], atol=1e-6)
     with pytest.raises(ValueError, match="mode must be"):
         peaks.normalize_map(m, "z")
+
+
+def test_quadratic_refine_crosses_a_ridge():
+    """A ridge-shaped peak (flat along one axis, e.g. the range ridge of a near-field
+    map) is not a maximum of the 3x3 fit; the refinement must still move across it."""
+    g = grids.near_grid_2d(1.0, 0.05)
+    x0 = 0.113
+    m = np.exp(-((g[:, 0] - x0) ** 2) / (2 * 0.08**2)) * (1 + 0.01 * g[:, 1])
+    m = jnp.asarray(m.astype(np.float32))
+    est, idx = peaks.argmax(m, g)
+    ref = np.asarray(peaks.quadratic_refine(m, g, idx, peaks.refine_table(g)))
+    assert abs(float(est[0]) - x0) > 0.01  # the cell is off across the ridge
+    assert abs(ref[0] - x0) < 0.003
+    assert np.linalg.norm(ref - np.asarray(est)) <= 0.5 * 0.05 + 1e-6
+    g3 = grids.near_grid_3d(0.6, 0.05)
+    w = np.array([1.0, 2.0, 2.0]) / 3.0  # oblique ridge plane in 3D
+    m3 = np.exp(-((g3 @ w - 0.071) ** 2) / (2 * 0.06**2)) * (1 + 0.01 * g3[:, 0])
+    m3 = jnp.asarray(m3.astype(np.float32))
+    est3, idx3 = peaks.argmax(m3, g3)
+    ref3 = np.asarray(peaks.quadratic_refine(m3, g3, idx3, peaks.refine_table(g3)))
+    assert abs(ref3 @ w - 0.071) < 0.5 * abs(np.asarray(est3) @ w - 0.071)
+
+
+def test_saddle_and_flat_maps_stay_finite_and_close():
+    g = grids.near_grid_2d(0.5, 0.05)
+    x, y = g[:, 0].astype(np.float64), g[:, 1].astype(np.float64)
+    table = peaks.refine_table(g)
+    for m in (x * x - y * y + 0.3 * x, np.zeros(len(g)), -(x**2) + 1e-3 * y):
+        mj = jnp.asarray(m.astype(np.float32))
+        est, idx = peaks.argmax(mj, g)
+        ref = np.asarray(peaks.quadratic_refine(mj, g, idx, table))
+        assert np.all(np.isfinite(ref))
+        assert np.linalg.norm(ref - np.asarray(est)) <= 0.05 + 1e-6
+
+
+def test_closed_form_max_eigenvalue():
+    rng = np.random.default_rng(3)
+    for d in (1, 2, 3):
+        h = rng.standard_normal((50, d, d))
+        h = h + np.swapaxes(h, 1, 2)
+        got = np.asarray(peaks._max_eig_small(jnp.asarray(h, jnp.float32)))
+        np.testing.assert_allclose(got, np.linalg.eigvalsh(h)[:, -1], atol=1e-4)
+
+
+def test_lattice_neighbours_match_nearest_neighbours_inside():
+    from scipy.spatial import cKDTree
+
+    for g in (grids.near_grid_2d((1.0, 0.6), 0.1), grids.near_grid_3d(0.6, 0.1)):
+        t = peaks.refine_table(g)
+        nb = np.asarray(t.neighbors)
+        k = nb.shape[1]
+        assert np.array_equal(nb[:, 0], np.arange(len(g)))  # the point itself first
+        _, ref = cKDTree(g.astype(np.float64)).query(g.astype(np.float64), k=k)
+        lo, hi = g.min(0) + 0.05, g.max(0) - 0.05
+        inner = np.all((g > lo) & (g < hi), axis=1)
+        assert inner.any()
+        for a, b in zip(nb[inner], ref[inner], strict=True):
+            assert set(a) == set(b)
+        d = np.linalg.norm(g[nb] - g[:, None], axis=-1)  # edge blocks: <= 2 cells per axis
+        assert d.max() <= np.sqrt(g.shape[1]) * 0.2 + 1e-5
+        assert t.scale == pytest.approx(0.1, rel=1e-5)

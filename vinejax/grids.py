@@ -22,6 +22,7 @@ __all__ = [
     "azimuth_of",
     "elevation_of",
     "grid_resolution",
+    "lattice_axes",
 ]
 
 
@@ -140,15 +141,51 @@ def elevation_of(u) -> np.ndarray:
     return np.arctan2(u[..., 2], np.hypot(u[..., 0], u[..., 1]))
 
 
+def lattice_axes(grid) -> list[np.ndarray] | None:
+    """The axes of a regular Cartesian grid, or None if ``grid`` is not one.
+
+    A grid is regular when it is the full product of evenly spaced axes in
+    x-major (``meshgrid(..., indexing="ij")``) order, as :func:`near_grid_2d` and
+    :func:`near_grid_3d` build it. Regular grids get exact neighbour structure
+    by index arithmetic (no k-d tree).
+
+    Args:
+      grid: ``(G, D)`` positions.
+
+    Returns:
+      ``D`` sorted 1-D coordinate arrays (float64, metres), or None.
+    """
+    g = np.asarray(grid)
+    if g.ndim != 2 or g.shape[0] < 2:
+        return None
+    axes = [np.unique(g[:, d]) for d in range(g.shape[1])]
+    if int(np.prod([a.size for a in axes])) != g.shape[0]:
+        return None
+    for a in axes:
+        if a.size > 2:
+            step = np.diff(a.astype(np.float64))
+            if np.ptp(step) > 1e-3 * step.mean():
+                return None
+    mesh = np.meshgrid(*axes, indexing="ij")
+    if not all(np.array_equal(m.ravel(), g[:, d]) for d, m in enumerate(mesh)):
+        return None
+    return [a.astype(np.float64) for a in axes]
+
+
 def grid_resolution(grid) -> float:
     """Median nearest-neighbour spacing of a grid (metres, or radians for unit vectors).
 
-    Used for defaults such as the local soft-argmax radius. ``O(G log G)`` via a k-d tree.
+    Used for defaults such as the local soft-argmax radius and the anti-aliasing
+    band. Regular Cartesian grids (:func:`lattice_axes`) are read off their axes;
+    other grids use a k-d tree, ``O(G log G)``.
     """
-    from scipy.spatial import cKDTree
-
     g = np.asarray(grid, dtype=np.float64)
     if g.ndim != 2 or g.shape[0] < 2:
         raise ValueError(f"grid must be (G, D) with G >= 2, got shape {g.shape}")
+    axes = lattice_axes(grid)
+    if axes is not None:
+        return float(min(a[1] - a[0] for a in axes if a.size > 1))
+    from scipy.spatial import cKDTree
+
     d, _ = cKDTree(g).query(g, k=2)
     return float(np.median(d[:, 1]))

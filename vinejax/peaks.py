@@ -170,6 +170,44 @@ def _np_quad_features(t):
     return np.stack(cols, axis=-1)
 
 
+def _lattice_neighbors(grid, k: int):
+    """Neighbour indices of a regular Cartesian grid by index arithmetic, or None.
+
+    Each point gets the ``w^D = k`` points of the axis-aligned block of width ``w``
+    (3 in 2D/3D, 5 in 1D) centred on it, shifted inwards at the edges so it stays
+    inside the grid; the point itself comes first, the rest by distance. For
+    interior points this is exactly the ``k`` nearest neighbours (the next shell is
+    two spacings away), without building a k-d tree.
+
+    Returns:
+      ``(neighbors (G, k) int, spacing)`` or None when the grid is not a
+      lattice (:func:`vinejax.grids.lattice_axes`) with at least ``w`` points per axis.
+    """
+    import numpy as np
+
+    from vinejax.grids import lattice_axes
+
+    axes = lattice_axes(grid)
+    if axes is None:
+        return None
+    dim = len(axes)
+    w = round(k ** (1.0 / dim))
+    shape = np.array([a.size for a in axes])
+    if w**dim != k or w % 2 == 0 or np.any(shape < w):
+        return None
+    step = np.array([a[1] - a[0] for a in axes])
+    pos = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    pos = pos.reshape(-1, dim)  # (G, D) integer coordinates, x-major like the grid
+    start = np.clip(pos - w // 2, 0, shape - w)  # block start per axis, kept inside
+    block = np.stack(np.meshgrid(*[np.arange(w)] * dim, indexing="ij"), -1).reshape(-1, dim)
+    coords = start[:, None, :] + block[None]  # (G, k, D)
+    off = (coords - pos[:, None, :]) * step
+    order = np.argsort(np.sum(off * off, axis=-1), axis=1, kind="stable")
+    coords = np.take_along_axis(coords, order[..., None], axis=1)
+    flat = np.ravel_multi_index(tuple(np.moveaxis(coords, -1, 0)), tuple(shape))
+    return flat, float(step.min())
+
+
 def refine_table(grid, *, directions: bool = False, k: int | None = None) -> RefineTable | None:
     """Build the :func:`quadratic_refine` tables for a grid (numpy, once per grid).
 
@@ -184,18 +222,24 @@ def refine_table(grid, *, directions: bool = False, k: int | None = None) -> Ref
       A :class:`RefineTable`, or None when the grid is too small for a fit.
     """
     import numpy as np
-    from scipy.spatial import cKDTree
 
     g = np.asarray(grid, dtype=np.float64)
     dim = g.shape[1]
     d = dim - (1 if directions else 0)
     n_par = 1 + d + d * (d + 1) // 2
-    k = min(g.shape[0], k or max(3**d, n_par + 2))
+    default_k = max(3**d, n_par + 2)
+    k = min(g.shape[0], k or default_k)
     if k < n_par + 1:
         return None
-    dist, nb = cKDTree(g).query(g, k=k)
-    nb = np.asarray(nb).reshape(g.shape[0], k)
-    scale = float(np.median(np.asarray(dist).reshape(g.shape[0], k)[:, 1]))
+    found = None if directions or k != default_k else _lattice_neighbors(grid, k)
+    if found is None:
+        from scipy.spatial import cKDTree
+
+        dist, nb = cKDTree(g).query(g, k=k)
+        nb = np.asarray(nb).reshape(g.shape[0], k)
+        scale = float(np.median(np.asarray(dist).reshape(g.shape[0], k)[:, 1]))
+    else:
+        nb, scale = found
     if directions:
         if dim == 2:
             basis = np.stack([-g[:, 1], g[:, 0]], axis=-1)[:, None, :]
@@ -246,6 +290,57 @@ def _solve_small(h, b):
     return x, (h[..., 0, 0] < 0) & (m2 > 0) & (det < 0)
 
 
+def _max_eig_small(h):
+    """Largest eigenvalue of symmetric ``(..., d, d)``, d <= 3, in closed form."""
+    d = h.shape[-1]
+    if d == 1:
+        return h[..., 0, 0]
+    if d == 2:
+        a, c, e = h[..., 0, 0], h[..., 0, 1], h[..., 1, 1]
+        return 0.5 * (a + e) + jnp.sqrt(0.25 * (a - e) ** 2 + c * c)
+    # trigonometric solution of the characteristic cubic (Smith 1961)
+    q = jnp.trace(h, axis1=-2, axis2=-1) / 3.0
+    off = h[..., 0, 1] ** 2 + h[..., 0, 2] ** 2 + h[..., 1, 2] ** 2
+    dev = h - q[..., None, None] * jnp.eye(3, dtype=h.dtype)
+    p = jnp.sqrt((jnp.sum(jnp.diagonal(dev, axis1=-2, axis2=-1) ** 2, -1) + 2 * off) / 6.0)
+    bm = dev / jnp.where(p == 0, 1.0, p)[..., None, None]
+    det = jnp.sum(bm[..., 0, :] * jnp.cross(bm[..., 1, :], bm[..., 2, :]), axis=-1)
+    phi = jnp.arccos(jnp.clip(det / 2.0, -1.0, 1.0)) / 3.0
+    return q + 2.0 * p * jnp.cos(phi)
+
+
+def _trust_step(h, b, radius: float, iters: int = 20):
+    """Maximizer of ``b.s + s'Hs/2`` over ``||s|| <= radius`` (any symmetric H, d <= 3).
+
+    ``s(lam) = -(H - lam I)^{-1} b`` for ``lam > max(eig(H), 0)`` shrinks
+    monotonically as ``lam`` grows; ``lam`` is found by bisection on a log scale.
+    """
+    d = h.shape[-1]
+    eye = jnp.eye(d, dtype=h.dtype)
+    scale = jnp.max(jnp.abs(h), axis=(-2, -1)) + jnp.sqrt(jnp.sum(b * b, axis=-1)) + 1e-12
+    lo = jnp.maximum(_max_eig_small(h), 0.0) + 1e-4 * scale
+
+    def step(lam):
+        return _solve_small(h - lam[..., None, None] * eye, b)[0]
+
+    def size(lam):
+        s = step(lam)
+        return jnp.sum(s * s, axis=-1)
+
+    # ||s(lo + t)|| <= ||b|| / t, so lo + ||b|| / radius is always inside the region
+    hi = lo + jnp.sqrt(jnp.sum(b * b, axis=-1)) / radius + 1e-12
+    inside_at_lo = size(lo) <= radius * radius
+
+    def bisect(_, bounds):
+        a, z = bounds
+        mid = jnp.sqrt(a * z)
+        big = size(mid) > radius * radius
+        return jnp.where(big, mid, a), jnp.where(big, z, mid)
+
+    _, hi = jax.lax.fori_loop(0, iters, bisect, (lo, hi))
+    return step(jnp.where(inside_at_lo, lo, hi))
+
+
 def quadratic_refine(
     map_: jax.Array,
     grid: jax.Array,
@@ -259,9 +354,11 @@ def quadratic_refine(
     The map values at the argmax and its neighbours are fitted with ``a + b.t +
     t'Ht`` in local coordinates ``t`` (Cartesian offsets, or tangent-plane
     offsets for unit vectors) and the stationary point is taken when the fit is
-    a maximum and lies within one grid spacing; otherwise the grid point is
-    kept. This is parabolic interpolation generalised to any grid; the fits'
-    pseudo-inverses are precomputed by :func:`refine_table`.
+    a maximum and lies within one grid spacing. Otherwise (a ridge or saddle, or
+    a maximum further away) a damped Newton step climbs the fit by at most half
+    a spacing, so a ridge-shaped peak is still refined across the ridge. This is
+    parabolic interpolation generalised to any grid; the fits' pseudo-inverses
+    are precomputed by :func:`refine_table`.
 
     Args:
       map_: ``(..., G)``; grid: ``(G, D)``; index: ``(...,)`` argmax indices;
@@ -290,7 +387,12 @@ def quadratic_refine(
     h = jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
     step, is_max = _solve_small(h, b)
     ok = is_max & (jnp.sum(step * step, axis=-1) <= 1.0)
-    step = jnp.where(ok[..., None], step, 0.0) * table.scale
+    # Not a maximum (a ridge or saddle, e.g. along the range ridge of a near-field
+    # map) or too far: trust-region step, the damped Newton step (H - lam I) s = -b
+    # with lam above H's largest eigenvalue (so the shifted fit is concave and s
+    # climbs it) and ||s|| <= 1/2 spacing, the reach of a parabola's vertex.
+    damped = _trust_step(h, b, 0.5)
+    step = jnp.where(ok[..., None], step, damped) * table.scale
     center = jnp.take(grid, index, axis=0)
     est = center + jnp.einsum("...j,...jd->...d", step, basis)
     return _unit(est) if directions else est
