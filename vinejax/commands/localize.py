@@ -38,29 +38,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _read_wav(path: str):
+    """``(fs, signals (M, T) float32)``; numpy reader first (SciPy's import alone costs
+    ~0.3 s of the command's start-up), SciPy for encodings it does not decode."""
     import numpy as np
+
+    from vinejax.cli import CommandError
+    from vinejax.wavio import read_wav, wav_to_float
+
+    try:
+        data, fs, _, _ = read_wav(path)
+    except FileNotFoundError:
+        raise CommandError(f"no such file: {path}") from None
+    except IsADirectoryError:
+        raise CommandError(f"cannot read {path} as a WAV file: it is a directory") from None
+    except (ValueError, OSError, EOFError):
+        data, fs = _read_wav_scipy(path)
+    if data.ndim == 1:
+        data = data[:, None]
+    if data.shape[0] == 0:
+        raise CommandError(f"{path} holds no samples")
+    return float(fs), np.ascontiguousarray(wav_to_float(data).T)
+
+
+def _read_wav_scipy(path: str):
+    import warnings
+
     from scipy.io import wavfile
 
     from vinejax.cli import CommandError
 
     try:
-        fs, data = wavfile.read(path)
-    except FileNotFoundError:
-        raise CommandError(f"no such file: {path}") from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", wavfile.WavFileWarning)
+            fs, data = wavfile.read(path)
     except (ValueError, OSError, EOFError) as exc:
         raise CommandError(f"cannot read {path} as a WAV file: {exc}") from None
-    data = np.asarray(data)
-    if data.ndim == 1:
-        data = data[:, None]
-    if np.issubdtype(data.dtype, np.integer):
-        info = np.iinfo(data.dtype)
-        if info.min == 0:  # unsigned 8-bit PCM is offset binary
-            x = (data.astype(np.float32) - (info.max + 1) / 2) / ((info.max + 1) / 2)
-        else:
-            x = data.astype(np.float32) / float(-info.min)
-    else:
-        x = data.astype(np.float32)
-    return float(fs), np.ascontiguousarray(x.T)
+    return data, fs
 
 
 def _grid(spec: str | None, field: str, mics):

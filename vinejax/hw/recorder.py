@@ -31,13 +31,14 @@ from pathlib import Path
 import numpy as np
 
 from vinejax.hw import protocol as P
+from vinejax.wavio import FLOAT as _FLOAT
+from vinejax.wavio import PCM as _PCM
+from vinejax.wavio import read_wav, wav_to_float  # noqa: F401  (public here too)
 
 WAV_NAME = "audio.wav"
 SIDECAR_NAME = "recording.json"
 SIDECAR_FORMAT = "vinejax-recording"
 SIDECAR_VERSION = 1
-
-_PCM, _FLOAT = 1, 3
 
 
 def wav_encoding(sample_format: int) -> tuple[int, int]:
@@ -423,47 +424,6 @@ class Recording:
     @property
     def n_channels(self) -> int:
         return self.signals.shape[0]
-
-
-def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int, int, int]:
-    """Read a PCM16/PCM32/float32 WAV, tolerating a truncated file.
-
-    Returns (samples (T, M) in the file's dtype, sample rate, format tag, bits).
-    The data size is the smaller of the header's and what the file holds,
-    rounded down to whole frames.
-    """
-    data = Path(path).read_bytes()
-    if len(data) < 12 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
-        raise ValueError(f"{path} is not a RIFF/WAVE file")
-    pos, fmt = 12, None
-    while pos + 8 <= len(data):
-        cid, size = data[pos : pos + 4], struct.unpack_from("<I", data, pos + 4)[0]
-        body = pos + 8
-        if cid == b"fmt ":
-            tag, nch, fs, _, align, bits = struct.unpack_from("<HHIIHH", data, body)
-            if tag == 0xFFFE and size >= 40:  # WAVE_FORMAT_EXTENSIBLE: sub-format GUID
-                tag = struct.unpack_from("<H", data, body + 24)[0]
-            fmt = (tag, nch, fs, align, bits)
-        elif cid == b"data":
-            if fmt is None:
-                raise ValueError(f"{path}: data chunk before fmt chunk")
-            tag, nch, fs, align, bits = fmt
-            n = min(size, len(data) - body) // align
-            dtype = {(_PCM, 16): "<i2", (_PCM, 32): "<i4", (_FLOAT, 32): "<f4"}.get((tag, bits))
-            if dtype is None:
-                raise ValueError(f"{path}: unsupported WAV encoding tag={tag} bits={bits}")
-            x = np.frombuffer(data, dtype=dtype, count=n * nch, offset=body).reshape(n, nch)
-            return x, fs, tag, bits
-        pos = body + size + (size & 1)
-    raise ValueError(f"{path}: no data chunk")
-
-
-def wav_to_float(x: np.ndarray) -> np.ndarray:
-    """WAV samples -> float32 full scale +-1 (int16 / 2**15, int32 / 2**31, float as is)."""
-    if x.dtype.kind == "f":
-        return x.astype(np.float32)
-    scale = np.float32(2.0 ** -(8 * x.dtype.itemsize - 1))
-    return x.astype(np.float32) * scale
 
 
 def read_recording(path: str | os.PathLike) -> Recording:
