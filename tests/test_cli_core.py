@@ -103,3 +103,43 @@ def test_demo_runs_and_writes_png(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "0.5 m" in text and "2.0 m" in text
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_localize_in_a_fresh_process_with_fast_compilation(recording, monkeypatch):
+    """The CLI sets an XLA:CPU compile option before JAX loads; it must be one XLA
+    knows (XLA aborts on unknown flags) and give the same estimates."""
+    import os
+    import subprocess
+    import sys
+
+    from vinejax import cli
+
+    d, _ = recording
+    argv = [str(d / "i16.wav"), "--mics", str(d / "mics.json"), "--json"]
+    env = {**os.environ, "VINEJAX_COMPILATION_CACHE": "0"}
+    env.pop("XLA_FLAGS", None)
+    runs = {}
+    for fast in ("1", "0"):
+        code = (
+            "import os, sys; from vinejax import cli; rc = cli.main(sys.argv[1:]);"
+            " print('FLAGS', os.environ.get('XLA_FLAGS', ''), file=sys.stderr); sys.exit(rc)"
+        )
+        p = subprocess.run(
+            [sys.executable, "-c", code, "localize", *argv],
+            env={**env, "VINEJAX_FAST_COMPILE": fast},
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert p.returncode == 0, p.stderr[-2000:]
+        runs[fast] = ([json.loads(line) for line in p.stdout.splitlines()], p.stderr)
+    assert runs["1"][0] == runs["0"][0] and len(runs["1"][0]) == 2  # 4096 samples, hop 2048
+    assert ("--xla_cpu_use_fusion_emitters=false" in runs["1"][1]) == (
+        __import__("importlib.metadata").metadata.version("jaxlib").startswith("0.10.")
+    )
+    assert "fusion_emitters" not in runs["0"][1]
+    # in a process that already imported JAX the option cannot apply any more
+    import jax  # noqa: F401
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert cli.prefer_fast_compilation() is False

@@ -273,3 +273,20 @@ def test_make_localizer_checks_frame_shape():
         loc(np.zeros((3, 128), np.float32))
     with pytest.raises(ValueError, match="built for 3 microphones"):
         loc(np.zeros((4, 256), np.float32))
+
+
+def test_scan_and_vmap_batching_agree():
+    rng = np.random.default_rng(4)
+    mics = _circle(4)
+    grid = grids.near_grid_2d(1.0, 0.1)
+    frames = anechoic_frames(rng, mics, np.array([0.25, -0.1]), FS, 20, 256)
+    frames[3] = 0.0  # an invalid frame in the batch
+    out = [
+        srp.make_localizer(mics, grid, FS, frame_len=256, batching=b)(frames)
+        for b in ("vmap", "scan")
+    ]
+    for a, b in zip(out[0][:5], out[1][:5], strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+    assert np.asarray(out[1].valid).tolist().count(False) == 1
+    with pytest.raises(ValueError, match="batching must be 'vmap' or 'scan'"):
+        srp.make_localizer(mics, grid, FS, frame_len=256, batching="loop")

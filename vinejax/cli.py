@@ -75,6 +75,36 @@ def _persistent_compilation_cache() -> None:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 
+#: XLA:CPU option for one-shot batch commands, where compiling the localizer costs more
+#: than running it: without the fusion emitters XLA compiles the 5-mic / 3600-point
+#: localizer in ~0.8 s instead of ~1.3 s (CPU time) and runs it ~30 % slower, a net
+#: ~0.45 s off `vinejax localize` of a 60 s recording. Only set for the jaxlib
+#: releases it was measured on (XLA aborts on flags it does not know).
+_FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+_FAST_COMPILE_JAXLIB = ("0.10.",)
+
+
+def prefer_fast_compilation() -> bool:
+    """Ask XLA:CPU to compile faster (and run a little slower) if JAX is not loaded yet.
+
+    ``VINEJAX_FAST_COMPILE=0`` turns it off; a user's own ``XLA_FLAGS`` setting of the
+    same option wins. Returns whether the flag was added.
+    """
+    if "jax" in sys.modules or os.environ.get("VINEJAX_FAST_COMPILE", "1") == "0":
+        return False
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        jaxlib = version("jaxlib")
+    except PackageNotFoundError:
+        return False
+    flags = os.environ.get("XLA_FLAGS", "")
+    if not jaxlib.startswith(_FAST_COMPILE_JAXLIB) or "xla_cpu_use_fusion_emitters" in flags:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE_FLAG}".strip()
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     _persistent_compilation_cache()
     parser = build_parser()

@@ -253,10 +253,12 @@ def refine_table(grid, *, directions: bool = False, k: int | None = None) -> Ref
     off = g[nb] - g[:, None, :]  # (G, K, D)
     t = np.einsum("gkd,gjd->gkj", off, basis) / scale
     pinv = np.linalg.pinv(_np_quad_features(t))  # (G, p, K)
+    # device_put of numpy arrays, not jnp.asarray(..., dtype): the latter compiles a
+    # conversion program per shape (~10-20 ms each at start-up)
     return RefineTable(
-        jnp.asarray(nb, jnp.int32),
-        jnp.asarray(pinv, jnp.float32),
-        jnp.asarray(basis, jnp.float32),
+        jax.device_put(np.asarray(nb, np.int32)),
+        jax.device_put(np.asarray(pinv, np.float32)),
+        jax.device_put(np.asarray(basis, np.float32)),
         scale,
     )
 
@@ -309,36 +311,27 @@ def _max_eig_small(h):
     return q + 2.0 * p * jnp.cos(phi)
 
 
-def _trust_step(h, b, radius: float, iters: int = 20):
+def _trust_step(h, b, radius: float, tries: int = 16):
     """Maximizer of ``b.s + s'Hs/2`` over ``||s|| <= radius`` (any symmetric H, d <= 3).
 
     ``s(lam) = -(H - lam I)^{-1} b`` for ``lam > max(eig(H), 0)`` shrinks
-    monotonically as ``lam`` grows; ``lam`` is found by bisection on a log scale.
+    monotonically as ``lam`` grows; of ``tries`` log-spaced ``lam`` the smallest
+    whose step fits is taken (vectorized, no loop: cheap to compile, and at most
+    one log step from the exact trust-region ``lam``).
     """
     d = h.shape[-1]
     eye = jnp.eye(d, dtype=h.dtype)
-    scale = jnp.max(jnp.abs(h), axis=(-2, -1)) + jnp.sqrt(jnp.sum(b * b, axis=-1)) + 1e-12
+    bnorm = jnp.sqrt(jnp.sum(b * b, axis=-1))
+    scale = jnp.max(jnp.abs(h), axis=(-2, -1)) + bnorm + 1e-12
     lo = jnp.maximum(_max_eig_small(h), 0.0) + 1e-4 * scale
-
-    def step(lam):
-        return _solve_small(h - lam[..., None, None] * eye, b)[0]
-
-    def size(lam):
-        s = step(lam)
-        return jnp.sum(s * s, axis=-1)
-
-    # ||s(lo + t)|| <= ||b|| / t, so lo + ||b|| / radius is always inside the region
-    hi = lo + jnp.sqrt(jnp.sum(b * b, axis=-1)) / radius + 1e-12
-    inside_at_lo = size(lo) <= radius * radius
-
-    def bisect(_, bounds):
-        a, z = bounds
-        mid = jnp.sqrt(a * z)
-        big = size(mid) > radius * radius
-        return jnp.where(big, mid, a), jnp.where(big, z, mid)
-
-    _, hi = jax.lax.fori_loop(0, iters, bisect, (lo, hi))
-    return step(jnp.where(inside_at_lo, lo, hi))
+    # ||s(lo + t)|| <= ||b|| / t, so the last candidate always fits
+    hi = lo + bnorm / radius + 1e-12
+    t = jnp.linspace(0.0, 1.0, tries, dtype=h.dtype)
+    lam = lo[..., None] * (hi / lo)[..., None] ** t  # (..., tries)
+    s = _solve_small(h[..., None, :, :] - lam[..., None, None] * eye, b[..., None, :])[0]
+    fits = jnp.sum(s * s, axis=-1) <= radius * radius
+    first = jnp.argmax(fits | (t == 1.0), axis=-1)
+    return jnp.take_along_axis(s, first[..., None, None], axis=-2)[..., 0, :]
 
 
 def quadratic_refine(

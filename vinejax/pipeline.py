@@ -8,11 +8,16 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
 from vinejax import grids as _grids
 from vinejax import srp as _srp
+
+#: recordings of up to this many frames run frame by frame inside the jitted call
+#: (cheaper to compile); longer ones vectorized. On one core the loop costs ~50 us a
+#: frame more and compiles ~0.4 s faster, so the break-even is ~8000 frames
+#: (~6 minutes of 44.1 kHz audio at a 2048-sample hop).
+SCAN_FRAMES = 8192
 
 __all__ = ["LocalizationResult", "frame_signal", "default_grid", "localize"]
 
@@ -106,7 +111,10 @@ def localize(
       grid: ``(G, D)`` candidates; default :func:`default_grid`.
       frame, hop: frame length and hop in samples (paper: 2048 and 2048).
       method, band, c, refine: see :func:`vinejax.srp.localize_frames`.
-      batch: frames per jitted call (one compilation serves all batches).
+      batch: frames per jitted call (one compilation serves all batches). Up to
+        :data:`SCAN_FRAMES` frames in all run one after the other inside the call
+        (``batching="scan"`` of :func:`vinejax.srp.make_localizer`: compiles ~0.4 s
+        faster), longer recordings vectorized (~1.5x the throughput).
       search, search_options: ``"coarse-to-fine"`` for large 3D / sphere grids,
         see :func:`vinejax.srp.make_localizer`.
 
@@ -126,6 +134,7 @@ def localize(
     if grid is None:
         grid = default_grid(mics, field)
     frames = frame_signal(x.astype(np.float32, copy=False), frame, hop)
+    n = frames.shape[0]
     loc = _srp.make_localizer(
         mics,
         grid,
@@ -138,8 +147,8 @@ def localize(
         refine=refine,
         search=search,
         search_options=search_options,
+        batching="scan" if n <= SCAN_FRAMES else "vmap",
     )
-    n = frames.shape[0]
     batch = max(1, min(int(batch), n))
     parts = []
     for start in range(0, n, batch):
@@ -147,7 +156,7 @@ def localize(
         pad = batch - chunk.shape[0]
         if pad:  # keep one compiled shape: pad with silent frames, drop them after
             chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), chunk.dtype)])
-        est = loc(jnp.asarray(chunk))
+        est = loc(chunk)  # numpy straight to the jitted call (no jnp.asarray program)
         parts.append(tuple(np.asarray(a)[: batch - pad] for a in est[:5]))
     estimates, _, power, valid, status = (np.concatenate(p) for p in zip(*parts, strict=True))
     reasons = [_srp.STATUS_MESSAGES[int(s)] for s in status]

@@ -437,6 +437,9 @@ def _fast_map(spec, mics, grid, fs, nfft, bins, field, c, interp):
 #: Frames per chunk of the batched real-time path (cache-sized working set).
 _CHUNK = 16
 
+#: how make_localizer runs a batch of frames (see its ``batching`` argument)
+BATCHINGS = ("vmap", "scan")
+
 
 class _WindowTable(NamedTuple):
     """Lag-window operands of the real-time fast path for one geometry.
@@ -491,8 +494,9 @@ def _np_window_table(mics, grid, field, c, pairs, fs, interp, nfft, bins) -> _Wi
         kk = np.arange(k0, k1)
         keep = np.isin(kk, bins).astype(np.float64)[:, None] / bins.size
         ph = 2 * np.pi * np.outer(kk, np.arange(w + 1)) / n_out
-        basis = jnp.asarray(np.stack([np.cos(ph) * keep, np.sin(ph) * keep]), jnp.float32)
-    return _WindowTable(k0, k1, lags, basis, jnp.asarray(idx), jnp.asarray(frac.T.copy()))
+        basis = jax.device_put(np.stack([np.cos(ph) * keep, np.sin(ph) * keep]).astype(np.float32))
+    # device_put, not jnp.asarray: the latter compiles a tiny program per new shape
+    return _WindowTable(k0, k1, lags, basis, jax.device_put(idx), jax.device_put(frac.T.copy()))
 
 
 def _gcc_window(spec, pairs, bins, nfft, interp, table: _WindowTable):
@@ -576,8 +580,11 @@ def _fast_localize_one(
     return _finish_fast(m, grid, status, field, rtable, with_map, batched)
 
 
-def _fast_localize(frames, grid, pairs, bins, n, interp, table, field, rtable, with_map):
-    """Real-time fast path for ``(..., M, N)`` frames (vmap in chunks of :data:`_CHUNK`)."""
+def _fast_localize(
+    frames, grid, pairs, bins, n, interp, table, field, rtable, with_map, batching="vmap"
+):
+    """Real-time fast path for ``(..., M, N)`` frames: vmap in chunks of :data:`_CHUNK`,
+    or (``batching="scan"``) one frame after the other in a loop."""
 
     def one(f, batched=True):
         return _fast_localize_one(
@@ -588,7 +595,9 @@ def _fast_localize(frames, grid, pairs, bins, n, interp, table, field, rtable, w
         return one(frames, batched=False)
     lead = frames.shape[:-2]
     flat = frames.reshape(-1, *frames.shape[-2:])
-    if flat.shape[0] <= _CHUNK:
+    if batching == "scan":
+        out = jax.lax.map(lambda f: one(f, batched=False), flat)
+    elif flat.shape[0] <= _CHUNK:
         out = jax.vmap(one)(flat)
     else:
         out = jax.lax.map(one, flat, batch_size=_CHUNK)
@@ -813,6 +822,7 @@ def make_localizer(
     return_map: bool = False,
     search: str = "exhaustive",
     search_options: dict | None = None,
+    batching: str = "vmap",
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted localizer for a fixed geometry (the real-time path).
 
@@ -833,6 +843,11 @@ def make_localizer(
       fs: sample rate (Hz).
       frame_len: samples per frame ``N`` the localizer will be called with.
       field, method, band, c, interp, refine, return_map: see :func:`localize_frames`.
+      batching: how a batch of frames runs (fast method): ``"vmap"`` vectorizes
+        over frames in chunks (highest throughput: ~85 us/frame on one core for
+        the paper's 5 mics and 3600 points) or ``"scan"`` loops over single frames
+        (~1.5x slower per frame but ~0.4 s faster to compile: the better choice
+        when compilation dominates, e.g. a recording of a few minutes).
 
     Returns:
       ``f(frames (..., M, N)) -> Estimate``. Frames with NaN/inf samples or
@@ -840,6 +855,8 @@ def make_localizer(
     """
     if search not in SEARCHES:
         raise ValueError(f"search must be 'exhaustive' or 'coarse-to-fine', got {search!r}")
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching must be 'vmap' or 'scan', got {batching!r}")
     if search == "coarse-to-fine":
         from vinejax.hierarchical import make_hierarchical_localizer
 
@@ -887,7 +904,7 @@ def make_localizer(
     def run(frames):
         if method == "fast":
             return _fast_localize(
-                frames, grid, pairs, bins, n, interp, table, field, rtable, return_map
+                frames, grid, pairs, bins, n, interp, table, field, rtable, return_map, batching
             )
         status = frame_status(frames)
         spec = spectra(_sanitize(frames).astype(jnp.float32))

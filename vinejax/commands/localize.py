@@ -107,10 +107,12 @@ def _grid(spec: str | None, field: str, mics):
 
 
 def run(args: argparse.Namespace) -> int:
+    from vinejax.cli import CommandError, prefer_fast_compilation
+
+    prefer_fast_compilation()  # one-shot batch job: compile time dominates (before JAX loads)
     import numpy as np
 
     from vinejax import grids, pipeline
-    from vinejax.cli import CommandError
     from vinejax.geometry import load_mics
 
     try:
