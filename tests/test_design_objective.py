@@ -23,13 +23,17 @@ from vinejax.design import (
     PathSpec,
     ScenarioSpec,
     draw_scenarios,
+    far_auto_weights,
     make_objective,
     pair_maps,
     params_to_mics,
+    room_images,
+    room_transfer,
     soft_errors,
     stage_setup,
     synthesize_band,
 )
+from vinejax.grids import azimuth_grid
 from vinejax.simulate import propagation, simulate_spectra
 
 # XLA compile options for test-owned jits: LLVM backend optimisation off and the
@@ -233,3 +237,93 @@ def test_stage_setup_and_bad_input():
     scen = draw_scenarios(spec, 3)
     with pytest.raises(ValueError, match="near-field"):
         make_objective(scen, spec, ObjectiveConfig(near_weight=1.0, far_weight=0.0))
+
+
+def test_objective_takes_a_fresh_draw_and_reverberation(tiny):
+    # one compile: the reverberant tiny objective with the scenario draw as an argument
+    spec, scen, cfg, obj, ps, vg = tiny
+    rcfg = ObjectiveConfig(**TINY, rt60=0.4, reverb_order=1)
+    robj = make_objective(scen, spec, rcfg, chunk=2)
+
+    def f(mics, sc):
+        return robj.fn(mics, 15.0, sc)[0]
+
+    rvg = fast_jit(jax.value_and_grad(f))
+    v0 = jnp.asarray(0.45 + 0.08 * np.sin(np.arange(ps.n_segments) + 1.0), jnp.float32)
+    h0 = jnp.float32(-0.5)
+    mics = params_to_mics(DesignParams(v0, h0), ps)
+    other = draw_scenarios(spec, 3, seed=3, epoch=1)
+    val_a, g = rvg(mics, scen)
+    val_b, _ = rvg(mics, other)
+    assert np.isfinite(float(val_a)) and np.isfinite(float(val_b))
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0
+    assert float(val_a) != float(val_b)  # the fresh draw is used
+    # same-shape check and bad input
+    with pytest.raises(ValueError, match="shapes"):
+        robj.fn(jnp.zeros((3, 2)), 15.0, draw_scenarios(spec, 4, seed=3))
+    far_src = ScenarioSpec(n_near=2, near_distance=(4.0, 4.5), noise="white")
+    with pytest.raises(ValueError, match="outside"):
+        make_objective(draw_scenarios(far_src, 3), far_src, rcfg)
+    with pytest.raises(ValueError, match="rt60"):
+        ObjectiveConfig(rt60=-0.1)
+    with pytest.raises(ValueError, match="room_height"):
+        ObjectiveConfig(rt60=0.3, room_height=5.0)
+    with pytest.raises(ValueError, match="epoch"):
+        draw_scenarios(spec, 3, seed=3, epoch=-1)
+
+
+def test_room_transfer_matches_pyroomacoustics():
+    pytest.importorskip("pyroomacoustics")
+    import pyroomacoustics as pra
+
+    from vinejax.room import RoomScene, room_impulse_responses
+
+    fs, nfft = 16000.0, 8192
+    mics = np.array([[0.0, 0.3], [0.2, -0.1], [-0.3, 0.05]])
+    src = np.array([1.2, 0.4])
+    images = room_images((6.0, 5.0, 3.0), 0.3, height=1.0, max_order=2)
+    assert images.amp.size == 25 and images.amp[0] == 1.0  # order <= 2: 1 + 6 + 18
+    scene = RoomScene((6.0, 5.0, 3.0), 0.3, 1.0, 0.0, (3.0, 2.5))
+    rirs = room_impulse_responses(np.vstack([mics, [[0.0, 0.0]]]), src, fs, scene, max_order=2)
+    h = np.zeros((len(rirs), nfft))
+    for i, r in enumerate(rirs):
+        h[i, : len(r)] = r
+    k = np.arange(160, 1500, 97)  # 310 Hz - 2.9 kHz (pyroomacoustics high-passes below)
+    om = 2 * np.pi * k * fs / nfft
+    m32, s32 = jnp.asarray(mics, jnp.float32), jnp.asarray(src, jnp.float32)
+    mine, ref_pow = room_transfer(m32, s32, images, jnp.asarray(om), 343.0)
+    r0 = float(np.linalg.norm(src))
+    bulk = pra.constants.get("frac_delay_length") // 2 / fs  # the RIRs' common delay
+    ref = np.fft.rfft(h, axis=-1)[:, k] * r0 * np.exp(1j * om * (r0 / 343.0 + bulk))
+    err = np.abs(np.asarray(mine) - ref[:3]) / np.mean(np.abs(ref[:3]))
+    assert err.max() < 0.08, err.max()
+    # order 0 (direct path only) is the anechoic model of the simulator
+    direct, _ = room_transfer(
+        m32, s32, room_images((6.0, 5.0, 3.0), 0.3, height=1.0, max_order=0), jnp.asarray(om), 343.0
+    )
+    tau, gain = propagation(m32, s32, field="near", reference=jnp.zeros(2))
+    anech = np.asarray(gain)[:, None] * np.exp(-1j * om[None] * np.asarray(tau)[:, None])
+    np.testing.assert_allclose(np.asarray(direct), anech, atol=2e-3)
+    assert np.abs(np.asarray(mine) - anech).max() > 0.1  # reflections change the response
+    np.testing.assert_allclose(float(ref_pow), np.mean(np.abs(ref[3]) ** 2), rtol=0.08)
+
+
+def test_far_auto_weights_follow_the_core_auto_band():
+    mics = jnp.asarray([[0.0, 0.0], [0.3, 0.0], [0.55, 0.2], [0.1, 0.62]], jnp.float32)
+    masks, _ = stage_setup(4, (3, 4), None)
+    pairs = srp.pair_indices(4)
+    pw = jnp.asarray(masks[:, pairs[:, 0]] * masks[:, pairs[:, 1]])
+    freqs = jnp.arange(1, 400) * (44100.0 / 2048)
+    w = np.asarray(
+        far_auto_weights(
+            mics, pw, freqs, step_deg=1.0, far_range=2.0, c=343.0, bin_width=44100.0 / 2048
+        )
+    )
+    grid = azimuth_grid(1.0)
+    for t, n in enumerate((3, 4)):
+        fmax = srp.auto_band(grid, np.asarray(mics[:n]), "far", 44100.0, 343.0)[1]
+        cross = float(np.asarray(freqs)[np.argmin(np.abs(w[t] - 0.5))])
+        assert abs(cross - fmax) < 0.03 * fmax + 44100.0 / 2048, (t, cross, fmax)
+    assert w[1].sum() < w[0].sum()  # the wider 4-mic stage gets fewer bins
+    with pytest.raises(ValueError, match="far_band"):
+        ObjectiveConfig(far_band="wide")

@@ -24,6 +24,7 @@ from vinejax.design import (
     params_to_array,
     params_to_mics,
     penalties,
+    perturbed_inits,
     study_from_dict,
 )
 
@@ -105,3 +106,49 @@ def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
     np.testing.assert_allclose(gaps, ps.spacing, atol=1e-6)  # fixed arc spacing
     assert len(res.history["beta"]) == res.steps_run
     assert np.all(np.isfinite(np.asarray(res.history["grad_norm"])))
+
+
+def test_perturbed_starts_and_resampled_scenarios():
+    ps = PathSpec(n_mics=3, lead=0.0, seg_length=0.15, kappa_max=8.0)
+    base = DesignParams(jnp.full((ps.n_segments,), 0.4, jnp.float32), jnp.float32(0.3))
+    starts = perturbed_inits(jax.random.PRNGKey(0), base, ps, 2, scale=0.3)
+    assert len(starts) == 2 and perturbed_inits(jax.random.PRNGKey(0), base, ps, 0) == []
+    for p in starts:
+        assert p.v.shape == base.v.shape and np.all(np.isfinite(np.asarray(p.v)))
+        assert not np.allclose(np.asarray(p.v), np.asarray(base.v))
+        assert float(p.heading) != float(base.heading)
+    with pytest.raises(ValueError, match="scale"):
+        perturbed_inits(jax.random.PRNGKey(0), base, ps, 2, scale=-1.0)
+    # a fresh draw per epoch: scenario_fn is asked for epochs 0, 1 (one step each)
+    spec = ScenarioSpec(
+        n_near=1, near_distance=(0.5, 0.9), snr_db=(10.0, 10.0), noise="white", mic_sigma=0.01
+    )
+    scen = draw_scenarios(spec, 3, seed=5)
+    cfg = ObjectiveConfig(
+        band=(400.0, 2000.0), bin_step=8, near_extent=1.0, near_resolution=0.25, beta_start=10.0
+    )
+    obj = make_objective(scen, spec, cfg, chunk=1)
+    asked = []
+
+    def scenario_fn(epoch):
+        asked.append(epoch)
+        return draw_scenarios(spec, 3, seed=5, epoch=epoch)
+
+    opt = OptimizerConfig(steps=2, lr=0.1, resample_every=1, init=("linear",), n_random=0)
+    with pytest.raises(ValueError, match="scenario_fn"):
+        optimize(obj, ps, starts[:1], ["s"], opt, progress=False)
+    res = optimize(
+        obj,
+        ps,
+        starts[:1],
+        ["s"],
+        opt,
+        progress=False,
+        compiler_options=FAST_COMPILE,
+        scenario_fn=scenario_fn,
+    )
+    assert asked == [0, 1] and res.steps_run == 2
+    assert np.all(np.isfinite(np.asarray(res.history["loss"])))
+    np.testing.assert_array_equal(res.best.v, res.final.v)  # resampling: best = last iterate
+    with pytest.raises(ValueError, match="resample_every"):
+        OptimizerConfig(resample_every=-1)

@@ -196,26 +196,28 @@ def make_crb_objective(scenarios, spec, config, masks, weights):
 
     ``near_weight * mean_s sqrt(tr CRB_p) + far_weight * mean_s sqrt(CRB_phi)``, each
     a stage-weighted mean (m and rad). The bound is taken over one frame with the
-    objective's bins; it is averaged over the same fixed scenarios as the SRP term.
+    objective's bins; it is averaged over the same scenarios as the SRP term
+    (``fn(mics, scenarios=None)``: the built-in draw, or a draw of the same shapes).
     """
     bins = config.bins()
     masks = jnp.asarray(masks)
     wt = jnp.asarray(weights)
     kw = dict(fs=float(config.fs), nfft=int(config.frame_len), c=float(config.c))
 
-    def fn(mics):
+    def fn(mics, scen=None):
+        scen = scenarios if scen is None else scen
         total = 0.0
         if scenarios.n_near and config.near_weight > 0:
             f = jax.vmap(
                 lambda m: jax.vmap(lambda p, r: fim_near(mics, p, r, bins, mask=m, **kw))(
-                    scenarios.near_source, scenarios.near_snr
+                    scen.near_source, scen.near_snr
                 )
             )(masks)  # (T, S, 2, 2)
             total = total + config.near_weight * jnp.sum(wt * jnp.mean(crb_near(f), axis=1))
         if scenarios.n_far and config.far_weight > 0:
             f = jax.vmap(
                 lambda m: jax.vmap(lambda u, r: fim_far(mics, u, r, bins, mask=m, **kw))(
-                    scenarios.far_direction, scenarios.far_snr
+                    scen.far_direction, scen.far_snr
                 )
             )(masks)
             total = total + config.far_weight * jnp.sum(wt * jnp.mean(crb_far(f), axis=1))

@@ -71,7 +71,12 @@ __all__ = [
     "Objective",
     "stage_setup",
     "synthesize_band",
+    "RoomImages",
+    "room_images",
+    "room_transfer",
     "pair_maps",
+    "stage_maps",
+    "far_auto_weights",
     "soft_errors",
     "make_objective",
 ]
@@ -97,6 +102,37 @@ class ObjectiveConfig:
       beta_start, beta_end: inverse temperature of the soft-argmax on the
         normalised map, annealed geometrically over the run.
       crb_weight: weight of the Cramer-Rao regularizer (:mod:`vinejax.design.crb`), 0 = off.
+      far_band: ``"fixed"`` (the far term uses ``band``) or ``"auto"``: each eversion
+        stage's far-field map keeps only the bins below the core localizer's
+        alias-free limit (:func:`vinejax.srp.auto_band`) for that stage's aperture
+        ``d``: ``f_max = min(c / (d * step), c / (4 (d/2)^2 / (2 far_range)))`` with
+        ``step = far_auto_step_deg`` (the evaluation grid), as a smooth (sigmoid, one
+        bin wide) weight, so the design sees that a wider array is evaluated with
+        fewer bins. ``d`` is a smooth maximum of the pair distances (differentiable).
+      far_auto_step_deg: far grid step (degrees) the auto band is computed for.
+      far_range: far-field distance (m) of the auto band's plane-wave limit.
+      far_fmax: highest frequency (Hz) of the far term's bins with ``far_band="auto"``
+        (bins from the first rfft bin up to it, every ``bin_step``-th).
+      far_limit_weight, far_limit_margin: far-field constraint (needs
+        ``far_reference`` mics in :func:`make_objective`): the loss adds
+        ``far_limit_weight * relu(far_full / (far_limit_margin * far_ref_full) - 1)``,
+        where ``far_full`` / ``far_ref_full`` are the full array's soft far-field errors
+        of the design and of the reference (e.g. the circle) on the *same* scenarios,
+        so the design is pushed back only where its far field is worse than the
+        reference's. 0 = off.
+      rt60: reverberation time (s) of a shoebox room for the near-field sources;
+        0 (default) = anechoic. The room response is precomputed as an image-source
+        lattice (:func:`room_images`: images up to ``reverb_order`` reflections,
+        Sabine absorption from :func:`vinejax.room.room_parameters`, needs
+        pyroomacoustics); each frame's source term becomes the sum of the images'
+        delayed ``1/d`` contributions at the true microphones (differentiable in the
+        positions). Only early reflections are modelled (no late tail); far-field
+        plane waves stay anechoic. The SNR refers to the direct + reflected power at
+        the array centroid, as in :mod:`vinejax.room`.
+      room_dim: ``(Lx, Ly, Lz)`` of the room (m). room_height: height of the array
+        plane (m). room_origin: room ``(x, y)`` of the array centroid (default the
+        room centre); the array frame is not rotated.
+      reverb_order: maximum reflection order of the images.
       c: speed of sound (m/s).
     """
 
@@ -116,6 +152,17 @@ class ObjectiveConfig:
     beta_start: float = 8.0
     beta_end: float = 40.0
     crb_weight: float = 0.0
+    far_band: str = "fixed"
+    far_auto_step_deg: float = 1.0
+    far_range: float = 2.0
+    far_fmax: float = 6000.0
+    far_limit_weight: float = 0.0
+    far_limit_margin: float = 1.0
+    rt60: float = 0.0
+    room_dim: tuple[float, float, float] = (6.0, 5.0, 3.0)
+    room_height: float = 1.0
+    room_origin: tuple[float, float] | None = None
+    reverb_order: int = 3
     c: float = _srp.SPEED_OF_SOUND
 
     def __post_init__(self) -> None:
@@ -127,7 +174,7 @@ class ObjectiveConfig:
             or self.bin_step < 1
         ):
             raise ValueError(f"bin_step must be an integer >= 1; got {self.bin_step!r}")
-        for name in ("near_weight", "far_weight", "crb_weight"):
+        for name in ("near_weight", "far_weight", "crb_weight", "far_limit_weight"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite weight >= 0; got {v!r}")
@@ -142,6 +189,39 @@ class ObjectiveConfig:
                 raise ValueError(f"{name} must be a finite inverse temperature > 0; got {v!r}")
         if not (math.isfinite(self.near_resolution) and self.near_resolution > 0):
             raise ValueError(f"near_resolution must be > 0 m; got {self.near_resolution!r}")
+        if self.far_band not in ("fixed", "auto"):
+            raise ValueError(f"far_band must be 'fixed' or 'auto'; got {self.far_band!r}")
+        if not (0 < self.far_auto_step_deg <= 90):
+            raise ValueError(
+                f"far_auto_step_deg must be in (0, 90] degrees; got {self.far_auto_step_deg!r}"
+            )
+        if not (math.isfinite(self.far_range) and self.far_range > 0):
+            raise ValueError(f"far_range must be > 0 m; got {self.far_range!r}")
+        if not (math.isfinite(self.far_fmax) and 0 < self.far_fmax <= self.fs / 2):
+            raise ValueError(
+                f"far_fmax must be in (0, fs/2 = {self.fs / 2}] Hz; got {self.far_fmax!r}"
+            )
+        if not (math.isfinite(self.far_limit_margin) and self.far_limit_margin > 0):
+            raise ValueError(f"far_limit_margin must be > 0; got {self.far_limit_margin!r}")
+        if not (math.isfinite(self.rt60) and self.rt60 >= 0):
+            raise ValueError(f"rt60 must be >= 0 s (0 = anechoic); got {self.rt60!r}")
+        dims = tuple(float(v) for v in self.room_dim)
+        if len(dims) != 3 or not all(math.isfinite(v) and v > 0 for v in dims):
+            raise ValueError(f"room_dim must be three lengths > 0 m; got {self.room_dim!r}")
+        object.__setattr__(self, "room_dim", dims)
+        if not 0 < self.room_height < dims[2]:
+            raise ValueError(
+                f"room_height must be inside the room (0, {dims[2]}) m; got {self.room_height!r}"
+            )
+        if self.room_origin is not None:
+            o = tuple(float(v) for v in self.room_origin)
+            if len(o) != 2 or not (0 < o[0] < dims[0] and 0 < o[1] < dims[1]):
+                raise ValueError(f"room_origin must be an (x, y) inside the room; got {o!r}")
+            object.__setattr__(self, "room_origin", o)
+        if isinstance(self.reverb_order, bool) or int(self.reverb_order) != self.reverb_order:
+            raise ValueError(f"reverb_order must be an integer >= 0; got {self.reverb_order!r}")
+        if self.reverb_order < 0:
+            raise ValueError(f"reverb_order must be an integer >= 0; got {self.reverb_order!r}")
         if not (0 < self.far_step_deg <= 90):
             raise ValueError(f"far_step_deg must be in (0, 90] degrees; got {self.far_step_deg!r}")
         _srp.band_bins(int(self.frame_len), float(self.fs), tuple(self.band))  # validates
@@ -172,7 +252,7 @@ class ObjectiveConfig:
         if unknown:
             raise ValueError(f"unknown objective keys {unknown}; allowed: {sorted(fields)}")
         kw = dict(d)
-        for k in ("band", "near_center", "stages", "stage_weights"):
+        for k in ("band", "near_center", "stages", "stage_weights", "room_dim", "room_origin"):
             if kw.get(k) is not None:
                 kw[k] = tuple(kw[k])
         if isinstance(kw.get("near_extent"), list):
@@ -183,6 +263,14 @@ class ObjectiveConfig:
         """rfft bin indices used: ``(K,)`` int."""
         b = _srp.band_bins(int(self.frame_len), float(self.fs), tuple(self.band))
         return b[:: int(self.bin_step)]
+
+    def far_bins(self) -> np.ndarray:
+        """rfft bin indices of the far term: :meth:`bins`, or with ``far_band="auto"``
+        every ``bin_step``-th bin from 1 up to ``far_fmax``."""
+        if self.far_band == "fixed":
+            return self.bins()
+        b = _srp.band_bins(int(self.frame_len), float(self.fs), (0.0, float(self.far_fmax)))
+        return b[b >= 1][:: int(self.bin_step)]
 
     def near_grid(self) -> np.ndarray:
         """``(G, 2)`` near-field grid of the soft objective (m)."""
@@ -232,6 +320,119 @@ def stage_setup(
     return masks, (w / w.sum()).astype(np.float32)
 
 
+# ----------------------------------------------------------------------------- room
+
+
+class RoomImages(NamedTuple):
+    """Precomputed image-source lattice of a shoebox room (array frame, metres).
+
+    The image ``i`` of a source at array-frame ``p = (x, y, 0)`` sits at
+    ``sign_i * (p + origin) + shift_i - origin`` (``origin``: room position of the
+    array-frame origin, ``(ox, oy, height)``) and carries the amplitude ``amp_i``
+    (the product of its wall reflection coefficients). Image 0 is the direct path.
+
+    Attributes:
+      sign: ``(I, 3)`` +-1. shift: ``(I, 3)`` m. amp: ``(I,)``. origin: ``(3,)`` m.
+      room_dim: ``(3,)`` m.
+    """
+
+    sign: np.ndarray
+    shift: np.ndarray
+    amp: np.ndarray
+    origin: np.ndarray
+    room_dim: np.ndarray
+
+    def positions(self, source: jax.Array) -> jax.Array:
+        """``(I, 3)`` array-frame image positions of a planar source ``(2,)`` (traceable)."""
+        p = jnp.concatenate([jnp.asarray(source, jnp.float32), jnp.zeros(1, jnp.float32)])
+        o = jnp.asarray(self.origin, jnp.float32)
+        return jnp.asarray(self.sign, jnp.float32) * (p + o) + jnp.asarray(self.shift) - o
+
+
+def room_images(
+    room_dim: Sequence[float],
+    rt60: float,
+    *,
+    height: float,
+    origin: Sequence[float] | None = None,
+    max_order: int = 3,
+) -> RoomImages:
+    """Image sources (Allen & Berkley) of a shoebox room up to ``max_order`` reflections.
+
+    The uniform energy absorption comes from Sabine's formula for ``rt60``
+    (:func:`vinejax.room.room_parameters`); each reflection scales the pressure by
+    ``sqrt(1 - absorption)`` (pyroomacoustics' convention).
+
+    Args:
+      room_dim: ``(Lx, Ly, Lz)`` m. rt60: reverberation time (s, > 0).
+      height: z of the array plane (m). origin: room ``(x, y)`` of the array-frame
+        origin (default the room centre). max_order: maximum reflection order.
+    """
+    from vinejax.room import room_parameters
+
+    dims = np.asarray(room_dim, np.float64)
+    if dims.shape != (3,) or np.any(dims <= 0):
+        raise ValueError(f"room_dim must be three lengths > 0 m; got {room_dim!r}")
+    if not rt60 > 0:
+        raise ValueError(f"rt60 must be > 0 s for a reverberant room; got {rt60!r}")
+    absorption, _ = room_parameters(tuple(dims.tolist()), float(rt60))
+    refl = math.sqrt(max(0.0, 1.0 - absorption))
+    o2 = dims[:2] / 2 if origin is None else np.asarray(origin, np.float64)
+    o = np.array([o2[0], o2[1], float(height)])
+    n = int(max_order)
+    signs, shifts, amps = [], [], []
+    rng = range(-n, n + 1)
+    for nx in rng:
+        for ny in rng:
+            for nz in rng:
+                for px in (0, 1):
+                    for py in (0, 1):
+                        for pz in (0, 1):
+                            nn = np.array([nx, ny, nz])
+                            pp = np.array([px, py, pz])
+                            # walls at 0 hit |n - p| times, walls at L hit |n| times
+                            order = int(np.sum(np.abs(nn - pp) + np.abs(nn)))
+                            if order > n:
+                                continue
+                            signs.append(1 - 2 * pp)
+                            shifts.append(2 * nn * dims)
+                            amps.append(refl**order)
+    sign = np.asarray(signs, np.float32)
+    shift = np.asarray(shifts, np.float32)
+    amp = np.asarray(amps, np.float32)
+    first = int(np.flatnonzero((sign == 1).all(1) & (shift == 0).all(1))[0])
+    order_idx = np.r_[first, np.delete(np.arange(amp.size), first)]
+    return RoomImages(sign[order_idx], shift[order_idx], amp[order_idx], o, dims)
+
+
+def room_transfer(
+    true_mics: jax.Array,
+    source: jax.Array,
+    images: RoomImages,
+    omega: jax.Array,
+    c: float,
+) -> tuple[jax.Array, jax.Array]:
+    """Source-to-microphone and source-to-centroid transfer functions of the room.
+
+    ``H_m(k) = sum_i amp_i (R0 / d_mi) exp(-j w_k (d_mi - R0) / c)`` with ``R0`` the
+    direct distance to the array-frame origin (so the direct path alone gives the
+    anechoic model of :func:`vinejax.simulate.propagation`).
+
+    Returns:
+      ``(H (M, K) complex64, reference power () = mean_k |H_origin(k)|^2)``.
+    """
+    img = images.positions(source)  # (I, 3)
+    mic3 = jnp.concatenate([true_mics, jnp.zeros((true_mics.shape[0], 1), true_mics.dtype)], 1)
+    pts = jnp.concatenate([mic3, jnp.zeros((1, 3), mic3.dtype)], 0)  # mics + origin
+    d = jnp.sqrt(jnp.sum((pts[:, None, :] - img[None]) ** 2, axis=-1) + 1e-12)  # (M+1, I)
+    r0 = d[-1, 0]
+    a = jnp.asarray(images.amp) * r0 / d  # (M+1, I)
+    ph = -omega[None, None, :] * ((d - r0) / c)[..., None]  # (M+1, I, K)
+    h = jnp.sum(a[..., None] * jax.lax.complex(jnp.cos(ph), jnp.sin(ph)), axis=1)  # (M+1, K)
+    ref_pow = jnp.mean(jnp.abs(h[-1]) ** 2)
+    return h[:-1].astype(jnp.complex64), ref_pow
+
+
 # ----------------------------------------------------------------------------- synthesis
 
 
@@ -270,6 +471,7 @@ def synthesize_band(
     noise_source_fraction: float,
     sensor_noise_db: float | None,
     c: float,
+    images: RoomImages | None = None,
 ) -> jax.Array:
     """Spectra ``(M, K)`` of one frame at the bins ``freqs`` (see the module docstring).
 
@@ -283,15 +485,23 @@ def synthesize_band(
       noise_source_fraction: their share of the ambient power.
       sensor_noise_db: white self-noise level below the source, or None.
       c: speed of sound.
+      images: optional :class:`RoomImages` (near field only): the source reaches the
+        microphones through the room (:func:`room_transfer`) and the SNR refers to
+        the direct + reflected power at the array centroid.
     """
     n_mics, n_bins = true_mics.shape[0], freqs.shape[0]
     omega = 2.0 * jnp.pi * freqs
     ref = jnp.zeros((2,), jnp.float32)
     var = float(nfft)
     s = _cgauss(jax.random.fold_in(key, 0), (n_bins,), var)
-    tau, gain = propagation(true_mics, source, field=field, reference=ref, c=c)
-    x = gain[:, None] * jnp.exp(-1j * omega[None, :] * tau[:, None]) * s[None, :]
     noise_pow = 10.0 ** (-snr_db / 10.0)
+    if images is not None and field == "near":
+        h, ref_pow = room_transfer(true_mics, source, images, omega, c)
+        x = h * s[None, :]
+        noise_pow = noise_pow * ref_pow
+    else:
+        tau, gain = propagation(true_mics, source, field=field, reference=ref, c=c)
+        x = gain[:, None] * jnp.exp(-1j * omega[None, :] * tau[:, None]) * s[None, :]
     n_q = noise_sources.shape[0]
     frac = float(noise_source_fraction) if n_q else 0.0
     if n_q and noise == "none":
@@ -335,14 +545,80 @@ def pair_maps(
     pairs = _srp.pair_indices(mics.shape[0])
     xt = _srp.phat(spec)
     cross = xt[:, pairs[:, 0], :] * jnp.conj(xt[:, pairs[:, 1], :])  # (S, P, K)
+    cos, sin = _pair_phases(mics, grid, omega, field=field, c=c)
+    k = omega.shape[0]
+    hp = jax.lax.Precision.HIGHEST
+    re = jnp.einsum("spk,pgk->spg", cross.real, cos, precision=hp)
+    im = jnp.einsum("spk,pgk->spg", cross.imag, sin, precision=hp)
+    return (re - im) / k
+
+
+def _pair_phases(mics, grid, omega, *, field, c):
+    """``cos, sin`` of ``w_k tau_p(x_g)``: ``(P, G, K)`` each."""
+    pairs = _srp.pair_indices(mics.shape[0])
     tau = _srp.near_delays(mics, grid, c) if field == "near" else _srp.far_delays(mics, grid, c)
     tdoa = tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]  # (G, P)
     ph = tdoa.T[:, :, None] * omega  # (P, G, K)
-    k = omega.shape[0]
+    return jnp.cos(ph), jnp.sin(ph)
+
+
+def stage_maps(
+    spec: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    omega: jax.Array,
+    pair_weights: jax.Array,
+    bin_weights: jax.Array | None = None,
+    *,
+    field: str,
+    c: float,
+) -> jax.Array:
+    """SRP maps ``(T, S, G)`` of every eversion stage from band spectra ``(S, M, K)``.
+
+    ``pair_weights (T, P)`` selects each stage's pairs; ``bin_weights (T, K)`` (optional)
+    weights each stage's bins (normalised per stage), e.g. the far-field auto band.
+    Without ``bin_weights`` this is ``einsum("tp,spg->tsg", pair_weights, pair_maps(...))``.
+    """
+    if bin_weights is None:
+        rp = pair_maps(spec, mics, grid, omega, field=field, c=c)
+        return jnp.einsum("tp,spg->tsg", pair_weights, rp)
+    pairs = _srp.pair_indices(mics.shape[0])
+    xt = _srp.phat(spec)
+    cross = xt[:, pairs[:, 0], :] * jnp.conj(xt[:, pairs[:, 1], :])  # (S, P, K)
+    cos, sin = _pair_phases(mics, grid, omega, field=field, c=c)
+    bw = bin_weights / jnp.sum(bin_weights, axis=-1, keepdims=True)  # (T, K)
+    w = pair_weights[:, None, :, None] * bw[:, None, None, :]  # (T, 1, P, K)
     hp = jax.lax.Precision.HIGHEST
-    re = jnp.einsum("spk,pgk->spg", cross.real, jnp.cos(ph), precision=hp)
-    im = jnp.einsum("spk,pgk->spg", cross.imag, jnp.sin(ph), precision=hp)
-    return (re - im) / k
+    re = jnp.einsum("tspk,pgk->tsg", w * cross.real[None], cos, precision=hp)
+    im = jnp.einsum("tspk,pgk->tsg", w * cross.imag[None], sin, precision=hp)
+    return re - im
+
+
+def far_auto_weights(
+    mics: jax.Array,
+    pair_weights: jax.Array,
+    freqs: jax.Array,
+    *,
+    step_deg: float,
+    far_range: float,
+    c: float,
+    bin_width: float,
+    sharpness: float = 100.0,
+) -> jax.Array:
+    """Smooth ``(T, K)`` bin weights of the core's far-field auto band per stage.
+
+    ``f_max = min(c / (d step), 2 far_range c / d^2)`` (:func:`vinejax.srp.auto_band`)
+    with ``d`` the stage's aperture, a softmax-weighted (``sharpness`` 1/m) maximum of
+    its pair distances; weight ``sigmoid((f_max - f_k) / bin_width)``.
+    """
+    pairs = _srp.pair_indices(mics.shape[0])
+    dvec = mics[pairs[:, 0]] - mics[pairs[:, 1]]
+    dist = jnp.sqrt(jnp.sum(dvec * dvec, axis=-1) + 1e-12)  # (P,)
+    logits = jnp.where(pair_weights > 0, sharpness * dist[None, :], -jnp.inf)
+    d = jnp.sum(jax.nn.softmax(logits, axis=-1) * dist[None, :], axis=-1)  # (T,)
+    d = jnp.maximum(d, 1e-3)
+    fmax = jnp.minimum(c / (d * math.radians(step_deg)), 2.0 * far_range * c / (d * d))
+    return jax.nn.sigmoid((fmax[:, None] - freqs[None, :]) / bin_width)
 
 
 def soft_errors(
@@ -391,15 +667,31 @@ def soft_errors(
 class Objective(NamedTuple):
     """A compiled-ready objective (see :func:`make_objective`).
 
-    ``fn(mics (M, 2), beta) -> (loss (), aux dict)`` is pure and differentiable;
-    ``aux`` holds ``near`` (m) and ``far`` (rad) stage-weighted soft errors, the
-    per-stage values ``near_stage`` / ``far_stage`` (T,), and ``crb`` when used.
+    ``fn(mics (M, 2), beta, scenarios=None) -> (loss (), aux dict)`` is pure and
+    differentiable; ``scenarios`` (a :class:`ScenarioSet` with the shapes of the one
+    the objective was built with, e.g. a fresh draw per epoch) replaces the built-in
+    draw and may be traced. ``aux`` holds ``near`` (m) and ``far`` (rad)
+    stage-weighted soft errors, the per-stage values ``near_stage`` / ``far_stage``
+    (T,), and ``crb`` when used.
     """
 
     fn: Any
     config: ObjectiveConfig
     masks: np.ndarray
     weights: np.ndarray
+    scenarios: ScenarioSet | None = None
+
+
+def _check_in_room(points: np.ndarray, images: RoomImages) -> None:
+    """Raise ValueError if array-frame points ``(K, 2)`` lie outside the room."""
+    q = np.asarray(points, np.float64).reshape(-1, 2) + images.origin[:2]
+    bad = np.any((q <= 0) | (q >= images.room_dim[:2]), axis=-1)
+    if np.any(bad):
+        raise ValueError(
+            f"{int(bad.sum())} near-field sources lie outside the {images.room_dim.tolist()} m "
+            "room (array centroid at room_origin): use a larger room_dim, move room_origin or "
+            "shorten near_distance"
+        )
 
 
 def make_objective(
@@ -408,15 +700,19 @@ def make_objective(
     config: ObjectiveConfig,
     *,
     chunk: int = 16,
+    far_reference: Any = None,
 ) -> Objective:
     """Build the expected-error objective for arrays of ``scenarios.n_mics`` microphones.
 
     Args:
-      scenarios: fixed draw (common random numbers).
+      scenarios: fixed draw (common random numbers); also fixes the shapes of any
+        draw passed to ``fn`` later.
       spec: the distribution it came from (noise model, ``mic_sigma``).
       config: objective settings.
       chunk: scenarios per block (bounds memory; each block is rematerialised in
         the backward pass).
+      far_reference: ``(M, 2)`` centred reference array (m) of the far-field
+        constraint (``config.far_limit_weight > 0``), in deployment order.
 
     Returns:
       :class:`Objective`; ``jax.jit(obj.fn)`` or ``jax.value_and_grad(obj.fn, has_aux=True)``.
@@ -434,20 +730,46 @@ def make_objective(
     pairs = _srp.pair_indices(n_mics)
     pw = jnp.asarray(masks[:, pairs[:, 0]] * masks[:, pairs[:, 1]])  # (T, P)
     wt = jnp.asarray(weights)
-    bins = config.bins()
-    freqs = jnp.asarray(bins * config.fs / config.frame_len, jnp.float32)
-    omega = 2.0 * jnp.pi * freqs
+    df = float(config.fs) / int(config.frame_len)
+    freqs = jnp.asarray(config.bins() * df, jnp.float32)
+    far_freqs = jnp.asarray(config.far_bins() * df, jnp.float32)
     near_grid = jnp.asarray(config.near_grid())
     far_grid = jnp.asarray(config.far_grid())
     sigma = float(spec.mic_sigma)
     c = float(config.c)
     chunk = max(1, int(chunk))
+    shapes = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), scenarios)
+    images = None
+    if config.rt60 > 0:
+        images = room_images(
+            config.room_dim,
+            config.rt60,
+            height=config.room_height,
+            origin=config.room_origin,
+            max_order=config.reverb_order,
+        )
+        _check_in_room(np.asarray(scenarios.near_source), images)
 
-    def term(mics, mixing, beta, src, snr, keys, err, field, grid):
+    def term(mics, beta, src, snr, keys, err, noise_sources, field, grid, fr):
         n = src.shape[0]
         n_chunks = -(-n // chunk)
         pad = n_chunks * chunk - n
         valid = jnp.concatenate([jnp.ones(n), jnp.zeros(pad)]).reshape(n_chunks, chunk)
+        om = 2.0 * jnp.pi * fr
+        mixing = (
+            diffuse_mixing(mics, fr, dim=spec.diffuse_dim, c=c) if spec.noise == "diffuse" else None
+        )
+        bw = None
+        if field == "far" and config.far_band == "auto":
+            bw = far_auto_weights(
+                mics,
+                pw,
+                fr,
+                step_deg=float(config.far_auto_step_deg),
+                far_range=float(config.far_range),
+                c=c,
+                bin_width=df * int(config.bin_step),
+            )
 
         def padded(a):
             return jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]).reshape(
@@ -463,20 +785,20 @@ def make_objective(
                     mics + sigma * e1,
                     s1,
                     r1,
-                    freqs,
+                    fr,
                     nfft=int(config.frame_len),
                     field=field,
                     noise=spec.noise,
                     mixing=mixing,
-                    noise_sources=scenarios.noise_sources,
+                    noise_sources=noise_sources,
                     noise_source_fraction=spec.noise_source_fraction,
                     sensor_noise_db=spec.sensor_noise_db,
                     c=c,
+                    images=images if field == "near" else None,
                 )
 
             x = jax.vmap(one)(s, r, k, e)  # (C, M, K)
-            rp = pair_maps(x, mics, grid, omega, field=field, c=c)  # (C, P, G)
-            maps = jnp.einsum("tp,cpg->tcg", pw, rp)  # (T, C, G)
+            maps = stage_maps(x, mics, grid, om, pw, bw, field=field, c=c)  # (T, C, G)
             err_ = soft_errors(
                 maps, grid, s[None], beta, form=config.form, directions=(field == "far")
             )  # (T, C)
@@ -487,32 +809,56 @@ def make_objective(
         return total / n  # (T,)
 
     use_near = scenarios.n_near > 0 and config.near_weight > 0
-    use_far = scenarios.n_far > 0 and config.far_weight > 0
+    use_far = scenarios.n_far > 0 and (config.far_weight > 0 or config.far_limit_weight > 0)
+    ref_mics = None
+    if config.far_limit_weight > 0:
+        if far_reference is None:
+            raise ValueError(
+                "far_limit_weight > 0 needs far_reference: the (M, 2) reference array (e.g. "
+                "the circle preset) whose far-field error the design must not exceed"
+            )
+        ref_mics = jnp.asarray(far_reference, jnp.float32)
+        if ref_mics.shape != (n_mics, 2):
+            raise ValueError(
+                f"far_reference must have shape ({n_mics}, 2); got {tuple(ref_mics.shape)}"
+            )
+        if scenarios.n_far == 0:
+            raise ValueError("far_limit_weight > 0 needs far-field scenarios (n_far > 0)")
+    full = int(np.argmax(masks.sum(1)))  # the stage with the most microphones
     crb_fn = None
     if config.crb_weight > 0:
         from .crb import make_crb_objective
 
         crb_fn = make_crb_objective(scenarios, spec, config, masks, weights)
 
-    def fn(mics, beta):
+    def fn(mics, beta, scen=None):
+        if scen is None:
+            scen = scenarios
+        elif not isinstance(scen, ScenarioSet):
+            raise ValueError(f"scenarios must be a ScenarioSet; got {type(scen).__name__}")
+        else:
+            got = jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), scen)
+            if got != shapes:
+                raise ValueError(
+                    "scenarios passed to the objective must have the shapes of the draw it "
+                    f"was built with (same n_near, n_far, n_mics, noise sources); got {got}, "
+                    f"expected {shapes}"
+                )
         mics = jnp.asarray(mics, jnp.float32)
-        mixing = (
-            diffuse_mixing(mics, freqs, dim=spec.diffuse_dim, c=c)
-            if spec.noise == "diffuse"
-            else None
-        )
         zero = jnp.zeros(masks.shape[0])
+        ns = scen.noise_sources
         near_t = (
             term(
                 mics,
-                mixing,
                 beta,
-                scenarios.near_source,
-                scenarios.near_snr,
-                scenarios.near_keys,
-                scenarios.near_mic_err,
+                scen.near_source,
+                scen.near_snr,
+                scen.near_keys,
+                scen.near_mic_err,
+                ns,
                 "near",
                 near_grid,
+                freqs,
             )
             if use_near
             else zero
@@ -520,14 +866,15 @@ def make_objective(
         far_t = (
             term(
                 mics,
-                mixing,
                 beta,
-                scenarios.far_direction,
-                scenarios.far_snr,
-                scenarios.far_keys,
-                scenarios.far_mic_err,
+                scen.far_direction,
+                scen.far_snr,
+                scen.far_keys,
+                scen.far_mic_err,
+                ns,
                 "far",
                 far_grid,
+                far_freqs,
             )
             if use_far
             else zero
@@ -536,10 +883,29 @@ def make_objective(
         far = jnp.sum(wt * far_t)
         loss = config.near_weight * near + config.far_weight * far
         aux = {"near": near, "far": far, "near_stage": near_t, "far_stage": far_t}
+        if ref_mics is not None:
+            ref_t = jax.lax.stop_gradient(
+                term(
+                    ref_mics,
+                    beta,
+                    scen.far_direction,
+                    scen.far_snr,
+                    scen.far_keys,
+                    scen.far_mic_err,
+                    ns,
+                    "far",
+                    far_grid,
+                    far_freqs,
+                )
+            )
+            ratio = far_t[full] / (config.far_limit_margin * ref_t[full])
+            aux["far_ref_full"] = ref_t[full]
+            aux["far_excess"] = jax.nn.relu(ratio - 1.0)
+            loss = loss + config.far_limit_weight * aux["far_excess"]
         if crb_fn is not None:
-            crb = crb_fn(mics)
+            crb = crb_fn(mics, scen)
             aux["crb"] = crb
             loss = loss + config.crb_weight * crb
         return loss, aux
 
-    return Objective(fn, config, masks, weights)
+    return Objective(fn, config, masks, weights, scenarios)

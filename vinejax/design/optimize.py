@@ -51,6 +51,7 @@ __all__ = [
     "penalties",
     "init_from_preset",
     "random_inits",
+    "perturbed_inits",
     "stack_params",
     "optimize",
 ]
@@ -288,6 +289,48 @@ def random_inits(key: jax.Array, spec: PathSpec, n: int, scale: float = 0.5) -> 
     return out
 
 
+def _smooth_profile(key: jax.Array, n_seg: int) -> np.ndarray:
+    """A random smooth ``(n_seg,)`` profile: low-order Fourier series, O(1) amplitude."""
+    s = (np.arange(n_seg) + 0.5) / n_seg
+    a = np.asarray(jax.random.normal(key, (4,)))
+    b = np.asarray(jax.random.normal(jax.random.fold_in(key, 1), (4,)))
+    return (
+        sum(
+            a[j] * np.cos(2 * np.pi * (j + 1) * s) + b[j] * np.sin(2 * np.pi * (j + 1) * s)
+            for j in range(4)
+        )
+        / 2.0
+    )
+
+
+def perturbed_inits(
+    key: jax.Array,
+    base: DesignParams,
+    spec: PathSpec,
+    n: int,
+    scale: float = 0.3,
+    heading_deg: float = 10.0,
+) -> list[DesignParams]:
+    """``n`` copies of ``base`` with a smooth random curvature perturbation.
+
+    ``v + scale * profile`` (``kappa = kappa_max tanh v`` stays within the limit) and
+    the heading moved by ``N(0, heading_deg^2)`` degrees.
+    """
+    if int(n) != n or n < 0:
+        raise ValueError(f"n must be an integer >= 0; got {n!r}")
+    if not (math.isfinite(scale) and scale >= 0):
+        raise ValueError(f"scale must be >= 0; got {scale!r}")
+    v0 = np.asarray(base.v, np.float64)
+    h0 = float(base.heading)
+    out = []
+    for i in range(int(n)):
+        k = jax.random.fold_in(key, i)
+        v = np.clip(v0 + scale * _smooth_profile(k, v0.size), -3.0, 3.0)
+        dh = math.radians(heading_deg) * float(jax.random.normal(jax.random.fold_in(k, 7), ()))
+        out.append(DesignParams(jnp.asarray(v, jnp.float32), jnp.asarray(h0 + dh, jnp.float32)))
+    return out
+
+
 def stack_params(params: Sequence[DesignParams]) -> DesignParams:
     """Stack R parameter sets into one batched pytree (leading axis R)."""
     if not params:
@@ -305,6 +348,13 @@ class OptimizerConfig:
       anneal_frac: fraction of the steps over which beta goes from start to end.
       patience: stop when no restart improved (relative ``tol``) for this many steps
         after annealing. init: presets to start from. n_random: extra random starts.
+      n_perturbed: extra starts per preset in ``init``: the preset with a smooth
+        random curvature perturbation of size ``perturb_scale`` (in ``v``, see
+        :func:`perturbed_inits`).
+      resample_every: draw fresh training scenarios every this many steps (an
+        epoch; common random numbers within an epoch and across restarts); 0 keeps
+        one draw for the whole run. With resampling, losses of different epochs are
+        not comparable, so ``best`` is the last iterate and patience is off.
       seed: random-start seed.
     """
 
@@ -317,6 +367,9 @@ class OptimizerConfig:
     tol: float = 1e-3
     init: tuple[str, ...] = ("linear", "circle-arc", "sinusoid", "semicircle")
     n_random: int = 2
+    n_perturbed: int = 0
+    perturb_scale: float = 0.3
+    resample_every: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -329,6 +382,12 @@ class OptimizerConfig:
         if not 0 <= self.anneal_frac <= 1:
             raise ValueError(f"anneal_frac must be in [0, 1]; got {self.anneal_frac!r}")
         object.__setattr__(self, "init", tuple(self.init))
+        for name in ("n_random", "n_perturbed", "resample_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 0:
+                raise ValueError(f"{name} must be an integer >= 0; got {v!r}")
+        if not (math.isfinite(self.perturb_scale) and self.perturb_scale >= 0):
+            raise ValueError(f"perturb_scale must be >= 0; got {self.perturb_scale!r}")
         if not self.init and self.n_random < 1:
             raise ValueError("no starts: give init presets or n_random >= 1")
 
@@ -374,6 +433,7 @@ def optimize(
     progress: bool = True,
     callback: Callable[[int, dict], None] | None = None,
     compiler_options: dict[str, Any] | None = None,
+    scenario_fn: Callable[[int], Any] | None = None,
 ) -> OptResult:
     """Run the vmapped multi-start optimisation (see the module docstring).
 
@@ -389,6 +449,8 @@ def optimize(
         "xla_cpu_use_fusion_emitters": False}`` compiles 3-4x faster (slower code),
         which pays off for tiny problems (tests, smoke runs) where compilation
         dominates; None (default) = XLA's defaults.
+      scenario_fn: ``epoch -> ScenarioSet`` with the shapes of the objective's draw;
+        required when ``config.resample_every > 0`` (epoch 0 starts the run).
     """
     params = stack_params(list(inits))
     n_r = params.v.shape[0]
@@ -399,6 +461,13 @@ def optimize(
             f"init parameters have {params.v.shape[1]} segments, the spec {spec.n_segments}"
         )
     steps = int(config.steps)
+    resample = int(config.resample_every)
+    if resample and scenario_fn is None:
+        raise ValueError(
+            "config.resample_every > 0 needs scenario_fn (epoch -> ScenarioSet) to draw "
+            "the training scenarios of each epoch"
+        )
+    scen = objective.scenarios
     sched = optax.cosine_decay_schedule(config.lr, steps, alpha=config.lr_final_frac)
     tx = optax.chain(optax.clip_by_global_norm(config.clip), optax.adam(sched))
     state = jax.vmap(tx.init)(params)
@@ -409,17 +478,17 @@ def optimize(
         t = min(1.0, i / n_anneal)
         return b0 * (b1 / b0) ** t
 
-    def total(p, beta):
+    def total(p, beta, sc):
         mics = params_to_mics(p, spec)
-        loss, aux = objective.fn(mics, beta)
+        loss, aux = objective.fn(mics, beta, sc)
         pen = penalties(p, spec)
         return loss + _penalty_total(pen, spec), (loss, aux, pen)
 
     @functools.partial(jax.jit, compiler_options=compiler_options)
-    def step(p, st, beta):
+    def step(p, st, beta, sc):
         (val, (loss, aux, pen)), g = jax.vmap(
-            jax.value_and_grad(total, has_aux=True), in_axes=(0, None)
-        )(p, beta)
+            jax.value_and_grad(total, has_aux=True), in_axes=(0, None, None)
+        )(p, beta, sc)
         gnorm = jax.vmap(optax.tree.norm)(g)
         upd, st = jax.vmap(tx.update)(g, st, p)
         p = optax.apply_updates(p, upd)
@@ -454,8 +523,10 @@ def optimize(
     i = 0
     for i in range(steps):
         beta = beta_at(i)
+        if resample and i % resample == 0:
+            scen = scenario_fn(i // resample)
         prev = jax.tree_util.tree_map(np.asarray, params)
-        params, state, val, loss, aux, pen, gnorm = step(params, state, jnp.float32(beta))
+        params, state, val, loss, aux, pen, gnorm = step(params, state, jnp.float32(beta), scen)
         val = np.asarray(val)
         rec = {
             "loss": val.tolist(),
@@ -470,11 +541,13 @@ def optimize(
             "lr": float(sched(i)),
             "time_s": time.perf_counter() - t0,
         }
+        if "far_excess" in aux:
+            rec["far_excess"] = np.asarray(aux["far_excess"]).tolist()
         for k, v in rec.items():
-            hist[k].append(v)
+            hist.setdefault(k, []).append(v)
         if not np.all(np.isfinite(val)):
             raise FloatingPointError(f"non-finite loss at step {i}: {val.tolist()}")
-        if i >= n_anneal:  # values are comparable only at the final temperature
+        if i >= n_anneal and not resample:  # comparable only at the final temperature
             # `val` is the loss of `prev` (the parameters before this update)
             better = val < best_loss * (1 - config.tol)
             if np.any(better):
@@ -499,7 +572,7 @@ def optimize(
         bar.close()
     final = jax.tree_util.tree_map(np.asarray, params)
     never = ~np.isfinite(best_loss)
-    if np.any(never):  # annealing never finished: fall back to the last iterate
+    if np.any(never):  # annealing never finished (or resampling): the last iterate
         best = jax.tree_util.tree_map(
             lambda b, q: np.where(never.reshape(-1, *([1] * (q.ndim - 1))), q, b), best, final
         )

@@ -196,7 +196,9 @@ class ScenarioSet(NamedTuple):
         )
 
 
-def draw_scenarios(spec: ScenarioSpec, n_mics: int, seed: int = 0) -> ScenarioSet:
+def draw_scenarios(
+    spec: ScenarioSpec, n_mics: int, seed: int = 0, epoch: int | None = None
+) -> ScenarioSet:
     """Draw a fixed scenario set (common random numbers for a whole design run).
 
     Args:
@@ -204,6 +206,9 @@ def draw_scenarios(spec: ScenarioSpec, n_mics: int, seed: int = 0) -> ScenarioSe
       n_mics: microphones of the (full) arrays the set will be used with (sets the
         shape of the position-error draws).
       seed: integer seed; a different seed gives an independent (held-out) set.
+      epoch: optional epoch index: ``(seed, epoch)`` gives another independent draw
+        of the same shapes (training scenarios resampled per epoch); None is the
+        plain ``seed`` draw. Draws with an epoch never coincide with plain draws.
 
     Returns:
       :class:`ScenarioSet`.
@@ -213,7 +218,12 @@ def draw_scenarios(spec: ScenarioSpec, n_mics: int, seed: int = 0) -> ScenarioSe
     if isinstance(n_mics, bool) or int(n_mics) != n_mics or n_mics < 2:
         raise ValueError(f"n_mics must be an integer >= 2; got {n_mics!r}")
     n_mics = int(n_mics)
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5EED]))
+    entropy = [int(seed), 0x5EED]
+    if epoch is not None:
+        if isinstance(epoch, bool) or int(epoch) != epoch or epoch < 0:
+            raise ValueError(f"epoch must be an integer >= 0 or None; got {epoch!r}")
+        entropy += [0xE90C, int(epoch)]
+    rng = np.random.default_rng(np.random.SeedSequence(entropy))
     sn, sf = spec.n_near, spec.n_far
     r = rng.uniform(*spec.near_distance, size=sn)
     az = np.deg2rad(rng.uniform(*spec.near_azimuth_deg, size=sn))

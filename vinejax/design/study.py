@@ -46,6 +46,7 @@ from .optimize import (
     params_to_array,
     params_to_mics,
     params_to_path,
+    perturbed_inits,
     random_inits,
 )
 from .scenarios import ScenarioSpec, draw_scenarios
@@ -79,6 +80,7 @@ class Study:
     n_val_far: int
     presets: tuple[str, ...]
     raw: dict
+    select_far_reference: str | None = None
 
 
 def study_from_dict(d: dict[str, Any]) -> Study:
@@ -110,6 +112,17 @@ def study_from_dict(d: dict[str, Any]) -> Study:
     n_val_near = int(ev.pop("n_val_near", min(n_eval_near, 128)))
     n_val_far = int(ev.pop("n_val_far", min(n_eval_far, 64)))
     presets = tuple(ev.pop("presets", PAPER_PRESETS + EXTRA_PRESETS))
+    far_ref = ev.pop("select_far_reference", None)
+    if far_ref is not None:
+        if far_ref not in _geo.PRESETS:
+            raise ValueError(
+                f"evaluation.select_far_reference must be a preset name "
+                f"({sorted(_geo.PRESETS)}); got {far_ref!r}"
+            )
+        if not scen.n_far:
+            raise ValueError(
+                "evaluation.select_far_reference needs far-field scenarios (scenarios.n_far > 0)"
+            )
     missing = [p for p in PAPER_PRESETS if p not in presets]
     if missing:
         raise ValueError(f"evaluation.presets must include the paper presets; missing {missing}")
@@ -117,6 +130,11 @@ def study_from_dict(d: dict[str, Any]) -> Study:
         raise ValueError(
             f"evaluation.seed ({eval_seed}) must differ from the training seed ({seed}) and the "
             f"validation seed ({seed + 1}): the evaluation must be held out"
+        )
+    if obj.far_limit_weight > 0 and far_ref is None:
+        raise ValueError(
+            "objective.far_limit_weight > 0 needs evaluation.select_far_reference (the preset "
+            "whose far-field error the design must not exceed, e.g. 'circle')"
         )
     if "stages" not in ev and obj.stages is not None:
         ev["stages"] = list(obj.stages)
@@ -141,6 +159,7 @@ def study_from_dict(d: dict[str, Any]) -> Study:
         n_val_far=n_val_far,
         presets=presets,
         raw=d,
+        select_far_reference=far_ref,
     )
 
 
@@ -215,19 +234,47 @@ def run_study(
     m = ps.n_mics
     # --- starts (infeasible presets raise here, before any heavy work)
     inits, labels = [], []
+    presets0 = {}
     for name in opt_cfg.init:
-        inits.append(init_from_preset(name, ps))
+        presets0[name] = init_from_preset(name, ps)
+        inits.append(presets0[name])
         labels.append(name)
+    pkey = jax.random.PRNGKey(opt_cfg.seed + 7919)
+    for j, name in enumerate(opt_cfg.init):
+        inits += perturbed_inits(
+            jax.random.fold_in(pkey, j),
+            presets0[name],
+            ps,
+            opt_cfg.n_perturbed,
+            opt_cfg.perturb_scale,
+        )
+        labels += [f"{name}~{i}" for i in range(opt_cfg.n_perturbed)]
     inits += random_inits(jax.random.PRNGKey(opt_cfg.seed), ps, opt_cfg.n_random)
     labels += [f"random{i}" for i in range(opt_cfg.n_random)]
-    # --- objective on the training draw (common random numbers)
+    # --- objective on the training draw (common random numbers, optionally per epoch)
     train = draw_scenarios(spec, m, study.seed)
-    obj = make_objective(train, spec, study.objective)
+    far_ref_mics = None
+    if study.objective.far_limit_weight > 0:
+        far_ref_mics = _ordered(
+            _geo.preset(
+                study.select_far_reference, n_mics=m, spacing=ps.spacing, placement=ps.placement
+            )
+        )
+    obj = make_objective(train, spec, study.objective, far_reference=far_ref_mics)
     log(
-        f"[{study.name}] {len(inits)} starts, {spec.n_near} near + {spec.n_far} far scenarios/step,"
-        f" {obj.config.bins().size} bins, stages {[int(x) for x in obj.masks.sum(1)]}"
+        f"[{study.name}] {len(inits)} starts, {spec.n_near} near + {spec.n_far} far scenarios/step"
+        + (f" (fresh every {opt_cfg.resample_every} steps)" if opt_cfg.resample_every else "")
+        + f", {obj.config.bins().size} bins, stages {[int(x) for x in obj.masks.sum(1)]}"
     )
-    res = optimize(obj, ps, inits, labels, opt_cfg, progress=progress)
+    res = optimize(
+        obj,
+        ps,
+        inits,
+        labels,
+        opt_cfg,
+        progress=progress,
+        scenario_fn=lambda e: draw_scenarios(spec, m, study.seed, epoch=e),
+    )
     t_opt = time.perf_counter() - t_start
     # --- select the restart by hard-argmax error on a validation draw
     val_spec = dataclasses.replace(
@@ -236,10 +283,13 @@ def run_study(
         n_far=study.n_val_far if spec.n_far else 0,
     )
     val = draw_scenarios(val_spec, m, study.seed + 1)
-    cand = {}
+    # candidates: the unmodified preset starts and every restart's best / last iterate
+    cand = {f"{name}/start": p for name, p in presets0.items() if _feasible(p, ps)}
     for r, lab in enumerate(labels):
         for kind, params in (("best", res.best), ("final", res.final)):
             p = DesignParams(params.v[r], params.heading[r])
+            if kind == "best" and np.array_equal(res.best.v[r], res.final.v[r]):
+                continue  # same iterate as "final" (e.g. resampled scenarios)
             if not _feasible(p, ps):
                 continue  # infeasible iterate (self-intersection or workspace)
             cand[f"{lab}/{kind}"] = p
@@ -249,15 +299,53 @@ def run_study(
             "raise clearance_weight/workspace_weight, loosen the constraints or add starts"
         )
     names = list(cand)
-    val_res = evaluate(
-        {n: np.asarray(params_to_mics(cand[n], ps)) for n in names},
-        val,
-        val_spec,
-        study.evaluation,
-    )
+    val_geos = {n: np.asarray(params_to_mics(cand[n], ps)) for n in names}
+    far_ref = study.select_far_reference
+    if far_ref is not None:
+        val_geos[f"ref:{far_ref}"] = _ordered(
+            _geo.preset(far_ref, n_mics=m, spacing=ps.spacing, placement=ps.placement)
+        )
+    val_res = evaluate(val_geos, val, val_spec, study.evaluation)
     w_val = _stage_weights(study, val_res.stages)
-    metric = _weighted_metric(val_res, w_val, study.objective)
-    pick = names[int(np.argmin(metric))]
+    metric = _weighted_metric(val_res, w_val, study.objective)[: len(names)]
+    ok = np.ones(len(names), bool)
+    far_limit = None
+    if far_ref is not None:  # multi-objective: the far field must be no worse than the reference
+        far_full = val_res.far_error[:, -1].mean(-1)
+        far_limit = float(far_full[-1])
+        ok = far_full[: len(names)] <= far_limit
+        if not np.any(ok):
+            log(
+                f"[{study.name}] no candidate's validation far-field error is within "
+                f"{far_ref}'s ({far_limit:.3f} deg); selecting on the metric alone"
+            )
+            ok[:] = True
+    masked = np.where(ok, metric, np.inf)
+    pick = names[int(np.argmin(masked))]
+    selection = {
+        "validation_seed": study.seed + 1,
+        "n_near": val_spec.n_near,
+        "n_far": val_spec.n_far,
+        "far_reference": far_ref,
+        "far_limit_deg": far_limit,
+        "candidates": {
+            n: {
+                "metric": float(metric[i]),
+                "feasible_far": bool(ok[i]),
+                **(
+                    {"far_full_deg": float(val_res.far_error[i, -1].mean())}
+                    if val_res.far_error.shape[-1]
+                    else {}
+                ),
+                **(
+                    {"near_full": float(val_res.near_error[i, -1].mean())}
+                    if val_res.near_error.shape[-1]
+                    else {}
+                ),
+            }
+            for i, n in enumerate(names)
+        },
+    }
     best = cand[pick]
     array = params_to_array(best, ps, name=f"optimized-{study.name}")
     checks = _geo.check_constraints(
@@ -275,7 +363,7 @@ def run_study(
         )
         _geo.check_workspace(base, ps.bounds[0], ps.bounds[1], margin=0.5 * ps.diameter)
     log(
-        f"[{study.name}] picked {pick} (validation metric {metric.min():.4f}); "
+        f"[{study.name}] picked {pick} (validation metric {masked.min():.4f}); "
         f"optimisation {t_opt:.1f} s, {res.steps_run} steps"
     )
     # --- held-out evaluation against the presets
@@ -301,6 +389,7 @@ def run_study(
         study, ev, w_ev, res, pick, checks, t_opt, t_eval, time.perf_counter() - t_start
     )
     summary["skipped_presets"] = skipped
+    summary["selection"] = selection
     if out_dir is not None:
         _write_outputs(Path(out_dir), study, array, res, ev, summary, held, ev_spec)
         summary["total_s_with_outputs"] = time.perf_counter() - t_start
