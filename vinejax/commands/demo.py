@@ -21,11 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vinejax.cli import CommandError
+    from vinejax.cli import CommandError, prefer_fast_compilation
 
     if args.frames < 1:
         raise CommandError("--frames must be at least 1")
     t0 = time.perf_counter()
+    prefer_fast_compilation()  # a few frames: compiling dominates the run
     import jax
     import matplotlib
 
