@@ -35,8 +35,9 @@ with the thread flags set before numpy/JAX are imported:
 * ``2 cores``: batched throughput (frames/s) of vinejax fast/exact and numpy;
 * ``vinejax localize``: a generated 60 s, 5-channel, 44.1 kHz WAV run through
   ``vinejax localize rec.wav --mics mics.json --json > /dev/null`` in a fresh
-  process on one core, wall time end to end (start-up, imports, compilation
-  included), cold and with JAX's persistent compilation cache warm.
+  process, wall time end to end (start-up, imports, compilation included): cold
+  (no compilation cache) on the machine's 2 cores and pinned to one, and with
+  JAX's persistent compilation cache warm.
 
 Times: wall clock per call (``min`` and median), and process CPU time per frame
 (robust on a loaded machine, where wall clock includes time the process waits for
@@ -443,27 +444,33 @@ def _cli_rows(runs: int) -> dict:
     with tempfile.TemporaryDirectory() as td:
         wav, mj = _make_recording(Path(td))
         cmd = base + ["localize", str(wav), "--mics", str(mj), "--json"]
-        env = _env("0")
-        env.pop("XLA_FLAGS")  # the CLI as a user runs it: JAX defaults
+        env = dict(os.environ)  # the CLI as a user runs it: JAX defaults
+        for k in ("XLA_FLAGS", "VINEJAX_FAST_COMPILE"):
+            env.pop(k, None)
         results = {}
-        for label, extra in (
-            ("cold", {}),
-            ("warm compilation cache", {"JAX_COMPILATION_CACHE_DIR": str(Path(td) / "cache")}),
+        two = ",".join(str(c) for c in sorted(os.sched_getaffinity(0))[:2])
+        cache = {"JAX_COMPILATION_CACHE_DIR": str(Path(td) / "cache")}
+        for label, cores, extra in (
+            # cold: no compilation cache at all (the CLI's own one is turned off)
+            ("cold, 2 cores", two, {"VINEJAX_COMPILATION_CACHE": "0"}),
+            ("cold, 1 core", "0", {"VINEJAX_COMPILATION_CACHE": "0"}),
+            ("warm compilation cache, 2 cores", two, cache),
         ):
             e = dict(env, **extra)
-            if extra:
+            pin = ["taskset", "-c", cores]
+            if extra is cache:
                 e["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
                 e["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
                 with open(os.devnull, "w") as devnull:  # populate the cache
-                    subprocess.run(["taskset", "-c", "0", *cmd], stdout=devnull, env=e, check=True)
+                    subprocess.run(pin + cmd, stdout=devnull, env=e, check=True)
             times = []
             for _ in range(runs):
                 t0 = time.perf_counter()
                 with open(os.devnull, "w") as devnull:
-                    subprocess.run(["taskset", "-c", "0", *cmd], stdout=devnull, env=e, check=True)
+                    subprocess.run(pin + cmd, stdout=devnull, env=e, check=True)
                 times.append(time.perf_counter() - t0)
-            results[label] = {"wall_s": times, "min_s": min(times)}
-            print(f"  vinejax localize 60 s WAV, 1 core, {label}: min {min(times):.2f} s  {times}")
+            results[label] = {"wall_s": times, "min_s": min(times), "load": list(os.getloadavg())}
+            print(f"  vinejax localize 60 s WAV, {label}: min {min(times):.2f} s  {times}")
         # where the time goes: importing jax alone, on the same core
         t = []
         for _ in range(runs):
