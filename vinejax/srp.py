@@ -247,8 +247,13 @@ def near_delays(mics: jax.Array, points: jax.Array, c: float = SPEED_OF_SOUND) -
       ``(G, M)`` delays ``||x_g - r_m|| / c`` in seconds (differentiable, also
       where a candidate coincides with a microphone).
     """
-    diff = points[:, None, :] - mics[None, :, :]
-    return jnp.sqrt(jnp.sum(diff * diff, axis=-1) + 1e-12) / c
+    # one coordinate at a time: XLA:CPU runs this 10-30x faster than a (G, M, D)
+    # difference reduced over its short last axis (same values, same gradients)
+    sq = None
+    for d in range(points.shape[-1]):
+        t = points[:, d, None] - mics[None, :, d]
+        sq = t * t if sq is None else sq + t * t
+    return jnp.sqrt(sq + 1e-12) / c
 
 
 def far_delays(mics: jax.Array, directions: jax.Array, c: float = SPEED_OF_SOUND) -> jax.Array:
