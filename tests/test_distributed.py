@@ -1,16 +1,18 @@
 """Sharded evaluation (vinejax.distributed) on forced CPU devices == single-device run.
 
 XLA's device count is fixed when JAX starts, and this pytest process has JAX
-imported already, so the sharded runs happen in a subprocess started with
-``XLA_FLAGS=--xla_force_host_platform_device_count=N``: N = 4 on machines with
-at least 4 cores, else 2. (On a 2-core VM, XLA:CPU 0.10 hangs running the
-evaluation program on 4 forced devices -- 3 work -- so 4 needs 4 cores.)
+imported already, so the sharded runs happen in one subprocess started with
+``XLA_FLAGS=--xla_force_host_platform_device_count=4``; it evaluates on meshes
+of 1, 2 and 4 of those devices (geometry axis, scenario axis, both) and
+compares each result with the plain single-device call, bit for bit.
 
-The sharded ``evaluate_arrays`` equality tests are opt-in
-(``VINEJAX_SHARDED_EVAL=1``): on the 2-core development VM the XLA:CPU runtime
-(jax 0.10) intermittently hangs executing that program on several forced host
-devices (also with 2), so by default only the design-restart sharding and the
-helpers run.
+History: with jax 0.10.2 this program used to deadlock on a 2-core machine
+with 2 or more forced devices. jaxlib's CPU ``eigh`` kernel (used by the
+diffuse-noise synthesis) splits large batches into tasks on XLA's intra-op
+thread pool (2 threads here) and blocks its own pool thread until they finish;
+two devices running it at once left no thread to run the tasks.
+``vinejax.simulate`` now calls ``eigh`` in groups below jaxlib's parallel
+threshold (bitwise the same results), and these tests run by default.
 """
 
 from __future__ import annotations
@@ -28,51 +30,57 @@ import pytest
 from vinejax import distributed as D
 
 ROOT = Path(__file__).resolve().parents[1]
-NDEV = 4 if (os.cpu_count() or 1) >= 4 else 2
+NDEV = 4
 
 CHILD = textwrap.dedent(
     """
-    import json
+    import faulthandler, json, sys
+    faulthandler.dump_traceback_later(240, exit=True)  # a hang fails loudly, with stacks
     import jax, jax.numpy as jnp, numpy as np, optax
-    from vinejax import distributed as D, geometry, peaks
+    from vinejax import distributed as D, geometry
     from vinejax.design import (EvalConfig, ScenarioSpec, as_mics_batch, draw_scenarios,
-                                evaluate_arrays)
-    from vinejax.design.evaluate import band_mask
+                                evaluate, evaluate_arrays)
+    from vinejax.design.evaluate import _evaluate_arrays_with, field_inputs
 
-    import os
+    # compile fast: these shapes are tiny, compiling is the cost
+    OPTS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
     out = {"devices": len(jax.devices())}
-    if os.environ.get("VINEJAX_SHARDED_EVAL") == "1":
-        spec = ScenarioSpec(n_near=5, n_far=3, near_distance=(0.5, 1.0), snr_db=(0.0, 13.0),
-                            mic_sigma=0.02)
-        scen = draw_scenarios(spec, 4, seed=3)
-        rng = np.random.default_rng(0)
-        geos = [geometry.preset(n, n_mics=4).positions() for n in ("linear", "circle")]
-        geos += [g + rng.normal(0, 0.03, g.shape) for g in geos] + [geos[0][::-1].copy()]
-        batch, _ = as_mics_batch(geos)  # B = 5: not a multiple of the devices
-        cfg = EvalConfig(chunk=4, near_extent=1.6, near_resolution=0.1, far_step_deg=5.0)
-        masks = np.ones((1, 4), np.float32)
-        static = dict(spec=spec, fs=cfg.fs, frame_len=cfg.frame_len, interp=1, c=cfg.c,
-                      chunk=cfg.chunk)
-        for field, grid, sc in (
-            ("near", cfg.near_grid(),
-             (scen.near_source, scen.near_snr, scen.near_keys, scen.near_mic_err)),
-            ("far", cfg.far_grid(),
-             (scen.far_direction, scen.far_snr, scen.far_keys, scen.far_mic_err)),
-        ):
-            rt = peaks.refine_table(grid, directions=(field == "far"))
-            bm = np.stack([band_mask(m, grid, field, fs=cfg.fs, frame_len=cfg.frame_len,
-                                     band=cfg.band, c=cfg.c) for m in batch])
-            ref = evaluate_arrays(jnp.asarray(batch), jnp.asarray(bm), jnp.asarray(masks),
-                                  jnp.asarray(grid), *sc, None, rt, field=field, **static)
-            ref = [np.asarray(a) for a in ref]
-            nd = len(jax.devices())
-            meshes = [(nd, 1, None), (nd // 2, 2, 2)] if field == "near" else [(1, nd, None)]
-            for g, s, block in meshes:
-                est, err = D.evaluate_arrays(D.make_mesh(g, s), batch, bm, masks, grid, *sc, None,
-                                             rt, block=block, field=field, **static)
-                out[f"{field}_{g}x{s}"] = [bool(np.array_equal(est, ref[0])),
-                                           bool(np.array_equal(err, ref[1])),
-                                           list(est.shape)]
+    spec = ScenarioSpec(n_near=5, n_far=3, near_distance=(0.5, 1.0), snr_db=(0.0, 13.0),
+                        mic_sigma=0.02, noise_sources=((2.0, 1.5),), noise_source_fraction=0.3)
+    scen = draw_scenarios(spec, 4, seed=3)
+    rng = np.random.default_rng(0)
+    geos = [geometry.preset(n, n_mics=4).positions() for n in ("linear", "circle")]
+    geos += [g + rng.normal(0, 0.03, g.shape) for g in geos] + [geos[0][::-1].copy()]
+    batch, _ = as_mics_batch(geos)  # B = 5: not a multiple of the devices
+    cfg = EvalConfig(chunk=2, near_extent=1.2, near_resolution=0.1, far_step_deg=6.0,
+                     stages=(3, 4))
+    masks = np.asarray([[1, 1, 1, 0], [1, 1, 1, 1]], np.float32)
+    devs = jax.devices()
+    single = _evaluate_arrays_with(tuple(sorted(OPTS.items())))  # the single-device call
+    # layouts: devices on the geometry axis, on the scenario axis (and both, below)
+    layouts = {"near": {"1x1": (1, 1), "2x1": (2, 1)}, "far": {"4x1": (4, 1), "1x4": (1, 4)}}
+    for field in ("near", "far"):
+        inputs, static = field_inputs(batch, masks, scen, spec, cfg, field)
+        out[f"{field}_window"] = [static["window"], list(static["bins"])]
+        ref = [np.asarray(a) for a in single(*inputs, **static)]
+        for name, (g, s) in layouts[field].items():
+            mesh = D.make_mesh(g, s, devices=devs[: g * s])
+            est, err = D.evaluate_arrays(mesh, *inputs, compiler_options=OPTS, **static)
+            out[f"{field}_{name}"] = [bool(np.array_equal(est, ref[0])),
+                                      bool(np.array_equal(err, ref[1])),
+                                      list(est.shape)]
+    # the high-level call: the same EvalResult on one device and on a 2 x 2 mesh in
+    # blocks of 2 geometries (the last block padded), both fields
+    geo_dict = {f"g{i}": g for i, g in enumerate(geos)}
+    one = evaluate(geo_dict, scen, spec, cfg, compiler_options=OPTS)
+    many = evaluate(geo_dict, scen, spec, cfg, compiler_options=OPTS,
+                    mesh=D.make_mesh(2, 2), block=2)
+    for field in ("near", "far"):
+        a, b = getattr(one, f"{field}_estimate"), getattr(many, f"{field}_estimate")
+        ea, eb = getattr(one, f"{field}_error"), getattr(many, f"{field}_error")
+        out[f"{field}_2x2"] = [bool(np.array_equal(a, b)), bool(np.array_equal(ea, eb)),
+                               list(b.shape)]
+    out["tables_equal"] = one.table == many.table
 
     # design restarts: a vmapped optax step on restarts sharded over the mesh
     mesh = D.make_mesh()
@@ -96,6 +104,11 @@ CHILD = textwrap.dedent(
     out["restarts"] = [bool(np.array_equal(D.gather(p_sh)[:n], np.asarray(p_ref))),
                        bool(np.array_equal(D.gather(v_sh)[:n], np.asarray(v_ref))),
                        len(p_sh.sharding.device_set), n]
+    # shard_restarts: no padding, the largest mesh axes that divide R
+    p8 = D.shard_restarts(jnp.zeros((8, 3)), mesh)
+    p6 = D.shard_restarts(jnp.zeros((6, 3)), D.make_mesh(2, 2))
+    out["shard_restarts"] = [p8.addressable_shards[0].data.shape[0], list(p6.shape),
+                             p6.addressable_shards[0].data.shape[0]]
     print("RESULT " + json.dumps(out))
     """
 )
@@ -115,7 +128,7 @@ def sharded():
         text=True,
         env=env,
         cwd=ROOT,
-        timeout=600,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
@@ -126,26 +139,37 @@ def test_subprocess_sees_forced_devices(sharded):
     assert sharded["devices"] == NDEV
 
 
-@pytest.mark.skipif(
-    os.environ.get("VINEJAX_SHARDED_EVAL") != "1",
-    reason="opt-in: XLA:CPU hangs on this VM running evaluate_arrays on forced devices",
+@pytest.mark.parametrize(
+    "case", ["near_1x1", "near_2x1", "far_4x1", "far_1x4", "near_2x2", "far_2x2"]
 )
-@pytest.mark.parametrize("case", ["near_all", "near_2d", "far_scenarios"])
 def test_sharded_evaluation_equals_single_device(sharded, case):
-    key = {
-        "near_all": f"near_{NDEV}x1",
-        "near_2d": f"near_{NDEV // 2}x2",
-        "far_scenarios": f"far_1x{NDEV}",
-    }[case]
-    est_equal, err_equal, shape = sharded[key]
-    assert shape[0] == 5 and shape[2] == (5 if case.startswith("near") else 3)
+    # meshes of 1, 2 and 4 devices: geometry axis, scenario axis, both (in blocks)
+    est_equal, err_equal, shape = sharded[case]
+    assert shape == [5, 2, 5 if case.startswith("near") else 3, 2]
     assert est_equal and err_equal
+
+
+def test_sharded_run_uses_the_lag_window(sharded):
+    # the static window of the whole batch (not the traced fallback 0 = full irfft)
+    for field in ("near", "far"):
+        window, (k0, k1) = sharded[f"{field}_window"]
+        assert 1 <= window < 2048 // 2 and 0 <= k0 < k1 <= 1025
+
+
+def test_evaluate_with_mesh_same_table(sharded):
+    assert sharded["tables_equal"]
 
 
 def test_sharded_restarts_equal(sharded):
     p_equal, v_equal, n_devices, n = sharded["restarts"]
     assert p_equal and v_equal
     assert n_devices == NDEV and n == 6
+
+
+def test_shard_restarts_without_padding(sharded):
+    rows8, shape6, rows6 = sharded["shard_restarts"]
+    assert rows8 == 2  # 8 restarts over all 4 devices: 2 per device
+    assert shape6 == [6, 3] and rows6 == 3  # 6 restarts: over the 2-device axis that divides 6
 
 
 def test_pad_and_mesh_helpers():

@@ -34,13 +34,13 @@ same ability by calling :func:`evaluate_arrays` here when given a mesh.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Sequence
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
@@ -54,6 +54,7 @@ __all__ = [
     "put",
     "gather",
     "shard_leading",
+    "shard_restarts",
     "evaluate_arrays",
 ]
 
@@ -213,7 +214,51 @@ def shard_leading(tree, mesh: Mesh, axes: str | tuple[str, ...] = (GEOMETRY_AXIS
     return jax.tree_util.tree_unflatten(treedef, out), n
 
 
+def shard_restarts(tree, mesh: Mesh):
+    """Place a batched pytree (e.g. stacked design restarts) on the mesh, without padding.
+
+    The hook for :func:`vinejax.design.optimize`: ``params = shard_restarts(params, mesh)``
+    after stacking the R restarts; ``jax.vmap(tx.init)`` and the jitted, vmapped
+    step then run each restart on the device that holds it, with results
+    identical to the unsharded run (the step has no cross-restart reduction).
+    The leading axis R is split over the mesh axes ``("geometries", "scenarios")``
+    if their device count divides R, else over the larger single axis that
+    does, else replicated (every device computes every restart).
+
+    Args:
+      tree: pytree whose leaves all have the leading (restart) axis R.
+      mesh: from :func:`make_mesh`.
+
+    Returns:
+      The same pytree of :class:`jax.Array` sharded on ``mesh``.
+    """
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        raise ValueError("tree has no array leaves to shard")
+    ns = {np.shape(leaf)[0] if np.ndim(leaf) else None for leaf in leaves}
+    if len(ns) != 1 or None in ns:
+        raise ValueError(f"all leaves need the same leading (batch) axis; got sizes {sorted(ns)}")
+    (r,) = ns
+    candidates = [(GEOMETRY_AXIS, SCENARIO_AXIS), (GEOMETRY_AXIS,), (SCENARIO_AXIS,)]
+    candidates.sort(key=lambda axes: -math.prod(mesh.shape[a] for a in axes))
+    spec = P()
+    for axes in candidates:
+        if r % math.prod(mesh.shape[a] for a in axes) == 0:
+            spec = P(axes)
+            break
+    sharding = NamedSharding(mesh, spec)
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
+
+
 # --------------------------------------------------------------------------- evaluation
+
+
+def _leaf(x):
+    """A pytree leaf as an array of JAX's default precision (Python floats -> float32)."""
+    x = np.asarray(x)
+    if x.dtype == np.float64 and not jax.config.jax_enable_x64:
+        x = x.astype(np.float32)
+    return x
 
 
 def _check_mesh(mesh: Mesh) -> None:
@@ -222,6 +267,30 @@ def _check_mesh(mesh: Mesh) -> None:
             "mesh must be a jax.sharding.Mesh with axes ('geometries', 'scenarios'):"
             " build it with vinejax.distributed.make_mesh()"
         )
+
+
+@functools.lru_cache(maxsize=16)
+def _sharded_evaluate(mesh: Mesh, static: tuple, options: tuple | None):
+    """The jitted ``shard_map`` of :func:`vinejax.design.evaluate_arrays`' core (cached)."""
+    from vinejax.design.evaluate import _evaluate_arrays_impl
+
+    kw = dict(static)
+
+    def part(*args):
+        return _evaluate_arrays_impl(*args, **kw)
+
+    g, sc, rep = P(GEOMETRY_AXIS), P(SCENARIO_AXIS), P()
+    sharded = jax.shard_map(
+        part,
+        mesh=mesh,
+        in_specs=(g, g, rep, rep, sc, sc, sc, sc, rep, rep),
+        out_specs=(
+            P(GEOMETRY_AXIS, None, SCENARIO_AXIS, None),
+            P(GEOMETRY_AXIS, None, SCENARIO_AXIS),
+        ),
+        check_vma=False,
+    )
+    return jax.jit(sharded, compiler_options=None if options is None else dict(options))
 
 
 def evaluate_arrays(
@@ -238,6 +307,7 @@ def evaluate_arrays(
     refine,
     *,
     block: int | None = None,
+    compiler_options: dict[str, Any] | None = None,
     **static: Any,
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`vinejax.design.evaluate_arrays` sharded over ``mesh``; numpy results.
@@ -245,75 +315,77 @@ def evaluate_arrays(
     Geometries (``mics_batch``, ``band_masks``) are split along the mesh's
     ``"geometries"`` axis and scenarios (``source``, ``snr``, ``keys``, ``err``)
     along ``"scenarios"``; stage masks, grid, noise sources and refinement
-    tables are replicated. Each device runs the unchanged jitted function on its
-    block, so the result equals the single-device call row for row.
+    tables are replicated. Each device runs the unchanged per-geometry program
+    on its block with the static lag window and bin range of the *whole* batch
+    (the fast lag-window GCC path, computed here on the host from the concrete
+    inputs unless given), so the result equals the single-device call row for
+    row, bit for bit.
 
     Args:
       mesh: from :func:`make_mesh`.
       mics_batch ... refine, static: exactly the arguments of
         :func:`vinejax.design.evaluate_arrays` (``band_masks`` ``(B, F)`` or
-        ``(B, T, F)``).
+        ``(B, T, F)``); :func:`vinejax.design.field_inputs` builds them.
       block: geometries per sharded call (default all): device memory holds
         one block; blocks are concatenated on the host.
+      compiler_options: XLA options for the compilation (``jax.jit``'s).
 
     Returns:
       ``(estimates (B, T, S, 2), errors (B, T, S))`` numpy arrays.
     """
-    from vinejax.design import evaluate_arrays as _evaluate_arrays
+    from vinejax.design.evaluate import _resolve_static, _static
 
     _check_mesh(mesh)
     n_geo, n_scen = mesh.shape[GEOMETRY_AXIS], mesh.shape[SCENARIO_AXIS]
-    mics_batch, band_masks = np.asarray(mics_batch), np.asarray(band_masks)
-    if band_masks.shape[0] != mics_batch.shape[0]:
+    mics_batch = np.asarray(mics_batch, np.float32)
+    band_masks = np.asarray(band_masks, np.float32)
+    if mics_batch.ndim != 3 or band_masks.shape[0] != mics_batch.shape[0]:
         raise ValueError(
-            f"band_masks has {band_masks.shape[0]} rows but mics_batch {mics_batch.shape[0]}"
-            " geometries: give one band mask per geometry"
+            f"mics_batch must be (B, M, D) and band_masks (B, F) or (B, T, F) with the same B;"
+            f" got {mics_batch.shape} and {band_masks.shape}: give one band mask per geometry"
         )
+    missing = sorted({"spec", "field", "fs", "frame_len", "interp", "c", "chunk"} - set(static))
+    if missing:
+        raise ValueError(f"missing static settings {missing} (see design.evaluate_arrays)")
     b_total = mics_batch.shape[0]
     if block is None:
         block = b_total
     if int(block) != block or block < 1:
         raise ValueError(f"block must be a positive integer (geometries per call), got {block!r}")
-    block = int(math.ceil(block / n_geo) * n_geo)
-    scen = [pad_leading(a, n_scen) for a in (source, snr, keys, err)]
-    s = scen[0][1]
-    stage_masks = jnp.asarray(stage_masks)
-    grid = jnp.asarray(grid)
-
-    def part(mb_, bm_, src_, snr_, keys_, err_):
-        return _evaluate_arrays(
-            mb_,
-            bm_,
-            stage_masks,
-            grid,
-            src_,
-            snr_,
-            keys_,
-            err_,
-            noise_sources,
-            refine,
-            **static,
-        )
-
-    g, sc = P(GEOMETRY_AXIS), P(SCENARIO_AXIS)
-    fn = jax.jit(
-        jax.shard_map(
-            part,
-            mesh=mesh,
-            in_specs=(g, g, sc, sc, sc, sc),
-            out_specs=(
-                P(GEOMETRY_AXIS, None, SCENARIO_AXIS, None),
-                P(GEOMETRY_AXIS, None, SCENARIO_AXIS),
-            ),
-            check_vma=False,
-        )
+    block = int(math.ceil(min(block, b_total) / n_geo) * n_geo)
+    s = static
+    window, bins = _resolve_static(
+        mics_batch,
+        band_masks,
+        s.get("window"),
+        s.get("bins"),
+        s["fs"],
+        s["frame_len"],
+        s["interp"],
+        s["c"],
     )
-    scen_args = [put(a, mesh, sc) for a, _ in scen]
+    kw = _static(
+        s["spec"], s["field"], s["fs"], s["frame_len"], s["interp"], s["c"], s["chunk"],
+        window, bins,
+    )  # fmt: skip
+    options = None if compiler_options is None else tuple(sorted(compiler_options.items()))
+    fn = _sharded_evaluate(mesh, tuple(kw.items()), options)
+
+    rep = P()
+    shared = [put(np.asarray(stage_masks, np.float32), mesh, rep), put(grid, mesh, rep)]
+    scen = [pad_leading(a, n_scen) for a in (source, snr, keys, err)]
+    n_s = scen[0][1]
+    scen_args = [put(a, mesh, P(SCENARIO_AXIS)) for a, _ in scen]
+    tables = [
+        jax.tree_util.tree_map(lambda x: put(_leaf(x), mesh, rep), t)
+        for t in (noise_sources, refine)
+    ]
+    g = P(GEOMETRY_AXIS)
     ests, errs = [], []
     for start in range(0, b_total, block):
         mb, b = pad_leading(mics_batch[start : start + block], block)
         bm, _ = pad_leading(band_masks[start : start + block], block)
-        est, errors = fn(put(mb, mesh, g), put(bm, mesh, g), *scen_args)
-        ests.append(gather(est)[:b, :, :s])
-        errs.append(gather(errors)[:b, :, :s])
+        est, errors = fn(put(mb, mesh, g), put(bm, mesh, g), *shared, *scen_args, *tables)
+        ests.append(gather(est)[:b, :, :n_s])
+        errs.append(gather(errors)[:b, :, :n_s])
     return np.concatenate(ests), np.concatenate(errs)

@@ -115,6 +115,8 @@ _K_SOURCE, _K_AMBIENT, _K_DIRECTIONAL, _K_SENSOR = 0, 1, 2, 3
 _LOADING = 1e-6
 # rfft bins per chunk when mixing diffuse noise for long signals.
 _DIFFUSE_CHUNK = 8192
+# jaxlib 0.10's CPU eigh parallelises a batch of cost >= this (see _inline_group).
+_EIGH_INLINE_COST = 200_000
 # Extra zero padding (samples) for a given signal, so edge ringing does not wrap.
 _PAD_MARGIN = 256
 
@@ -410,15 +412,64 @@ def diffuse_coherence(mics, freqs, *, dim: int = 3, c: float = SPEED_OF_SOUND) -
     raise ValueError(f"dim must be 2 or 3; got {dim!r}")
 
 
+def _inline_group(m: int) -> int:
+    """Matrices per LAPACK ``syevd`` call that jaxlib runs on the calling thread.
+
+    jaxlib 0.10's CPU eigh kernel splits a batch whose cost ``batch * 5 m^3``
+    reaches 200,000 into tasks on XLA's intra-op thread pool and blocks that
+    thread until they finish (``jax::ParallelBatchMap``). When as many such
+    calls run at once as the pool has threads -- e.g. one per forced host
+    device with ``--xla_force_host_platform_device_count`` on a machine with
+    that many cores -- every pool thread waits for tasks no thread is left to
+    run, and the program deadlocks. Batches below the threshold run inline.
+    """
+    return max(1, (_EIGH_INLINE_COST - 1) // (5 * m**3))
+
+
+@jax.custom_batching.custom_vmap
+def _eigh_inline(gamma):
+    """``jnp.linalg.eigh`` of ``(B, m, m)`` in groups small enough to run inline.
+
+    Each matrix is decomposed by the same LAPACK routine as one batched
+    ``eigh`` call, so the results are bitwise identical; only the grouping of
+    the batch changes (:func:`_inline_group`). vmap folds the mapped axis into
+    the batch (a vmapped ``lax.map`` would batch every group again).
+    """
+    b, m = gamma.shape[0], gamma.shape[-1]
+    g = _inline_group(m)
+    if b <= g:
+        lam, vec = jnp.linalg.eigh(gamma)
+        return lam, vec
+    n = -(-b // g)
+    pad = n * g - b
+    gp = jnp.concatenate([gamma, jnp.broadcast_to(jnp.eye(m, dtype=gamma.dtype), (pad, m, m))])
+    lam, vec = jax.lax.map(jnp.linalg.eigh, gp.reshape(n, g, m, m))
+    return lam.reshape(n * g, m)[:b], vec.reshape(n * g, m, m)[:b]
+
+
+@_eigh_inline.def_vmap
+def _eigh_inline_vmap(axis_size, in_batched, gamma):
+    (batched,) = in_batched
+    if not batched:
+        lam, vec = _eigh_inline(gamma)
+        return (lam, vec), (False, False)
+    lam, vec = _eigh_inline(gamma.reshape(-1, *gamma.shape[-2:]))
+    shape = gamma.shape[:-2]
+    return (lam.reshape(*shape, -1), vec.reshape(*shape, *vec.shape[-2:])), (True, True)
+
+
 def _mixing(gamma):
     """PSD-safe factor ``A`` with ``A A^T = Gamma`` (unit row norms).
 
-    Diagonal loading, ``eigh``, negative eigenvalues clipped to 0, rows
-    renormalised so each microphone gets exactly unit noise power.
+    Diagonal loading, ``eigh`` (:func:`_eigh_inline`), negative eigenvalues
+    clipped to 0, rows renormalised so each microphone gets exactly unit noise
+    power.
     """
     m = gamma.shape[-1]
     gamma = (gamma + _LOADING * jnp.eye(m, dtype=gamma.dtype)) / (1.0 + _LOADING)
-    lam, vec = jnp.linalg.eigh(gamma)
+    batch = gamma.shape[:-2]
+    lam, vec = _eigh_inline(gamma.reshape(-1, m, m))
+    lam, vec = lam.reshape(*batch, m), vec.reshape(*batch, m, m)
     a = vec * jnp.sqrt(jnp.clip(lam, 0.0, None))[..., None, :]
     return a / jnp.maximum(_norm(a)[..., None], 1e-12)
 

@@ -50,6 +50,8 @@ __all__ = [
     "as_mics_batch",
     "evaluate",
     "evaluate_arrays",
+    "field_inputs",
+    "FieldInputs",
     "lag_window",
     "band_range",
     "summarize_errors",
@@ -194,17 +196,6 @@ def as_mics_batch(geometries: Any) -> tuple[np.ndarray, list[str]]:
         raise ValueError("geometries contain NaN or inf")
     batch = batch - batch.mean(axis=1, keepdims=True)
     return batch.astype(np.float32), [str(n) for n in names]
-
-
-def _sim_kwargs(spec: ScenarioSpec, scen: ScenarioSet) -> dict[str, Any]:
-    ns = scen.noise_sources if scen.noise_sources.shape[0] else None
-    return dict(
-        noise=spec.noise,
-        diffuse_dim=spec.diffuse_dim,
-        noise_sources=ns,
-        noise_source_fraction=spec.noise_source_fraction,
-        sensor_noise_db=spec.sensor_noise_db,
-    )
 
 
 def simulate_scenario_frames(
@@ -495,14 +486,7 @@ def evaluate_arrays(
       ``(estimates (B, T, S, 2), errors (B, T, S))``; errors in metres (near) or
       radians (far).
     """
-    if window is None:
-        concrete = _srp._is_concrete(mics_batch)
-        window = lag_window(np.asarray(mics_batch), fs=fs, interp=interp, c=c) if concrete else 0
-    if bins is None:
-        if _srp._is_concrete(band_masks):
-            bins = band_range(np.asarray(band_masks))
-        else:
-            bins = (1, int(frame_len) // 2)
+    window, bins = _resolve_static(mics_batch, band_masks, window, bins, fs, frame_len, interp, c)
     return (_EVAL_JIT if _jitted is None else _jitted)(
         mics_batch,
         band_masks,
@@ -516,6 +500,20 @@ def evaluate_arrays(
         refine,
         **_static(spec, field, fs, frame_len, interp, c, chunk, window, bins),
     )
+
+
+def _resolve_static(mics_batch, band_masks, window, bins, fs, frame_len, interp, c):
+    """``(window, bins)`` of :func:`evaluate_arrays`: given values, else from concrete inputs
+    (:func:`lag_window`, :func:`band_range`), else the traced fallbacks (full irfft, all bins)."""
+    if window is None:
+        concrete = _srp._is_concrete(mics_batch)
+        window = lag_window(np.asarray(mics_batch), fs=fs, interp=interp, c=c) if concrete else 0
+    if bins is None:
+        if _srp._is_concrete(band_masks):
+            bins = band_range(np.asarray(band_masks))
+        else:
+            bins = (1, int(frame_len) // 2)
+    return int(window), (int(bins[0]), int(bins[1]))
 
 
 def _static(spec, field, fs, frame_len, interp, c, chunk, window, bins) -> dict[str, Any]:
@@ -558,7 +556,10 @@ def _evaluate_arrays_impl(
     bins,
 ):
     n = source.shape[0]
-    n_chunks = -(-n // chunk)
+    # At least 2 chunks: XLA compiles the body of a 1-trip loop inline, with other float
+    # rounding, and a sharded block (fewer scenarios per device) must compute bit for
+    # bit what the single-device run computes for its rows.
+    n_chunks = max(2, -(-n // chunk))
     pad = n_chunks * chunk - n
 
     def padded(a):
@@ -652,6 +653,105 @@ def summarize_errors(errors: np.ndarray, outlier: float) -> dict[str, float]:
     }
 
 
+class FieldInputs(NamedTuple):
+    """The array arguments of :func:`evaluate_arrays` for one field (see there for shapes).
+
+    ``evaluate_arrays(*inputs, **static)`` and
+    ``vinejax.distributed.evaluate_arrays(mesh, *inputs, **static)`` take them in this order.
+    """
+
+    mics_batch: np.ndarray
+    band_masks: np.ndarray
+    stage_masks: np.ndarray
+    grid: np.ndarray
+    source: Any
+    snr: Any
+    keys: Any
+    err: Any
+    noise_sources: Any
+    refine: Any
+
+
+def field_inputs(
+    batch: np.ndarray,
+    stage_masks: np.ndarray,
+    scenarios: ScenarioSet,
+    spec: ScenarioSpec,
+    config: EvalConfig,
+    field: str,
+) -> tuple[FieldInputs, dict[str, Any]] | None:
+    """Arguments of :func:`evaluate_arrays` for one field of :func:`evaluate` (host side).
+
+    Resolves the per-geometry (and, if they differ, per-stage) band masks, the
+    grid's refinement table and the static lag window and bin range of the whole
+    batch, so every caller -- one device, a mesh of devices, several hosts --
+    compiles the same function with the same static settings.
+
+    Args:
+      batch: ``(B, M, 2)`` centred geometries (:func:`as_mics_batch`).
+      stage_masks: ``(T, M)`` 0/1 deployed-microphone masks.
+      scenarios, spec, config: as :func:`evaluate`.
+      field: ``"near"`` or ``"far"``.
+
+    Returns:
+      ``(inputs, static keywords)``, or None when the set has no scenario of ``field``.
+    """
+    if field == "near":
+        grid = config.near_grid()
+        src, snr = scenarios.near_source, scenarios.near_snr
+        keys, err = scenarios.near_keys, scenarios.near_mic_err
+    elif field == "far":
+        grid = config.far_grid()
+        src, snr = scenarios.far_direction, scenarios.far_snr
+        keys, err = scenarios.far_keys, scenarios.far_mic_err
+    else:
+        raise ValueError(f"field must be 'near' or 'far'; got {field!r}")
+    if src.shape[0] == 0:
+        return None
+    refine = _peaks.refine_table(grid, directions=(field == "far")) if config.refine else None
+    bmasks = np.stack(
+        [
+            [
+                band_mask(
+                    m[stage_masks[t] > 0],  # the deployed sub-array, as the core would see it
+                    grid,
+                    field,
+                    fs=config.fs,
+                    frame_len=config.frame_len,
+                    band=config.band,
+                    c=config.c,
+                )
+                for t in range(stage_masks.shape[0])
+            ]
+            for m in batch
+        ]
+    )  # (B, T, F)
+    if np.all(bmasks == bmasks[:, :1]):
+        bmasks = bmasks[:, 0]  # same band for every stage: one GCC per frame
+    ns = scenarios.noise_sources if scenarios.noise_sources.shape[0] else None
+    fs, frame_len, interp, c = (
+        float(config.fs),
+        int(config.frame_len),
+        int(config.interp),
+        float(config.c),
+    )
+    window, bins = _resolve_static(batch, bmasks, None, None, fs, frame_len, interp, c)
+    inputs = FieldInputs(
+        np.asarray(batch, np.float32),
+        bmasks,
+        np.asarray(stage_masks, np.float32),
+        np.asarray(grid, np.float32),
+        src,
+        snr,
+        keys,
+        err,
+        ns,
+        refine,
+    )
+    static = _static(spec, field, fs, frame_len, interp, c, int(config.chunk), window, bins)
+    return inputs, static
+
+
 def evaluate(
     geometries: Any,
     scenarios: ScenarioSet,
@@ -660,8 +760,13 @@ def evaluate(
     *,
     stage_order: Sequence[int] | None = None,
     compiler_options: dict[str, Any] | None = None,
+    mesh: Any = None,
+    block: int | None = None,
 ) -> EvalResult:
     """Hard-argmax localization errors of many geometries on one scenario set.
+
+    The same call runs on one device, on N local devices or on the devices of
+    several hosts (``mesh``), with identical results.
 
     Args:
       geometries: see :func:`as_mics_batch` (``(B, M, 2)``, VineArrays, dict of them).
@@ -673,6 +778,12 @@ def evaluate(
         ``compiler_options``), e.g. ``{"xla_backend_optimization_level": 0}``
         compiles ~2x faster, which pays off for tiny problems (tests, smoke runs)
         where compilation dominates; None (default) = :func:`evaluate_arrays` as is.
+      mesh: a :class:`jax.sharding.Mesh` from :func:`vinejax.distributed.make_mesh`:
+        geometries are split over its ``"geometries"`` axis and scenarios over
+        its ``"scenarios"`` axis (:func:`vinejax.distributed.evaluate_arrays`);
+        None (default): one device.
+      block: with ``mesh``, geometries per sharded call (device memory bound;
+        default all).
 
     Returns:
       :class:`EvalResult` with per-scenario errors and a summary table
@@ -683,6 +794,8 @@ def evaluate(
         raise ValueError(f"scenarios must be a ScenarioSet; got {type(scenarios).__name__}")
     if scenarios.n_near + scenarios.n_far == 0:
         raise ValueError("scenarios is empty: draw at least one near- or far-field scenario")
+    if block is not None and mesh is None:
+        raise ValueError("block (geometries per sharded call) needs a mesh; pass mesh= too")
     batch, names = as_mics_batch(geometries)
     n_mics = batch.shape[1]
     if scenarios.n_mics != n_mics:
@@ -692,79 +805,26 @@ def evaluate(
         )
     masks, _ = stage_setup(n_mics, config.stages, None, stage_order)
     stages = [int(s) for s in masks.sum(axis=1)]
-    ns = scenarios.noise_sources if scenarios.noise_sources.shape[0] else None
-    common = dict(
-        spec=spec,
-        fs=float(config.fs),
-        frame_len=int(config.frame_len),
-        interp=int(config.interp),
-        c=float(config.c),
-        chunk=int(config.chunk),
-    )
-    run = (
-        evaluate_arrays
-        if compiler_options is None
-        else _evaluate_arrays_with(tuple(sorted(compiler_options.items())))
-    )
+    options = None if compiler_options is None else tuple(sorted(compiler_options.items()))
     out = {}
-    for field, grid, src, snr, keys, err in (
-        (
-            "near",
-            config.near_grid(),
-            scenarios.near_source,
-            scenarios.near_snr,
-            scenarios.near_keys,
-            scenarios.near_mic_err,
-        ),
-        (
-            "far",
-            config.far_grid(),
-            scenarios.far_direction,
-            scenarios.far_snr,
-            scenarios.far_keys,
-            scenarios.far_mic_err,
-        ),
-    ):
-        if src.shape[0] == 0:
+    for field in ("near", "far"):
+        prepared = field_inputs(batch, masks, scenarios, spec, config, field)
+        if prepared is None:
             out[field] = (
                 np.zeros((len(names), len(stages), 0, 2)),
                 np.zeros((len(names), len(stages), 0)),
             )
             continue
-        refine = _peaks.refine_table(grid, directions=(field == "far")) if config.refine else None
-        bmasks = np.stack(
-            [
-                [
-                    band_mask(
-                        m[masks[t] > 0],  # the deployed sub-array, as the core would see it
-                        grid,
-                        field,
-                        fs=config.fs,
-                        frame_len=config.frame_len,
-                        band=config.band,
-                        c=config.c,
-                    )
-                    for t in range(masks.shape[0])
-                ]
-                for m in batch
-            ]
-        )  # (B, T, F)
-        if np.all(bmasks == bmasks[:, :1]):
-            bmasks = bmasks[:, 0]  # same band for every stage: one GCC per frame
-        est, e = run(
-            jnp.asarray(batch),
-            jnp.asarray(bmasks),
-            jnp.asarray(masks),
-            jnp.asarray(grid),
-            src,
-            snr,
-            keys,
-            err,
-            ns,
-            refine,
-            field=field,
-            **common,
-        )
+        inputs, static = prepared
+        if mesh is not None:
+            from vinejax import distributed
+
+            est, e = distributed.evaluate_arrays(
+                mesh, *inputs, block=block, compiler_options=compiler_options, **static
+            )
+        else:
+            run = evaluate_arrays if options is None else _evaluate_arrays_with(options)
+            est, e = run(*(jnp.asarray(a) for a in inputs[:4]), *inputs[4:], **static)
         out[field] = (np.asarray(est), np.asarray(e))
     near_est, near_err = out["near"]
     far_est, far_err = out["far"]
