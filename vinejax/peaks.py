@@ -252,7 +252,11 @@ def refine_table(grid, *, directions: bool = False, k: int | None = None) -> Ref
         basis = np.broadcast_to(np.eye(dim), (g.shape[0], dim, dim))
     off = g[nb] - g[:, None, :]  # (G, K, D)
     t = np.einsum("gkd,gjd->gkj", off, basis) / scale
-    pinv = np.linalg.pinv(_np_quad_features(t))  # (G, p, K)
+    if found is None:
+        pinv = np.linalg.pinv(_np_quad_features(t))  # (G, p, K)
+    else:  # a lattice has a handful of neighbourhood shapes (interior, faces, edges...)
+        shapes, which = np.unique(np.round(t, 6).reshape(len(g), -1), axis=0, return_inverse=True)
+        pinv = np.linalg.pinv(_np_quad_features(shapes.reshape(-1, k, d)))[which.ravel()]
     # device_put of numpy arrays, not jnp.asarray(..., dtype): the latter compiles a
     # conversion program per shape (~10-20 ms each at start-up)
     return RefineTable(

@@ -64,8 +64,8 @@ def frame_signal(signals, frame: int = 2048, hop: int = 2048) -> np.ndarray:
             "record longer or pass a smaller frame"
         )
     n = 1 + (x.shape[1] - frame) // hop
-    idx = np.arange(frame)[None, :] + hop * np.arange(n)[:, None]  # (L, N)
-    return np.ascontiguousarray(np.transpose(x[:, idx], (1, 0, 2)))
+    view = np.lib.stride_tricks.sliding_window_view(x, frame, axis=1)[:, ::hop]  # (M, L, N)
+    return np.ascontiguousarray(view[:, :n].transpose(1, 0, 2))
 
 
 def default_grid(mics, field: str = "near") -> np.ndarray:
