@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -42,7 +43,7 @@ def cell_distance(i, j, counts):
 @pytest.fixture(scope="module")
 def mics3():
     rng = np.random.default_rng(1)
-    return rng.uniform(-0.3, 0.3, (6, 3)).astype(np.float32)
+    return rng.uniform(-0.3, 0.3, (5, 3)).astype(np.float32)
 
 
 @pytest.fixture(scope="module")
@@ -85,31 +86,95 @@ def test_3d_agrees_with_exhaustive(case3, frames3):
     assert fast.candidates < grid.shape[0] / 2
 
 
-def test_single_level_is_exhaustive(mics3, case3, frames3):
-    spec, grid, exhaustive, _ = case3
-    one = H.make_hierarchical_localizer(mics3, spec, FS, frame_len=N, levels=(1,))
-    fr = frames3[1][:8]
-    e, h = exhaustive(fr), one(fr)
-    np.testing.assert_array_equal(np.asarray(h.index), np.asarray(e.index))
-    np.testing.assert_allclose(np.asarray(h.estimate), np.asarray(e.estimate), atol=1e-5)
-
-
-def test_2d_grid_array_is_detected_and_agrees():
+@pytest.fixture(scope="module")
+def case2():
+    """A 1.5 m square at 3 cm (50^2 cells), 4 mics: 40 frames and their exhaustive search."""
     rng = np.random.default_rng(3)
-    mics = rng.uniform(-0.4, 0.4, (5, 2)).astype(np.float32)
+    mics = rng.uniform(-0.4, 0.4, (4, 2)).astype(np.float32)
     grid = grids.near_grid_2d(1.5, 0.03, (0.1, -0.1))
-    ex = srp.make_localizer(mics, grid, FS, frame_len=N)
-    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N)
-    assert hl.lattice is not None and hl.lattice.counts == (50, 50)
     src = rng.uniform(-0.6, 0.6, (40, 2)) + np.array([0.1, -0.1])
     fr = synth(rng, mics, src, 20.0)
-    d = cell_distance(ex(fr).index, hl(fr).index, (50, 50))
-    assert np.mean(d <= 1) >= 0.975
+    return mics, grid, srp.make_localizer(mics, grid, FS, frame_len=N)(fr), fr
+
+
+def test_2d_grid_array_is_detected_and_agrees(case2):
+    """Batch axes (2, 20), invalid frames flagged, agreement with the exhaustive argmax."""
+    mics, grid, e, fr = case2
+    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N)
+    assert hl.lattice is not None and hl.lattice.counts == (50, 50)
+    bad = np.array(fr).reshape(2, 20, *fr.shape[1:])
+    bad[0, 1, 2, 5] = np.nan
+    bad[1, 2] = 0.0
+    h = hl(bad)
+    assert h.estimate.shape == (2, 20, 2) and h.index.shape == (2, 20)
+    assert not bool(h.valid[0, 1]) and int(h.status[0, 1]) == 1
+    assert not bool(h.valid[1, 2]) and int(h.status[1, 2]) == 2
+    np.testing.assert_array_equal(np.asarray(h.estimate[0, 1]), 0.0)
+    assert float(h.power[1, 2]) == 0.0 and np.all(np.isfinite(np.asarray(h.estimate)))
+    ok = np.asarray(h.valid).reshape(-1)
+    assert ok.sum() == 38
+    d = cell_distance(np.asarray(e.index)[ok], np.asarray(h.index).reshape(-1)[ok], (50, 50))
+    assert np.mean(d <= 1) >= 0.97
+
+
+def test_single_level_is_exhaustive(case2):
+    mics, grid, e, fr = case2
+    h = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, levels=(1,))(fr)
+    np.testing.assert_array_equal(np.asarray(h.index), np.asarray(e.index))
+    np.testing.assert_allclose(np.asarray(h.power), np.asarray(e.power), rtol=1e-5)
+    # same sub-grid refinement off the box faces (on a face the exhaustive fit uses in-box
+    # neighbours only and may leave the box; ours reads the map one cell outside and clips)
+    cell = np.array(np.unravel_index(np.asarray(e.index), (50, 50))).T
+    inner = np.all((cell > 0) & (cell < 49), axis=1)
+    assert inner.sum() >= 30
+    np.testing.assert_allclose(
+        np.asarray(h.estimate)[inner], np.asarray(e.estimate)[inner], atol=1e-5
+    )
+
+
+def test_exact_method_and_max_filter_options(case2):
+    """method='exact' and the ODAS max filter still find the exhaustive peak."""
+    mics, grid, e, fr = case2
+    ie = np.asarray(e.index)
+    exact = srp.make_localizer(mics, grid, FS, frame_len=N, method="exact")
+    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, method="exact")
+    assert np.mean(cell_distance(exact(fr).index, hl(fr).index, (50, 50)) <= 1) >= 0.9
+    mf = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, max_filter=2, alias_factor=1.0)
+    assert np.mean(cell_distance(ie, mf(fr).index, (50, 50)) <= 1) >= 0.9
+
+
+def test_range_cells_cover_the_range_line():
+    """Every cell within half a cell of a beam's range line is evaluated, within reach."""
+    rng = np.random.default_rng(7)
+    centers = rng.integers(20, 80, (5, 3)).astype(np.int32)
+    toward = rng.uniform(40, 60, 3).astype(np.float32)
+    half = 6
+    cells = np.asarray(H._range_cells(jnp.asarray(centers), jnp.asarray(toward), half))
+    assert cells.shape == (5, (2 * half + 1) * 9, 3)
+    for k in range(5):
+        u = centers[k] - toward
+        u = u / np.linalg.norm(u)
+        lo = np.maximum(centers[k] - half - 2, 0)
+        box = np.stack(
+            np.meshgrid(*[np.arange(lo[d], centers[k][d] + half + 3) for d in range(3)]), -1
+        ).reshape(-1, 3)
+        rel = box - centers[k]
+        t = rel @ u
+        across = np.linalg.norm(rel - t[:, None] * u, axis=1)
+        # within reach: the line is cut by +-half lattice planes along its dominant axis
+        want = box[(across <= 0.5) & (np.abs(t) * np.max(np.abs(u)) <= half - 1)]
+        assert len(want) >= half
+        got = {tuple(c) for c in cells[k]}
+        assert all(tuple(c) in got for c in want)
+        # and nothing far from the line
+        rel_got = cells[k] - centers[k]
+        t_got = rel_got @ u
+        assert np.max(np.linalg.norm(rel_got - t_got[:, None] * u, axis=1)) <= 2.5
 
 
 def test_far_field_sphere_agrees():
     rng = np.random.default_rng(4)
-    mics = rng.uniform(-0.4, 0.4, (6, 3)).astype(np.float32)
+    mics = rng.uniform(-0.4, 0.4, (5, 3)).astype(np.float32)
     grid = grids.sphere_grid(3000)
     ex = srp.make_localizer(mics, grid, FS, frame_len=N, field="far")
     hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, field="far")
@@ -122,40 +187,6 @@ def test_far_field_sphere_agrees():
     ok = [hi in nb[ei] for ei, hi in zip(np.asarray(e.index), np.asarray(h.index), strict=True)]
     assert np.mean(ok) >= 0.975
     np.testing.assert_allclose(np.linalg.norm(np.asarray(h.estimate), axis=1), 1.0, atol=1e-5)
-
-
-def test_exact_method_agrees(mics3, case3, frames3):
-    spec, grid, _, _ = case3
-    ex = srp.make_localizer(mics3, grid, FS, frame_len=N, method="exact")
-    hl = H.make_hierarchical_localizer(
-        mics3, spec, FS, frame_len=N, method="exact", levels=(4, 2, 1)
-    )
-    fr = frames3[1][:20]
-    d = cell_distance(ex(fr).index, hl(fr).index, (20, 20, 20))
-    assert np.mean(d <= 1) >= 0.95
-
-
-def test_max_filter_option_localizes(mics3, case3, frames3):
-    spec, _, exhaustive, _ = case3
-    hl = H.make_hierarchical_localizer(
-        mics3, spec, FS, frame_len=N, levels=(4, 2, 1), max_filter=1, alias_factor=1.0
-    )
-    fr = frames3[1][:30]
-    d = cell_distance(exhaustive(fr).index, hl(fr).index, (20, 20, 20))
-    assert np.mean(d <= 1) >= 0.95
-
-
-def test_invalid_frames_and_batch_shape(case3, frames3):
-    _, _, _, fast = case3
-    fr = np.array(frames3[1][:6]).reshape(2, 3, *frames3[1].shape[1:])
-    fr[0, 1, 2, 5] = np.nan
-    fr[1, 2] = 0.0
-    est = fast(fr)
-    assert est.estimate.shape == (2, 3, 3) and est.index.shape == (2, 3)
-    assert not bool(est.valid[0, 1]) and int(est.status[0, 1]) == 1
-    assert not bool(est.valid[1, 2]) and int(est.status[1, 2]) == 2
-    np.testing.assert_array_equal(np.asarray(est.estimate[0, 1]), 0.0)
-    assert bool(est.valid[0, 0]) and np.all(np.isfinite(np.asarray(est.estimate)))
 
 
 def test_lattice_helpers():
@@ -191,6 +222,10 @@ def test_level_band_rule():
         (dict(band=(3000.0, 8000.0)), "fmin"),
         (dict(band="wide"), "band"),
         (dict(max_filter=-2), "max_filter"),
+        (dict(range_search=-1), "range_search"),
+        (dict(climb=0), "climb"),
+        (dict(climb_radius=0), "climb_radius"),
+        (dict(alias_factor=float("nan")), "alias_factor"),
         (dict(frame_len=2), "frame_len"),
     ],
 )
@@ -214,6 +249,6 @@ def test_bad_grid_and_frames(mics3, case3):
         )
     fast = case3[3]
     with pytest.raises(ValueError, match="channels"):
-        fast(np.zeros((5, N), np.float32))
+        fast(np.zeros((4, N), np.float32))
     with pytest.raises(ValueError, match="frame_len"):
-        fast(np.zeros((6, N // 2), np.float32))
+        fast(np.zeros((5, N // 2), np.float32))

@@ -11,22 +11,33 @@ lookups per frame (theory.md 1.3-1.4, ODAS SRP-PHAT-HSDA):
    ``f_max(h) = alias_factor * c / (4 h)`` (near field, from
    ``||grad tau_kl|| <= 2 / c`` and the aliasing-free condition
    ``||grad tau|| h < 1 / (2 f_max)``) or ``alias_factor * c / (2 h d_max)``
-   (far field, ``h`` in radians, ``d_max`` the array aperture). A
-   band-limited GCC is smooth, so it is computed by a *shorter* inverse FFT
-   (sampled at ``~coarse_oversample * f_max``) and its lookups touch a small
-   table. ``max_filter`` optionally adds the ODAS max filter (each GCC sample
+   (far field, ``h`` in radians, ``d_max`` the array aperture).
+   ``max_filter`` optionally adds the ODAS max filter (each GCC sample
    replaced by the maximum over ``+-delta`` lags) on the coarse levels.
 2. **Beams.** The ``keep`` best *local maxima* of the coarse map are kept, so
    ``keep`` distinct basins survive in a multimodal map.
 3. **Finer levels.** Around each beam a small local grid of the next spacing
    (covering ``+-margin`` cells of the previous level) is evaluated with a
-   wider band; each beam moves to its best point. On the last level the band
-   is the user's ``band``, the lookup is the fine grid's, and the best point
-   over all beams is the answer: a point *of the fine grid*, with its flat
-   index, so results compare one to one with an exhaustive search.
-4. **Sub-grid refinement.** The ``3^d`` fine neighbourhood of the answer is
-   evaluated and fitted with :func:`vinejax.peaks.quadratic_refine`, exactly
-   the refinement the exhaustive localizer applies.
+   wider band; each beam moves to its best point and hill-climbs (``climb``,
+   ``climb_radius``) to the maximum of its own patch. On the last level the
+   band is the user's ``band`` and the map is the exhaustive search's own
+   (same GCC, same linear lag interpolation), so the answer is a point *of
+   the fine grid*, with its flat index, comparable one to one with an
+   exhaustive search.
+4. **Range line** (lattices). A compact array sees a near-field source as a
+   ridge along the range, and noise leaves several near-equal maxima on it,
+   often further apart than a patch: every final beam also evaluates the
+   fine cells along its range line (``range_search`` cells each way, one
+   cell across), then settles on a ``3^D`` local maximum; the best beam by
+   fine-level power is the answer.
+5. **Sub-grid refinement.** The ``3^d`` fine neighbourhood of the answer is
+   evaluated and fitted with :func:`vinejax.peaks.quadratic_refine` through
+   :func:`vinejax.srp._estimate_at`, the exhaustive localizer's finishing step.
+
+Every level's GCC is evaluated once per frame, only on the lag window of the
+physically possible TDOAs, by the band-DFT matmul of the real-time path
+(:func:`vinejax.srp._gcc_window`); a candidate costs one value and one slope
+read per pair (about 0.1 us per candidate with 28 pairs on one core).
 
 Two kinds of fine grid are supported:
 
@@ -62,11 +73,10 @@ from vinejax import srp as _srp
 from vinejax.srp import (
     Estimate,
     _check_fs,
-    _gcc,
-    _lag_table,
-    _lookup,
+    _gather1,
+    _gcc_window,
+    _lookup_window,
     _sanitize,
-    _tdoa,
     band_bins,
     frame_status,
     pair_indices,
@@ -265,54 +275,63 @@ def level_band(
 
 
 class _Level(NamedTuple):
-    """Static description of one search level's GCC."""
+    """Static description of one search level's GCC (fast method: a lag-window GCC)."""
 
-    nfft: int  # irfft length of this level's GCC
-    fs: float  # sampling rate of this level's GCC lags (Hz)
-    interp: int
-    bins: np.ndarray  # bins of this level's band for an FFT of length ``nfft``
-    bins_full: np.ndarray  # the same band for the full frame FFT (exact method)
     band: tuple[float, float] | None
+    bins: np.ndarray  # rfft bins of the level's band (frame FFT)
+    interp: int  # lag oversampling (1 on the coarse levels)
+    window: _srp._WindowTable | None  # lags -W..W covering every pair's physical TDOAs
     max_filter: int
 
 
-def _make_level(n, fs, band, interp, oversample, max_filter, final) -> _Level:
-    full = band_bins(n, fs, band)
-    if final:
-        return _Level(n, fs, interp, full, full, band, 0)
-    fmax = band[1]
-    nl = n
-    while nl % 2 == 0 and nl // 2 >= 16 and (fs * (nl // 2) / n) >= oversample * fmax:
-        nl //= 2
-    fsl = fs * nl / n
-    bins = band_bins(nl, fsl, band)
-    return _Level(nl, fsl, 1, bins, full, band, int(max_filter))
+def _tdoa_extremes(mics: np.ndarray) -> np.ndarray:
+    """``(2P, D)`` "far-field directions" whose TDOAs are ``+-1.01 |r_k - r_l| / c`` per pair.
+
+    A lag window built from them (:func:`srp._np_window_table`) covers every
+    physically possible TDOA of every pair, near or far field (triangle
+    inequality), with a margin for float32 rounding.
+    """
+    pairs = pair_indices(mics.shape[0])
+    b = mics[pairs[:, 0]].astype(np.float64) - mics[pairs[:, 1]]
+    u = 1.01 * b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    return np.concatenate([u, -u]).astype(np.float32)
 
 
-# --------------------------------------------------------------------------- evaluation
+def _make_level(mics, c, fs, n, band, interp, method, max_filter) -> _Level:
+    bins = band_bins(n, fs, band)
+    window = None
+    if method == "fast":
+        pairs = pair_indices(mics.shape[0])
+        ext = _tdoa_extremes(mics)
+        window = _srp._np_window_table(mics, ext, "far", c, pairs, fs, interp, n, bins)
+    return _Level(band, bins, int(interp), window, int(max_filter))
 
 
-def _pair_matrix(num_mics: int, pairs: np.ndarray) -> np.ndarray:
-    a = np.zeros((num_mics, pairs.shape[0]), np.float32)
-    a[pairs[:, 0], np.arange(pairs.shape[0])] = 1.0
-    a[pairs[:, 1], np.arange(pairs.shape[0])] = -1.0
-    return a
-
-
-def _max_filter(gcc, delta: int):
-    """ODAS max filter: each lag replaced by the max over ``+-delta`` lags (circular)."""
+def _max_filter(gw, delta: int):
+    """ODAS max filter on a lag-window GCC ``(P, L)``: max over ``+-delta`` lags."""
     if delta <= 0:
-        return gcc
-    out = gcc
-    for s in range(1, delta + 1):
-        out = jnp.maximum(out, jnp.maximum(jnp.roll(gcc, s, axis=-1), jnp.roll(gcc, -s, axis=-1)))
+        return gw
+    pad = jnp.pad(gw, ((0, 0), (delta, delta)), mode="edge")
+    out = gw
+    for s in range(2 * delta + 1):
+        out = jnp.maximum(out, pad[:, s : s + gw.shape[1]])
     return out
 
 
 class _Evaluator:
-    """Builds per-level GCCs and evaluates candidate maps (fast or exact method)."""
+    """Per-level lag-window GCCs of one frame and map values at any candidates.
 
-    def __init__(self, mics, field, c, method, n, levels: list[_Level], fs):
+    Fast method: each level's GCC is evaluated once per frame on the lag window
+    of :class:`_Level` (:func:`srp._gcc_window`, the band-DFT matmul of the
+    real-time path); a candidate's map value is the pair sum of the linearly
+    interpolated GCC at its TDOAs, the arithmetic of :func:`srp._lookup`
+    (``g[i] + frac (g[i+1] - g[i])``, ``i = floor(tdoa fs interp)``), read as
+    one value and one slope per pair. Delays are summed one coordinate at a
+    time (XLA:CPU runs that ~10x faster than :func:`srp.near_delays`' reduction
+    over a trailing axis of length 3). Exact method: :func:`srp._exact_map`.
+    """
+
+    def __init__(self, mics, field, c, method, n, fs, levels: list[_Level]):
         self.mics_np = np.asarray(mics, np.float32)
         self.mics = jnp.asarray(self.mics_np)
         self.field = field
@@ -322,60 +341,82 @@ class _Evaluator:
         self.fs = fs
         self.levels = levels
         self.pairs = pair_indices(self.mics_np.shape[0])
-        self.pmat = jnp.asarray(_pair_matrix(self.mics_np.shape[0], self.pairs))
-        # far field: tdoa_kl = -u . (r_k - r_l) / c
-        self.baselines = jnp.asarray(
-            -(self.mics_np.T @ _pair_matrix(len(self.mics_np), self.pairs))
-        )
 
-    def gccs(self, spec):
-        """Per-level GCC tables ``(P, nfft_l * interp_l)`` from one frame's spectra (M, F)."""
+    def gccs(self, spec, skip_first: bool):
+        """Per level ``(window GCC (P, L), value (P L,), slope (P L,))``; None for level 0
+        when ``skip_first`` (a static level with its own table) and for the exact method."""
+        out = [None] * len(self.levels)
         if self.method == "exact":
-            return [None] * len(self.levels)
-        out = []
-        for lv in self.levels:
-            s = spec[..., : lv.nfft // 2 + 1]
-            g = _gcc(s, self.pairs, lv.bins, lv.nfft, lv.interp)
-            out.append(_max_filter(g, lv.max_filter))
+            return out
+        for i, lv in enumerate(self.levels):
+            if skip_first and i == 0:
+                continue
+            gw = _gcc_window(spec, self.pairs, lv.bins, self.n, lv.interp, lv.window)
+            gw = _max_filter(gw, lv.max_filter)
+            slope = jnp.concatenate([gw[:, 1:] - gw[:, :-1], jnp.zeros_like(gw[:, :1])], -1)
+            out[i] = (gw, gw.reshape(-1), slope.reshape(-1))
         return out
 
-    def tdoa(self, pts):
-        """Pair TDOAs ``(G, P)`` in seconds for candidates ``pts (G, D)``.
+    def delays(self, pts):
+        """Per microphone ``(G,)`` delays in seconds (the terms of :func:`srp._delays`)."""
+        out = []
+        for k in range(self.mics_np.shape[0]):
+            if self.field == "near":
+                d2 = 0.0
+                for d in range(pts.shape[-1]):
+                    d2 = d2 + (pts[:, d] - self.mics[k, d]) ** 2
+                out.append(jnp.sqrt(d2 + 1e-12) / self.c)
+            else:
+                dot = 0.0
+                for d in range(pts.shape[-1]):
+                    dot = dot + pts[:, d] * self.mics[k, d]
+                out.append(-dot / self.c)
+        return out
 
-        Same values as :func:`vinejax.srp._tdoa`; the distances are summed one
-        coordinate at a time, which XLA:CPU runs ~10x faster than a reduction
-        over a trailing axis of length 3.
-        """
-        if self.field == "far":
-            return jnp.dot(pts, self.baselines, precision="highest") / self.c
-        d2 = 0.0
-        for k in range(pts.shape[-1]):
-            d2 = d2 + (pts[:, k : k + 1] - self.mics[None, :, k]) ** 2
-        tau = jnp.sqrt(d2 + 1e-12) / self.c
-        return jnp.dot(tau, self.pmat, precision="highest")
-
-    def static_table(self, pts, level: int):
-        """Lag table of a fixed candidate set (built once, outside the hot path)."""
-        lv = self.levels[level]
-        tdoa = _tdoa(self.mics, jnp.asarray(pts), self.field, self.c, self.pairs)
-        return jax.jit(_lag_table, static_argnums=(1, 2, 3))(
-            tdoa, lv.fs, lv.interp, lv.interp * lv.nfft
-        )
-
-    def table(self, pts, level: int):
-        lv = self.levels[level]
-        return _lag_table(self.tdoa(pts), lv.fs, lv.interp, lv.interp * lv.nfft)
-
-    def evaluate(self, spec, gcc, pts, level: int, table=None):
-        """Map ``(G,)`` of one frame at ``pts (G, D)`` with level ``level``'s band."""
+    def evaluate(self, spec, gcc, pts, level: int):
+        """Map ``(G,)`` of one frame at candidates ``pts (G, D)`` with level ``level``'s band."""
         lv = self.levels[level]
         if self.method == "exact":
             return _srp._exact_map(
-                spec, self.mics, pts, self.fs, self.n, lv.bins_full, self.field, self.c, 2048
+                spec, self.mics, pts, self.fs, self.n, lv.bins, self.field, self.c, 2048
             )
-        if table is None:
-            table = self.table(pts, level)
-        return _lookup(gcc, *table)
+        _, val, slope = gcc
+        width = lv.window.lags.size
+        half = (width - 1) // 2
+        rate = self.fs * lv.interp
+        tau = self.delays(pts)
+        acc = None
+        for p, (k, l) in enumerate(self.pairs):
+            pos = (tau[k] - tau[l]) * rate
+            i0 = jnp.floor(pos)
+            idx = i0.astype(jnp.int32) + (half + p * width)
+            r = _gather1(val, idx) + (pos - i0) * _gather1(slope, idx)
+            acc = r if acc is None else acc + r
+        return acc
+
+    def static(self, pts, level: int):
+        """Evaluator of a fixed candidate set (coarse level): its own window table."""
+        lv = self.levels[level]
+        if self.method == "exact":
+            pts = jnp.asarray(pts)
+            return lambda spec: self.evaluate(spec, None, pts, level)
+        tab = _srp._np_window_table(
+            self.mics_np,
+            np.asarray(pts),
+            self.field,
+            self.c,
+            self.pairs,
+            self.fs,
+            lv.interp,
+            self.n,
+            lv.bins,
+        )
+
+        def run(spec):
+            gw = _gcc_window(spec, self.pairs, lv.bins, self.n, lv.interp, tab)
+            return _lookup_window(_max_filter(gw, lv.max_filter), tab.idx, tab.frac)
+
+        return run
 
 
 def _climb(patch_best, centers, values, done, steps: int):
@@ -411,41 +452,6 @@ def _climb(patch_best, centers, values, done, steps: int):
     return centers, values
 
 
-def _select_peaks(cand, m, patch_shape, k: int):
-    """The ``k`` best distinct local maxima of ``K`` lattice patches.
-
-    Args:
-      cand: ``(K, A, D)`` integer lattice coordinates of the patch points.
-      m: ``(K, A)`` map values.
-      patch_shape: the ``D``-dimensional shape of one patch (``prod = A``).
-      k: number of maxima to return.
-
-    Returns:
-      ``(centers (k, D), values (k,))``; a point is a local maximum when it is
-      >= its ``3^D`` neighbours inside its patch; duplicates (overlapping
-      patches) are skipped.
-    """
-    kk = m.shape[0]
-    mm = m.reshape(kk, *patch_shape)
-    window = (1,) + (3,) * len(patch_shape)
-    pooled = jax.lax.reduce_window(
-        mm, -jnp.inf, jax.lax.max, window, (1,) * len(window), "SAME"
-    ).reshape(kk, -1)
-    score = jnp.where(m >= pooled, m, -jnp.inf).reshape(-1)
-    flat = cand.reshape(-1, cand.shape[-1])
-    n_top = min(3 * k, score.shape[0])
-    vals, idx = jax.lax.top_k(score, n_top)
-    pts = flat[idx]  # (n_top, D)
-    same = jnp.all(pts[:, None, :] == pts[None, :, :], axis=-1)
-    earlier = jnp.tril(same, k=-1).any(axis=1)  # a better copy exists
-    vals = jnp.where(earlier, -jnp.inf, vals)
-    v, j = jax.lax.top_k(vals, k)
-    # if fewer than k distinct maxima exist, fall back to the best one
-    ok = jnp.isfinite(v)
-    j = jnp.where(ok, j, 0)
-    return pts[j], jnp.where(ok, v, vals[0])
-
-
 def _local_peaks_lattice(m, shape):
     """Mask of points that are >= all their ``3^D`` neighbours on a lattice map."""
     mm = m.reshape(shape)
@@ -454,18 +460,6 @@ def _local_peaks_lattice(m, shape):
         mm, -jnp.inf, jax.lax.max, window, (1,) * len(shape), "SAME"
     ).reshape(-1)
     return m >= pooled
-
-
-def _refine(values, pts, pinv, basis, scale, field):
-    """Quadratic sub-grid fit of one frame with :func:`vinejax.peaks.quadratic_refine`.
-
-    ``values (K,)`` are the map at ``pts (K, D)`` (the argmax first, then its
-    neighbours in the order of its :func:`peaks.refine_table` row), ``pinv (p,
-    K)`` and ``basis (d, D)`` that row's fit tables.
-    """
-    k = pts.shape[0]
-    table = _peaks.RefineTable(jnp.arange(k, dtype=jnp.int32)[None], pinv[None], basis[None], scale)
-    return _peaks.quadratic_refine(values, pts, jnp.int32(0), table, directions=(field == "far"))
 
 
 # --------------------------------------------------------------------------- explicit grids
@@ -541,6 +535,27 @@ def _check_int_seq(name, value, *, decreasing: bool):
     return vals
 
 
+class _Options(NamedTuple):
+    """Validated arguments of :func:`make_hierarchical_localizer` (shared by both grid kinds)."""
+
+    fs: float
+    n: int
+    field: str
+    method: str
+    band: tuple[float, float] | str | None
+    c: float
+    interp: int
+    refine: bool
+    levels: Sequence[int] | None
+    keep: int
+    margin: float
+    alias_factor: float
+    max_filter: int
+    climb: int
+    climb_radius: int | None
+    range_search: int
+
+
 def make_hierarchical_localizer(
     mics,
     grid,
@@ -558,10 +573,10 @@ def make_hierarchical_localizer(
     keep: int = 4,
     margin: float = 1.0,
     alias_factor: float = 2.0,
-    coarse_oversample: float = 8.0,
     max_filter: int = 0,
-    climb: int = 4,
-    climb_radius: int | None = None,
+    climb: int = 6,
+    climb_radius: int | None = 2,
+    range_search: int = 16,
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted coarse-to-fine localizer (same contract as :func:`srp.make_localizer`).
 
@@ -590,17 +605,15 @@ def make_hierarchical_localizer(
         e.g. ``(11, 4, 1)``; explicit grid: numbers of points per level,
         strictly increasing, ending in ``G``, e.g. ``(300, 2000)``. Default:
         :func:`default_levels` (coarse level of about 3000 points, ratio 3).
-      keep: number of coarse local maxima followed to the fine level (beams).
+      keep: number of local maxima followed from level to level (beams).
       margin: half-width of each finer level's local grid, in cells of the
         previous level.
       alias_factor: multiplies the aliasing-free band limit of the coarse
         levels (1 = the sufficient condition of theory.md 1.4; the default 2
         is looser: the condition assumes the worst-case TDOA gradient for every
         pair at once).
-      coarse_oversample: coarse GCCs are computed by a shortened inverse FFT at
-        a rate of at least this many times their band limit.
-      max_filter: ODAS max filter half-width (lags of the level's GCC) applied
-        on the coarse levels; 0 disables it.
+      max_filter: ODAS max filter half-width, in lags at the frame's sample
+        rate, applied to the coarse levels' GCCs; 0 disables it.
       climb: on every finer level, a beam whose patch maximum is not the patch
         centre is re-centred there and its patch evaluated again, up to
         ``climb`` patches per beam and level (1 disables the hill climb). This
@@ -608,6 +621,13 @@ def make_hierarchical_localizer(
         off (elongated near-field peaks of small arrays).
       climb_radius: half-width, in steps of the level's spacing, of the patches
         evaluated while climbing; None: the same patch as the first one.
+      range_search: lattices only: half-length, in fine cells, of the range
+        line search of the last level. A near-field peak seen by a compact
+        array is a ridge along the range (the direction from the array centre),
+        and noise puts several near-equal maxima on it, further apart than a
+        patch; every final beam therefore also evaluates the fine cells within
+        about one cell of its range line, ``+-range_search`` cells long, and
+        then climbs ``3^D`` patches to the local maximum. 0 disables it.
 
     Returns:
       ``f(frames (..., M, N)) -> Estimate`` with ``estimate (..., D)`` (a fine
@@ -616,7 +636,11 @@ def make_hierarchical_localizer(
       map value there, ``valid`` / ``status`` as in :func:`srp.make_localizer`,
       ``map=None``. ``f.jitted`` is the raw jitted function, ``f.levels`` the
       strides or sizes used, ``f.bands`` the band of every level and
-      ``f.candidates`` the number of map evaluations per frame.
+      ``f.candidates`` the number of map evaluations per frame without climbing.
+
+    Raises:
+      ValueError: for malformed geometry, grids, bands or options (the message
+        names the argument).
     """
     mics_np = np.asarray(mics, dtype=np.float32)
     if mics_np.ndim != 2 or mics_np.shape[1] not in (2, 3) or mics_np.shape[0] < 2:
@@ -627,7 +651,6 @@ def make_hierarchical_localizer(
         raise ValueError("mics contains NaN or inf")
     dim = mics_np.shape[1]
     _check_fs(fs)
-    fs = float(fs)
     if field not in _srp.FIELDS:
         raise ValueError(f"field must be 'near' or 'far', got {field!r}")
     if method not in _srp.METHODS:
@@ -646,22 +669,41 @@ def make_hierarchical_localizer(
     for name, v in (("margin", margin), ("alias_factor", alias_factor)):
         if not np.isscalar(v) or not np.isfinite(v) or v <= 0:
             raise ValueError(f"{name} must be a positive number, got {v!r}")
-    if not np.isscalar(coarse_oversample) or not coarse_oversample >= 2:
-        raise ValueError(f"coarse_oversample must be a number >= 2, got {coarse_oversample!r}")
     if int(climb) != climb or climb < 1:
         raise ValueError(f"climb must be an integer >= 1 (patches per level), got {climb!r}")
     if climb_radius is not None and (int(climb_radius) != climb_radius or climb_radius < 1):
         raise ValueError(f"climb_radius must be None or an integer >= 1, got {climb_radius!r}")
     if int(max_filter) != max_filter or max_filter < 0:
         raise ValueError(f"max_filter must be a non-negative integer (lags), got {max_filter!r}")
+    if int(range_search) != range_search or range_search < 0:
+        raise ValueError(
+            f"range_search must be a non-negative integer (fine cells; 0 disables it),"
+            f" got {range_search!r}"
+        )
     n = int(frame_len)
-    keep = int(keep)
-    c = float(c)
     if isinstance(band, str) and band != "auto":
         raise ValueError(f"band must be None, 'auto' or (fmin, fmax) in Hz, got {band!r}")
     if band is not None and not isinstance(band, str):
         band = tuple(float(b) for b in band)
         band_bins(n, fs, band)  # validates the band
+    opts = _Options(
+        float(fs),
+        n,
+        field,
+        method,
+        band,
+        float(c),
+        int(interp),
+        bool(refine),
+        levels,
+        int(keep),
+        float(margin),
+        float(alias_factor),
+        int(max_filter),
+        int(climb),
+        None if climb_radius is None else int(climb_radius),
+        int(range_search),
+    )
 
     lat = None
     pts = None
@@ -691,55 +733,16 @@ def make_hierarchical_localizer(
             )
         if lat.size >= 2**31:
             raise ValueError(f"grid has {lat.size} cells, more than int32 indices allow")
-        return _lattice_localizer(
-            mics_np,
-            lat,
-            fs,
-            n,
-            field,
-            method,
-            band,
-            c,
-            interp,
-            refine,
-            levels,
-            keep,
-            margin,
-            alias_factor,
-            coarse_oversample,
-            max_filter,
-            int(climb),
-            climb_radius,
-        )
+        return _lattice_localizer(mics_np, lat, opts)
     if field == "far":
         norms = np.linalg.norm(pts, axis=1)
         if np.max(np.abs(norms - 1)) > 1e-3:
             raise ValueError("far-field grid must hold unit vectors (normalise the directions)")
-    return _explicit_localizer(
-        mics_np,
-        pts,
-        fs,
-        n,
-        field,
-        method,
-        band,
-        c,
-        interp,
-        refine,
-        levels,
-        keep,
-        margin,
-        alias_factor,
-        coarse_oversample,
-        max_filter,
-        int(climb),
-        climb_radius,
-    )
+    return _explicit_localizer(mics_np, pts, opts)
 
 
-def _level_descs(
-    spacings, field, n, fs, band, interp, aperture, alias_factor, oversample, max_filter, c
-):
+def _level_descs(spacings, band, mics, o: _Options):
+    """One :class:`_Level` per spacing (coarse to fine) and the band of each."""
     out, bands = [], []
     for i, h in enumerate(spacings):
         final = i == len(spacings) - 1
@@ -747,48 +750,73 @@ def _level_descs(
             band
             if final
             else level_band(
-                h, field, band=band, fs=fs, aperture=aperture, alias_factor=alias_factor, c=c
+                h,
+                o.field,
+                band=band,
+                fs=o.fs,
+                aperture=_aperture(mics),
+                alias_factor=o.alias_factor,
+                c=o.c,
             )
         )
-        out.append(_make_level(n, fs, b, interp, oversample, max_filter, final))
+        interp = o.interp if final else 1
+        out.append(
+            _make_level(mics, o.c, o.fs, o.n, b, interp, o.method, 0 if final else o.max_filter)
+        )
         bands.append(b)
     return out, bands
 
 
+def _finish(status, power, pts, vals, rtable, clip, field) -> Estimate:
+    """:class:`Estimate` of one frame by :func:`srp._estimate_at`, the exhaustive path's
+    finishing step, applied to the best point's neighbourhood.
+
+    ``pts (K, D)`` are the best point (row 0) and its neighbours, ``vals (K,)`` the
+    map there and ``rtable`` the one-row fit table over them (:func:`_local_table`);
+    without refinement ``pts`` is the best point alone and ``vals``/``rtable`` None.
+    ``clip = (lo, hi)`` keeps a refined position inside a lattice box (or None).
+    """
+    vals = power[None] if vals is None else vals
+    e = _srp._estimate_at(vals, pts, jnp.int32(0), status, field, rtable, False)
+    est = e.estimate
+    if clip is not None:
+        est = jnp.where(e.valid, jnp.clip(est, clip[0], clip[1]), est)
+    return e._replace(estimate=est, power=jnp.where(e.valid, power, 0.0))
+
+
+def _local_table(rtable: _peaks.RefineTable, row) -> _peaks.RefineTable:
+    """The fit of grid point ``row`` (int or traced) as a one-row table over its own
+    neighbourhood (columns ``0..K-1`` = ``rtable.neighbors[row]``)."""
+    k = rtable.neighbors.shape[1]
+    return _peaks.RefineTable(
+        jnp.arange(k, dtype=jnp.int32)[None],
+        rtable.pinv[row][None],
+        rtable.basis[row][None],
+        rtable.scale,
+    )
+
+
 def _wrap(one, m_count: int, n: int, info: dict) -> Callable[[jax.Array], Estimate]:
-    """Batch a per-frame search ``one(spec (M, F)) -> (index, estimate, power)``."""
+    """Batch a per-frame search ``one(spec (M, F), status ()) -> Estimate``."""
 
     @jax.jit
     def run(frames):
         status = frame_status(frames)
         spec = spectra(_sanitize(frames).astype(jnp.float32))
+        if frames.ndim == 2:
+            return one(spec, status)
         batch = spec.shape[:-2]
-        flat = spec.reshape(-1, *spec.shape[-2:])
-        idx, est, power = jax.vmap(one)(flat)
-        idx = idx.reshape(batch)
-        est = est.reshape(*batch, est.shape[-1])
-        power = power.reshape(batch)
-        valid = status == 0
-        return Estimate(
-            jnp.where(valid[..., None], est, 0.0),
-            idx,
-            jnp.where(valid, power, 0.0),
-            valid,
-            status,
-            None,
-        )
+        out = jax.vmap(one)(spec.reshape(-1, *spec.shape[-2:]), status.reshape(-1))
+        return jax.tree_util.tree_map(lambda a: a.reshape(*batch, *a.shape[1:]), out)
 
     def localizer(frames) -> Estimate:
-        frames = jnp.asarray(frames)
+        if not isinstance(frames, jax.Array):
+            frames = np.asarray(frames)  # straight to the jitted call (cheaper than jnp)
         _srp._check_frames(frames)
-        if frames.shape[-2] != m_count:
+        if tuple(frames.shape[-2:]) != (m_count, n):
             raise ValueError(
-                f"frames have {frames.shape[-2]} channels but the localizer was built for"
-                f" {m_count} microphones"
-            )
-        if frames.shape[-1] != n:
-            raise ValueError(
-                f"frames have {frames.shape[-1]} samples but the localizer was built for"
+                f"frames have {frames.shape[-2]} channels of {frames.shape[-1]} samples, but"
+                f" the localizer was built for {m_count} microphones (channels) and"
                 f" frame_len={n}"
             )
         return run(frames)
@@ -799,173 +827,158 @@ def _wrap(one, m_count: int, n: int, info: dict) -> Callable[[jax.Array], Estima
     return localizer
 
 
-def _lattice_localizer(
-    mics,
-    lat,
-    fs,
-    n,
-    field,
-    method,
-    band,
-    c,
-    interp,
-    refine,
-    levels,
-    keep,
-    margin,
-    alias_factor,
-    oversample,
-    max_filter,
-    climb,
-    climb_radius,
-):
+def _cube(dim: int, r: int, step: int) -> np.ndarray:
+    """``((2 r + 1)^dim, dim)`` integer offsets ``step * (-r..r)`` per axis (x-major)."""
+    ax = step * np.arange(-r, r + 1)
+    mesh = np.meshgrid(*([ax] * dim), indexing="ij")
+    return np.stack([m.ravel() for m in mesh], -1).astype(np.int32)
+
+
+def _range_cells(centers, toward, half: int):
+    """Cells ``(K, (2 half + 1) 3^(D-1), D)`` along each beam's range line.
+
+    ``centers (K, D)`` are beam cells, ``toward (D,)`` the array centre (in
+    cells). The line through a beam along ``centers - toward`` is cut by the
+    ``2 half + 1`` lattice planes ``-half..half`` steps along its dominant axis;
+    in each plane the cell nearest the line and its ``3^(D-1) - 1`` neighbours
+    in the plane are taken, so every cell whose centre lies within one cell of
+    the line (in the plane) is evaluated.
+    """
+    dim = centers.shape[-1]
+    u = centers.astype(jnp.float32) - toward[None]
+    dom = jnp.argmax(jnp.abs(u), axis=-1)  # (K,)
+    udom = jnp.take_along_axis(u, dom[:, None], axis=-1)
+    slope = u / jnp.where(jnp.abs(udom) > 1e-6, udom, 1.0)  # one cell per step on ``dom``
+    s = jnp.arange(-half, half + 1, dtype=jnp.float32)
+    base = jnp.round(centers[:, None, :] + s[None, :, None] * slope[:, None, :])
+    across = np.zeros((dim, 3 ** (dim - 1), dim), np.int32)  # plane offsets per dominant axis
+    for d in range(dim):
+        across[d][:, [e for e in range(dim) if e != d]] = _cube(dim - 1, 1, 1)
+    offs = jnp.asarray(across)[dom]  # (K, 3^(D-1), D)
+    cells = base.astype(jnp.int32)[:, :, None, :] + offs[:, None, :, :]
+    return cells.reshape(centers.shape[0], -1, dim)
+
+
+def _lattice_localizer(mics, lat: Lattice, o: _Options):
     counts = np.asarray(lat.counts)
     dim = lat.dim
-    if levels is None:
+    if o.levels is None:
         strides = default_levels(counts)
     else:
-        strides = _check_int_seq("levels", levels, decreasing=True)
+        strides = _check_int_seq("levels", o.levels, decreasing=True)
         if strides[-1] != 1:
             raise ValueError(
-                f"levels (strides in fine cells) must end with 1, the fine grid, got {levels!r}"
+                f"levels (strides in fine cells) must end with 1, the fine grid, got {o.levels!r}"
             )
     res = lat.resolution
     # the 3^D neighbourhood of a fine cell, used for "auto" band and the refinement
-    ref = np.stack([m.ravel() for m in np.meshgrid(*([np.arange(-1, 2)] * dim), indexing="ij")], -1)
-    band = _srp._resolve_band(band, ref * res, mics, field, fs, c)
-    band_bins(n, fs, band)
-    descs, bands = _level_descs(
-        [s * res for s in strides],
-        field,
-        n,
-        fs,
-        band,
-        interp,
-        _aperture(mics),
-        alias_factor,
-        oversample,
-        max_filter,
-        c,
-    )
-    ev = _Evaluator(mics, field, c, method, n, descs, fs)
+    ref = _cube(dim, 1, 1)
+    band = _srp._resolve_band(o.band, ref * res, mics, o.field, o.fs, o.c)
+    band_bins(o.n, o.fs, band)
+    descs, bands = _level_descs([s * res for s in strides], band, mics, o)
+    ev = _Evaluator(mics, o.field, o.c, o.method, o.n, o.fs, descs)
     origin = jnp.asarray(lat.origin, jnp.float32)
     hi = jnp.asarray(counts - 1, jnp.int32)
     coarse_int = _sub_lattice(counts, strides[0])
     coarse_shape = tuple(int(x) for x in (counts - 1) // strides[0] + 1)
-    coarse_pts = jnp.asarray(lat.origin, jnp.float32) + jnp.float32(res) * coarse_int
-    table0 = None if method == "exact" else ev.static_table(coarse_pts, 0)
+    coarse_pts = np.asarray(lat.origin, np.float32) + np.float32(res) * coarse_int
+    coarse_eval = ev.static(coarse_pts, 0)
     coarse_int = jnp.asarray(coarse_int)
-    k0 = min(keep, coarse_int.shape[0])
-
-    def cube(r, step):
-        ax = step * np.arange(-r, r + 1)
-        mesh = np.meshgrid(*([ax] * dim), indexing="ij")
-        return jnp.asarray(np.stack([m.ravel() for m in mesh], -1), jnp.int32)
-
-    offsets, climb_offsets, patch_shapes = [], [], []
-    for l in range(1, len(strides)):
-        r = int(math.ceil(margin * strides[l - 1] / strides[l] - 1e-9))
-        offsets.append(cube(r, strides[l]))
-        patch_shapes.append((2 * r + 1,) * dim)
-        climb_offsets.append(cube(r if climb_radius is None else climb_radius, strides[l]))
-    rtable = _peaks.refine_table(ref * res) if refine else None
-    do_refine = rtable is not None and lat.size >= rtable.neighbors.shape[1]
-    if do_refine:
-        centre = int(np.nonzero(np.all(ref == 0, axis=1))[0][0])
-        ref_nb = np.asarray(rtable.neighbors[centre])
-        ref = jnp.asarray(ref[ref_nb], jnp.int32)  # centre first, in the fit's order
-        ref_pinv, ref_basis = rtable.pinv[centre], rtable.basis[centre]
-        lo_pos = jnp.asarray(lat.origin, jnp.float32)
-        hi_pos = lo_pos + jnp.float32(res) * jnp.asarray(counts - 1, jnp.float32)
-    flat_strides = jnp.asarray([int(np.prod(counts[d + 1 :])) for d in range(dim)], jnp.int32)
+    k0 = min(o.keep, coarse_int.shape[0])
     last = len(strides) - 1
+
+    offsets, climb_offsets = [], []
+    for l in range(1, len(strides)):
+        r = int(math.ceil(o.margin * strides[l - 1] / strides[l] - 1e-9))
+        offsets.append(jnp.asarray(_cube(dim, r, strides[l])))
+        cr = r if o.climb_radius is None else o.climb_radius
+        climb_offsets.append(jnp.asarray(_cube(dim, cr, strides[l])))
+    step_offsets = jnp.asarray(_cube(dim, 1, 1))
+    do_range = o.range_search > 0 and last > 0
+    toward = jnp.asarray((mics.mean(axis=0) - np.asarray(lat.origin)) / res, jnp.float32)
+    rtable = _peaks.refine_table(ref * res) if o.refine else None
+    if rtable is not None and lat.size < rtable.neighbors.shape[1]:
+        rtable = None
+    if rtable is not None:
+        centre = int(np.nonzero(np.all(ref == 0, axis=1))[0][0])
+        ref_local = jnp.asarray(ref[np.asarray(rtable.neighbors[centre])])  # centre first
+        rtable = _local_table(rtable, centre)
+    clip = (origin, origin + jnp.float32(res) * hi.astype(jnp.float32))
+    flat_strides = jnp.asarray([int(np.prod(counts[d + 1 :])) for d in range(dim)], jnp.int32)
 
     def position(ints):
         return origin + jnp.float32(res) * ints.astype(jnp.float32)
 
-    def one(spec):
-        gccs = ev.gccs(spec)
-        m0 = ev.evaluate(spec, gccs[0], coarse_pts, 0, table0)
+    def one(spec, status):
+        gccs = ev.gccs(spec, skip_first=last > 0)
+        m0 = coarse_eval(spec)
         if last == 0:
             j = jnp.argmax(m0)
             best, power = coarse_int[j], m0[j]
         else:
             peaks = _local_peaks_lattice(m0, coarse_shape)
             _, sel = jax.lax.top_k(jnp.where(peaks, m0, -jnp.inf), k0)
-            centers = coarse_int[sel]  # (K, D)
-            for l in range(1, last + 1):
+            centers = coarse_int[sel]  # (K, D): the K best coarse local maxima
 
-                def patch_eval(ctr, offs, l=l):
-                    cand = jnp.clip(ctr[:, None, :] + offs[None], 0, hi)  # (K, A, D)
-                    m = ev.evaluate(spec, gccs[l], position(cand.reshape(-1, dim)), l)
-                    return cand, m.reshape(cand.shape[:2])
+            def patch_best(ctr, offs, l):
+                """Each beam's best cell (and value) among ``ctr + offs`` or the ``(K, A, D)``
+                cells ``offs``, evaluated with level ``l``."""
+                cand = offs if offs.ndim == 3 else ctr[:, None, :] + offs[None]
+                cand = jnp.clip(cand, 0, hi)
+                m = ev.evaluate(spec, gccs[l], position(cand.reshape(-1, dim)), l)
+                m = m.reshape(cand.shape[:2])
+                j = jnp.argmax(m, axis=1)
+                return jnp.take_along_axis(cand, j[:, None, None], axis=1)[:, 0], jnp.max(m, 1)
 
-                def patch_best(ctr, offs, pe=patch_eval):
-                    cand, m = pe(ctr, offs)
-                    j = jnp.argmax(m, axis=1)
-                    new = jnp.take_along_axis(cand, j[:, None, None], axis=1)[:, 0]
-                    return new, jnp.max(m, axis=1)
-
-                # the K best local maxima over all first patches become the beams
-                cand, m = patch_eval(centers, offsets[l - 1])
-                centers, val = _select_peaks(cand, m, patch_shapes[l - 1], k0)
+            def climb(centers, val, offs, l, steps):
                 done = jnp.zeros(centers.shape[:1], bool)
-                centers, val = _climb(
-                    lambda c, o=climb_offsets[l - 1], pb=patch_best: pb(c, o),
-                    centers,
-                    val,
-                    done,
-                    climb,
-                )
+                return _climb(lambda c: patch_best(c, offs, l), centers, val, done, steps)
+
+            for l in range(1, last + 1):
+                # a patch of +-margin coarser cells around every beam; each beam moves to
+                # its best cell, then climbs to the maximum of its own patch
+                centers, val = patch_best(centers, offsets[l - 1], l)
+                centers, val = climb(centers, val, climb_offsets[l - 1], l, o.climb)
+            if do_range:
+                # near-equal maxima along the range ridge: evaluate each beam's range
+                # line, move to its best cell if better, settle on a 3^D local maximum
+                line = _range_cells(centers, toward, o.range_search)
+                moved, mval = patch_best(centers, line, last)
+                better = mval > val
+                centers = jnp.where(better[:, None], moved, centers)
+                val = jnp.where(better, mval, val)
+                centers, val = climb(centers, val, step_offsets, last, o.climb + 1)
             j = jnp.argmax(val)
             best, power = centers[j], val[j]
         index = jnp.sum(best * flat_strides).astype(jnp.int32)
-        if do_refine:
+        if rtable is None:
+            e = _finish(status, power, position(best)[None], None, None, clip, o.field)
+        else:
             # the neighbourhood may reach one cell outside the box (the map exists
             # there); the refined estimate is clamped back into the box
-            nb = position(best[None, :] + ref)
+            nb = position(best[None, :] + ref_local)
             vals = ev.evaluate(spec, gccs[last], nb, last)
-            est = _refine(vals, nb, ref_pinv, ref_basis, rtable.scale, field)
-            est = jnp.clip(est, lo_pos, hi_pos)
-        else:
-            est = position(best)
-        return index, est, power
+            e = _finish(status, power, nb, vals, rtable, clip, o.field)
+        return e._replace(index=index)
 
-    cand = coarse_int.shape[0] + sum(k0 * o.shape[0] for o in offsets)
+    cand = coarse_int.shape[0] + sum(k0 * off.shape[0] for off in offsets)
+    if do_range:
+        cand += k0 * (2 * o.range_search + 1) * 3 ** (dim - 1)
     info = dict(
         levels=tuple(strides),
         bands=tuple(bands),
-        candidates=int(cand + (ref.shape[0] if do_refine else 0)),
+        candidates=int(cand + (0 if rtable is None else ref.shape[0])),
         grid_size=lat.size,
         lattice=lat,
-        coarse_grid=np.asarray(coarse_pts),
+        coarse_grid=coarse_pts,
     )
-    return _wrap(one, mics.shape[0], n, info)
+    return _wrap(one, mics.shape[0], o.n, info)
 
 
-def _explicit_localizer(
-    mics,
-    pts,
-    fs,
-    n,
-    field,
-    method,
-    band,
-    c,
-    interp,
-    refine,
-    levels,
-    keep,
-    margin,
-    alias_factor,
-    oversample,
-    max_filter,
-    climb,
-    climb_radius,
-):
+def _explicit_localizer(mics, pts, o: _Options):
     g = pts.shape[0]
-    d_local = pts.shape[1] - (1 if field == "far" else 0)
-    if levels is None:
+    d_local = pts.shape[1] - (1 if o.field == "far" else 0)
+    if o.levels is None:
         sizes = [g]
         while len(sizes) == 1 or sizes[0] > _TARGET_COARSE:
             nxt = int(math.ceil(sizes[0] / 3**d_local))
@@ -974,31 +987,20 @@ def _explicit_localizer(
             sizes.insert(0, nxt)
         sizes = tuple(sizes)
     else:
-        sizes = _check_int_seq("levels", levels, decreasing=False)
+        sizes = _check_int_seq("levels", o.levels, decreasing=False)
         if sizes[-1] != g:
             raise ValueError(
-                f"levels (points per level) must end with the fine grid size G={g}, got {levels!r}"
+                f"levels (points per level) must end with the fine grid size G={g},"
+                f" got {o.levels!r}"
             )
-    band = _srp._resolve_band(band, pts, mics, field, fs, c)
-    band_bins(n, fs, band)
+    band = _srp._resolve_band(o.band, pts, mics, o.field, o.fs, o.c)
+    band_bins(o.n, o.fs, band)
     subsets = [_voxel_subset(pts, s) for s in sizes[:-1]] + [np.arange(g)]
     level_pts = [pts[s] for s in subsets]
     spacings = [_spacing(p) for p in level_pts]
-    descs, bands = _level_descs(
-        spacings,
-        field,
-        n,
-        fs,
-        band,
-        interp,
-        _aperture(mics),
-        alias_factor,
-        oversample,
-        max_filter,
-        c,
-    )
-    ev = _Evaluator(mics, field, c, method, n, descs, fs)
-    scale = margin * math.sqrt(d_local)
+    descs, bands = _level_descs(spacings, band, mics, o)
+    ev = _Evaluator(mics, o.field, o.c, o.method, o.n, o.fs, descs)
+    scale = o.margin * math.sqrt(d_local)
     links = [
         jnp.asarray(_links(level_pts[l - 1], level_pts[l], scale * spacings[l - 1]))
         for l in range(1, len(sizes))
@@ -1009,32 +1011,30 @@ def _explicit_localizer(
                 level_pts[l],
                 level_pts[l],
                 scale * spacings[l - 1]
-                if climb_radius is None
-                else (climb_radius + 0.5) * spacings[l],
+                if o.climb_radius is None
+                else (o.climb_radius + 0.5) * spacings[l],
             )
         )
         for l in range(1, len(sizes))
     ]
     jpts = [jnp.asarray(p) for p in level_pts]
-    coarse = jpts[0]
-    table0 = None if method == "exact" else ev.static_table(coarse, 0)
-    k0 = min(keep, coarse.shape[0])
-    rtable = _peaks.refine_table(pts, directions=(field == "far")) if refine else None
-    do_refine = rtable is not None
-    if len(sizes) > 1 and coarse.shape[0] > 1:
+    coarse_eval = ev.static(level_pts[0], 0)
+    k0 = min(o.keep, level_pts[0].shape[0])
+    rtable = _peaks.refine_table(pts, directions=(o.field == "far")) if o.refine else None
+    if len(sizes) > 1 and level_pts[0].shape[0] > 1:
         from scipy.spatial import cKDTree
 
-        k_nb = min(3**d_local, coarse.shape[0])
+        k_nb = min(3**d_local, level_pts[0].shape[0])
         _, nb0 = cKDTree(level_pts[0]).query(level_pts[0], k=k_nb)
         nbr0 = jnp.asarray(np.asarray(nb0, np.int32).reshape(-1, k_nb)[:, 1:])
     else:
         nbr0 = None
-    # level l's subset indices map beams back to fine-grid indices at the end
     last = len(sizes) - 1
+    fine = jpts[last]
 
-    def one(spec):
-        gccs = ev.gccs(spec)
-        m0 = ev.evaluate(spec, gccs[0], coarse, 0, table0)
+    def one(spec, status):
+        gccs = ev.gccs(spec, skip_first=last > 0)
+        m0 = coarse_eval(spec)
         if last == 0:
             best = jnp.argmax(m0).astype(jnp.int32)
             power = m0[best]
@@ -1054,26 +1054,29 @@ def _explicit_localizer(
                 beams, val = patch_best(links[l - 1][beams])  # (K,) indices into level l
                 done = jnp.zeros(beams.shape, bool)
                 beams, val = _climb(
-                    lambda b, l=l, pb=patch_best: pb(self_links[l - 1][b]), beams, val, done, climb
+                    lambda b, l=l, pb=patch_best: pb(self_links[l - 1][b]),
+                    beams,
+                    val,
+                    done,
+                    o.climb,
                 )
             j = jnp.argmax(val)
             best, power = beams[j].astype(jnp.int32), val[j]
-        fine = jpts[last]
-        if do_refine:
+        if rtable is None:
+            e = _finish(status, power, fine[best][None], None, None, None, o.field)
+        else:
             nb = fine[rtable.neighbors[best]]
             vals = ev.evaluate(spec, gccs[last], nb, last)
-            est = _refine(vals, nb, rtable.pinv[best], rtable.basis[best], rtable.scale, field)
-        else:
-            est = fine[best]
-        return best, est, power
+            e = _finish(status, power, nb, vals, _local_table(rtable, best), None, o.field)
+        return e._replace(index=best)
 
     cand = sizes[0] + sum(k0 * lk.shape[1] for lk in links)
     info = dict(
         levels=tuple(sizes),
         bands=tuple(bands),
-        candidates=int(cand + (rtable.neighbors.shape[1] if do_refine else 0)),
+        candidates=int(cand + (rtable.neighbors.shape[1] if rtable is not None else 0)),
         grid_size=g,
         lattice=None,
-        coarse_grid=np.asarray(coarse),
+        coarse_grid=np.asarray(level_pts[0]),
     )
-    return _wrap(one, mics.shape[0], n, info)
+    return _wrap(one, mics.shape[0], o.n, info)
