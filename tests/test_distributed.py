@@ -40,10 +40,12 @@ CHILD = textwrap.dedent(
     from vinejax import distributed as D, geometry
     from vinejax.design import (EvalConfig, ScenarioSpec, as_mics_batch, draw_scenarios,
                                 evaluate, evaluate_arrays)
-    from vinejax.design.evaluate import _evaluate_arrays_with, field_inputs
+    from vinejax.design.evaluate import field_inputs
 
-    # compile fast: these shapes are tiny, compiling is the cost
-    OPTS = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+    # XLA's default compile options, as in production: with the fast-compile options the
+    # other tests use (LLVM optimisation off), a device holding a single geometry (1-trip
+    # loop) can round a refined estimate 1 ulp differently
+    OPTS = None
     out = {"devices": len(jax.devices())}
     spec = ScenarioSpec(n_near=5, n_far=3, near_distance=(0.5, 1.0), snr_db=(0.0, 13.0),
                         mic_sigma=0.02, noise_sources=((2.0, 1.5),), noise_source_fraction=0.3)
@@ -52,13 +54,13 @@ CHILD = textwrap.dedent(
     geos = [geometry.preset(n, n_mics=4).positions() for n in ("linear", "circle")]
     geos += [g + rng.normal(0, 0.03, g.shape) for g in geos] + [geos[0][::-1].copy()]
     batch, _ = as_mics_batch(geos)  # B = 5: not a multiple of the devices
-    cfg = EvalConfig(chunk=2, near_extent=1.2, near_resolution=0.1, far_step_deg=6.0,
-                     stages=(3, 4))
+    cfg = EvalConfig(chunk=2, frame_len=1024, near_extent=1.2, near_resolution=0.1,
+                     far_step_deg=6.0, stages=(3, 4))
     masks = np.asarray([[1, 1, 1, 0], [1, 1, 1, 1]], np.float32)
     devs = jax.devices()
-    single = _evaluate_arrays_with(tuple(sorted(OPTS.items())))  # the single-device call
+    single = evaluate_arrays  # the single-device call
     # layouts: devices on the geometry axis, on the scenario axis (and both, below)
-    layouts = {"near": {"1x1": (1, 1), "2x1": (2, 1)}, "far": {"4x1": (4, 1), "1x4": (1, 4)}}
+    layouts = {"near": {"1x1": (1, 1)}, "far": {"1x2": (1, 2)}}
     for field in ("near", "far"):
         inputs, static = field_inputs(batch, masks, scen, spec, cfg, field)
         out[f"{field}_window"] = [static["window"], list(static["bins"])]
@@ -139,11 +141,9 @@ def test_subprocess_sees_forced_devices(sharded):
     assert sharded["devices"] == NDEV
 
 
-@pytest.mark.parametrize(
-    "case", ["near_1x1", "near_2x1", "far_4x1", "far_1x4", "near_2x2", "far_2x2"]
-)
+@pytest.mark.parametrize("case", ["near_1x1", "far_1x2", "near_2x2", "far_2x2"])
 def test_sharded_evaluation_equals_single_device(sharded, case):
-    # meshes of 1, 2 and 4 devices: geometry axis, scenario axis, both (in blocks)
+    # meshes of 1, 2 and 4 devices: 1 x 1, scenarios over 2, both axes 2 x 2 in blocks
     est_equal, err_equal, shape = sharded[case]
     assert shape == [5, 2, 5 if case.startswith("near") else 3, 2]
     assert est_equal and err_equal

@@ -323,6 +323,25 @@ def _window_gcc(spec, pairs, k0, k1, basis):
     return jnp.concatenate([jnp.flip(even + odd, axis=-1)[..., :w], even - odd], axis=-1)
 
 
+# frames per sub-batch of the lag-window localizer (frames-minor lookup); 32 measured
+# fastest on the 2-core development VM (16: -5%, 64: -10%)
+_SUB_BATCH = 32
+
+
+def _gather_pair(tab, ind):
+    """``tab[ind + (0, 1)]`` rows: ``tab (R, C)``, ``ind (G,)`` -> ``(G, 2, C)`` (in bounds)."""
+    dn = jax.lax.GatherDimensionNumbers(
+        offset_dims=(1, 2), collapsed_slice_dims=(), start_index_map=(0,)
+    )
+    return jax.lax.gather(
+        tab,
+        ind[:, None],
+        dn,
+        (2, tab.shape[-1]),
+        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS,
+    )
+
+
 def make_frame_localizer(
     mics: jax.Array,
     grid: jax.Array,
@@ -392,19 +411,24 @@ def make_frame_localizer(
     band_off = [b * n_pairs * n_lags for b in range(n_bands)]
     n_stages = pair_w.shape[0]
 
+    def finish(m, status):
+        """Stage map ``(..., G)`` -> estimate ``(..., D)`` (0 where status != 0), index."""
+        ind = _srp._first_argmax(m)
+        est = jnp.take(grid, ind, axis=0)
+        if refine is not None:
+            est = _peaks.quadratic_refine(m, grid, ind, refine, directions=(field == "far"))
+        return jnp.where((status == 0)[..., None], est, 0.0), ind
+
     def one(frame):
+        """Full periodic lag axis (``window = 0``), one frame: ``(T, D)``, ``(T,)``."""
         status = _srp._fast_status(frame)
         spec = _srp.spectra(_srp._sanitize(frame).astype(jnp.float32))
-        if window > 0:
-            gw = _window_gcc(spec, pairs, k0, k1, basis)  # (P, L) or (T, P, L)
-            slope = jnp.concatenate([gw[..., 1:] - gw[..., :-1], jnp.zeros_like(gw[..., :1])], -1)
-        else:
-            xt = _srp.phat(spec)
-            cross = xt[pairs[:, 0], :] * jnp.conj(xt[pairs[:, 1], :])
-            cross = cross[None] * mask[:, None, :] if per_stage else cross * mask
-            scale = (n_out / (2.0 * n_bins))[..., None, None] if per_stage else n_out / (2 * n_bins)
-            gw = jnp.fft.irfft(cross, n=n_out, axis=-1) * scale
-            slope = jnp.roll(gw, -1, axis=-1) - gw
+        xt = _srp.phat(spec)
+        cross = xt[pairs[:, 0], :] * jnp.conj(xt[pairs[:, 1], :])
+        cross = cross[None] * mask[:, None, :] if per_stage else cross * mask
+        scale = (n_out / (2.0 * n_bins))[..., None, None] if per_stage else n_out / (2 * n_bins)
+        gw = jnp.fft.irfft(cross, n=n_out, axis=-1) * scale
+        slope = jnp.roll(gw, -1, axis=-1) - gw
         val, slope = gw.reshape(-1), slope.reshape(-1)
         # per band, per pair: interpolated GCC at every grid point (G,)
         r = [
@@ -420,21 +444,59 @@ def make_frame_localizer(
             m = pair_w[t, 0] * rt[0]
             for p in range(1, n_pairs):
                 m = m + pair_w[t, p] * rt[p]
-            ind = _srp._first_argmax(m)
-            est = jnp.take(grid, ind, axis=0)
-            if refine is not None:
-                est = _peaks.quadratic_refine(m, grid, ind, refine, directions=(field == "far"))
+            est, ind = finish(m, status)
             ests.append(est)
             inds.append(ind)
-        est = jnp.where(status == 0, jnp.stack(ests), 0.0)
-        return est, jnp.stack(inds)
+        return jnp.stack(ests), jnp.stack(inds)
+
+    def batch(frames):
+        """Lag window, a batch of C frames at once: ``(C, T, D)``, ``(C, T)``.
+
+        The window GCC of all frames is laid out frames-minor, ``(P * L, C)``, so one
+        gather of a lag pair ``(i0, i0 + 1)`` per pair and grid point fetches both
+        lags for every frame (contiguous), and the interpolation
+        ``r0 + frac (r1 - r0)`` and pair sum run vectorised over the frames.
+        """
+        status = _srp._fast_status(frames)  # (C,)
+        spec = _srp.spectra(_srp._sanitize(frames).astype(jnp.float32))  # (C, M, F)
+        gw = jax.vmap(lambda x: _window_gcc(x, pairs, k0, k1, basis))(spec)  # (C, [T,] P, L)
+        tab = jnp.moveaxis(gw, 0, -1).reshape(n_bands, n_pairs * n_lags, frames.shape[0])
+        r = []
+        for band in range(n_bands):
+            rb = []
+            for p in range(n_pairs):
+                v = _gather_pair(tab[band], idx[p])  # (G, 2, C)
+                rb.append(v[:, 0] + frac[p][:, None] * (v[:, 1] - v[:, 0]))  # (G, C)
+            r.append(rb)
+        ests, inds = [], []
+        for t in range(n_stages):  # one (G, C) map per stage
+            rt = r[t if per_stage else 0]
+            m = pair_w[t, 0] * rt[0]
+            for p in range(1, n_pairs):
+                m = m + pair_w[t, p] * rt[p]
+            est, ind = finish(m.T, status)  # (C, D), (C,)
+            ests.append(est)
+            inds.append(ind)
+        return jnp.stack(ests, 1), jnp.stack(inds, 1)
 
     def run(frames):
-        # per frame (vmap), in cache-sized chunks of frames like the core's batched path
-        if frames.shape[0] <= _srp._CHUNK:
-            est, ind = jax.vmap(one)(frames)  # (C, T, D), (C, T)
+        # in cache-sized sub-batches of frames (the last one padded)
+        n = frames.shape[0]
+        sub = _SUB_BATCH if window > 0 else _srp._CHUNK
+        if window == 0:
+            if n <= sub:
+                est, ind = jax.vmap(one)(frames)  # (C, T, D), (C, T)
+            else:
+                est, ind = jax.lax.map(one, frames, batch_size=sub)
+        elif n <= sub:
+            est, ind = batch(frames)
         else:
-            est, ind = jax.lax.map(one, frames, batch_size=_srp._CHUNK)
+            k = -(-n // sub)
+            pad = k * sub - n
+            fr = jnp.concatenate([frames, jnp.repeat(frames[:1], pad, 0)]) if pad else frames
+            est, ind = jax.lax.map(batch, fr.reshape(k, sub, *frames.shape[1:]))
+            est = est.reshape(k * sub, *est.shape[2:])[:n]
+            ind = ind.reshape(k * sub, *ind.shape[2:])[:n]
         return jnp.moveaxis(est, 0, 1), jnp.moveaxis(ind, 0, 1)
 
     return run
