@@ -2,10 +2,14 @@
 
 Each configuration runs in its own subprocess (XLA's device count is fixed at
 JAX start-up) with ``XLA_FLAGS=--xla_force_host_platform_device_count=D``; the
-work is :func:`vinejax.distributed.evaluate_arrays` over a ``(D, 1)`` mesh:
-``B`` perturbed paper geometries x ``S`` near-field scenarios (one 2048-sample
-frame each, 3 m x 3 m grid at 5 cm, full array), timed after a warm-up call
-(compilation excluded). Throughput is frames localized per second.
+work is :func:`vinejax.design.evaluate` with ``mesh=`` a ``(D, 1)`` mesh
+(:func:`vinejax.distributed.evaluate_arrays` underneath): ``B`` perturbed paper
+geometries x ``S`` near-field scenarios (one 2048-sample frame each, simulated
+with diffuse noise and position error, then localized on the 3 m x 3 m grid at
+5 cm, full array), timed after a warm-up call (compilation excluded).
+Throughput is frames simulated and localized per second; the 1-device child
+also times the plain call without a mesh. Results are compared bit for bit
+(SHA-256 of the error array).
 
 On a 2-core machine two forced CPU devices share the same cores that one
 device's thread pool already uses, so the ratio shows the overhead / benefit
@@ -33,11 +37,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 CHILD = r"""
-import json, sys, time
-import jax, jax.numpy as jnp, numpy as np
+import hashlib, json, os, sys, time
+import jax, numpy as np
 from vinejax import distributed as D, geometry
-from vinejax.design import EvalConfig, ScenarioSpec, as_mics_batch, draw_scenarios
-from vinejax.design.evaluate import band_mask
+from vinejax.design import EvalConfig, ScenarioSpec, draw_scenarios, evaluate
 B, S, REPS, NDEV = (int(a) for a in sys.argv[1:5])
 devs = jax.devices()[:NDEV]
 spec = ScenarioSpec(n_near=S, n_far=0, near_distance=(0.5, 1.5), snr_db=(0.0, 13.0),
@@ -45,32 +48,37 @@ spec = ScenarioSpec(n_near=S, n_far=0, near_distance=(0.5, 1.5), snr_db=(0.0, 13
 scen = draw_scenarios(spec, 5, seed=1)
 rng = np.random.default_rng(0)
 base = [geometry.preset(n, n_mics=5).positions() for n in ("linear", "circle", "sinusoid")]
-geos = [base[i % 3] + rng.normal(0, 0.02, base[0].shape) for i in range(B)]
-batch, _ = as_mics_batch(geos)
+geos = {f"g{i}": base[i % 3] + rng.normal(0, 0.02, base[0].shape) for i in range(B)}
 cfg = EvalConfig(chunk=16)
-grid = cfg.near_grid()
-masks = np.ones((1, 5), np.float32)
-bm = np.stack([band_mask(m, grid, "near", fs=cfg.fs, frame_len=cfg.frame_len, band=cfg.band,
-                         c=cfg.c) for m in batch])
 mesh = D.make_mesh(len(devs), 1, devices=devs)
-args = (mesh, batch, bm, masks, grid, scen.near_source, scen.near_snr, scen.near_keys,
-        scen.near_mic_err, None, None)
-kw = dict(field="near", spec=spec, fs=cfg.fs, frame_len=cfg.frame_len, interp=1, c=cfg.c,
-          chunk=cfg.chunk)
-t0 = time.perf_counter(); ref = D.evaluate_arrays(*args, **kw); t_first = time.perf_counter() - t0
-ts = []
-for _ in range(REPS):
+load0 = os.getloadavg()[0]
+
+
+def timed(**kw):
     t0 = time.perf_counter()
-    out = D.evaluate_arrays(*args, **kw)
-    ts.append(time.perf_counter() - t0)
-assert np.array_equal(out[1], ref[1])
-print("RESULT " + json.dumps({
+    res = evaluate(geos, scen, spec, cfg, **kw)
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(REPS):
+        t0 = time.perf_counter()
+        res = evaluate(geos, scen, spec, cfg, **kw)
+        ts.append(time.perf_counter() - t0)
+    return res, first, float(np.median(ts)), float(np.min(ts))
+
+
+res, t_first, med, best = timed(mesh=mesh)
+row = {
     "devices": len(devs), "device_kind": devs[0].device_kind, "platform": devs[0].platform,
     "geometries": B, "scenarios": S, "frames": B * S, "first_call_s": t_first,
-    "median_s": float(np.median(ts)), "min_s": float(np.min(ts)),
-    "frames_per_s": B * S / float(np.median(ts)),
-    "errors_checksum": float(np.sum(out[1])),
-}))
+    "median_s": med, "min_s": best, "frames_per_s": B * S / med,
+    "errors_sha256": hashlib.sha256(np.ascontiguousarray(res.near_error).tobytes()).hexdigest(),
+}
+if NDEV == 1:  # the plain single-device call (no mesh) in the same process
+    plain, _, med1, _ = timed()
+    row["no_mesh_frames_per_s"] = B * S / med1
+    row["no_mesh_identical"] = bool(np.array_equal(plain.near_error, res.near_error))
+row["load_average_1min"] = [load0, os.getloadavg()[0]]
+print("RESULT " + json.dumps(row))
 """
 
 
@@ -107,16 +115,21 @@ def main(argv=None) -> int:
     for n in args.devices:
         r = run_child(n, args.platform, args.geometries, args.scenarios, args.reps)
         rows.append(r)
-        print(f"  {n} device(s): {r['frames_per_s']:.1f} frames/s", flush=True)
+        print(
+            f"  {n} device(s): {r['frames_per_s']:.1f} frames/s "
+            f"(load {r['load_average_1min'][0]:.1f} -> {r['load_average_1min'][1]:.1f})",
+            flush=True,
+        )
     base = rows[0]["frames_per_s"]
     for r in rows:
         r["ratio_vs_first"] = r["frames_per_s"] / base
-    same = len({round(r["errors_checksum"], 4) for r in rows}) == 1
+    same = len({r["errors_sha256"] for r in rows}) == 1
     result = {
         "rows": rows,
         "identical_results": same,
         "cpu_count": os.cpu_count(),
         "load_average_1min_at_end": os.getloadavg()[0],
+        "command": "python benchmarks/bench_distributed.py " + " ".join(argv or sys.argv[1:]),
         "note": "forced host devices share the machine's cores; see module docstring",
     }
     out = Path(args.out)
@@ -132,6 +145,12 @@ def main(argv=None) -> int:
         print(
             f"{r['devices']:7d} {r['device_kind'][:12]:>12s} {r['frames_per_s']:9.1f} "
             f"{r['median_s']:9.2f} {r['ratio_vs_first']:6.2f}"
+        )
+    if "no_mesh_frames_per_s" in rows[0]:
+        r0 = rows[0]
+        print(
+            f"plain call without a mesh: {r0['no_mesh_frames_per_s']:.1f} frames/s, "
+            f"identical: {r0['no_mesh_identical']}"
         )
     print(f"identical results across device counts: {same}")
     print(f"wrote {out}")
