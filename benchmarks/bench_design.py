@@ -93,7 +93,14 @@ def bench_throughput(n_frames: int = 512) -> dict:
             return [f(p) for p in parts]
 
         t = _timeit(run_all)
-        rows.append({"method": "localize", "chunk": chunk, "frames_per_s": n_frames / t})
+        rows.append(
+            {
+                "method": "localize",
+                "chunk": chunk,
+                "frames_per_s": n_frames / t,
+                "load_average_1min": os.getloadavg()[0],
+            }
+        )
 
         def run_threads(parts=parts, f=f):
             res = [None, None]
@@ -109,7 +116,14 @@ def bench_throughput(n_frames: int = 512) -> dict:
             return res
 
         t = _timeit(run_threads)
-        rows.append({"method": "localize_2threads", "chunk": chunk, "frames_per_s": n_frames / t})
+        rows.append(
+            {
+                "method": "localize_2threads",
+                "chunk": chunk,
+                "frames_per_s": n_frames / t,
+                "load_average_1min": os.getloadavg()[0],
+            }
+        )
     core = srp.make_localizer(mics, grid, 44100.0, frame_len=2048, refine=False)
     t = _timeit(core.jitted, frames[:32])
     rows.append({"method": "core make_localizer (reference)", "chunk": 32, "frames_per_s": 32 / t})
@@ -129,6 +143,8 @@ def bench_throughput(n_frames: int = 512) -> dict:
     out["best_localize_frames_per_s"] = max(
         r["frames_per_s"] for r in rows if r["method"].startswith("localize")
     )
+    core_fps = next(r["frames_per_s"] for r in rows if r["method"].startswith("core"))
+    out["best_vs_core_same_run"] = out["best_localize_frames_per_s"] / core_fps
     out["target_frames_per_s"] = 10000
     return out
 
@@ -169,7 +185,11 @@ def main() -> int:
     for r in res["throughput"]["rows"]:
         print(f"{r['method']:40s} {r['chunk']:6d} {r['frames_per_s']:10.0f}")
     best = res["throughput"]["best_localize_frames_per_s"]
-    print(f"target >= 10000 frame-localizations/s; best {best:.0f}")
+    ratio = res["throughput"]["best_vs_core_same_run"]
+    print(
+        f"target >= 10000 frame-localizations/s; best {best:.0f} ({ratio:.2f}x the core "
+        f"localizer in the same run), load {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    )
     if not args.skip_design:
         res["design"] = bench_design(args.config)
         d = res["design"]
@@ -191,6 +211,12 @@ def main() -> int:
                 "target_s": 300,
             }
     res["machine"]["loadavg_end"] = os.getloadavg()
+    out = Path(args.out)
+    if args.skip_design and out.is_file():  # keep a design run recorded by a full run
+        old = json.loads(out.read_text())
+        if "design" in old:
+            res["design"] = old["design"]
+            res["design"]["machine"] = old.get("machine")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2))
     print(f"wrote {args.out}")
