@@ -79,12 +79,27 @@ def initialize(
     process' rank (or set ``VINEJAX_COORDINATOR``, ``VINEJAX_NUM_PROCESSES``,
     ``VINEJAX_PROCESS_ID``).
 
+    Outside a cluster (no arguments, none of those variables, no SLURM or
+    Open MPI job) it does nothing, so one script serves a laptop, a multi-GPU
+    machine and a cluster.
+
     Returns:
-      True if this call initialized the cluster, False if it already was.
+      True if this call initialized the cluster, False if it already was or
+      there is no cluster to join (a single process).
     """
     if jax.distributed.is_initialized():
         return False
     env = os.environ
+    ours = ("VINEJAX_COORDINATOR", "VINEJAX_NUM_PROCESSES", "VINEJAX_PROCESS_ID")
+    cluster_env = ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "PMI_SIZE")
+    if (
+        coordinator_address is None
+        and num_processes is None
+        and process_id is None
+        and not kwargs
+        and not any(k in env for k in ours + cluster_env)
+    ):
+        return False
     coordinator_address = coordinator_address or env.get("VINEJAX_COORDINATOR")
     if num_processes is None and "VINEJAX_NUM_PROCESSES" in env:
         num_processes = int(env["VINEJAX_NUM_PROCESSES"])
