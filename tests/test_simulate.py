@@ -431,6 +431,24 @@ def test_diffuse_coherence_matrix():
     np.testing.assert_allclose(g[2, 0, 1], np.sinc(2 * 4000.0 * d / C), atol=1e-5)
 
 
+def test_grouped_eigh_is_bitwise_the_batched_eigh():
+    # the diffuse-noise eigh runs in groups small enough for jaxlib to keep on the calling
+    # thread (a batched call blocks an XLA pool thread: deadlock on forced host devices);
+    # each matrix must come out exactly as from one batched call, also under vmap
+    m = 5
+    group = sim._inline_group(m)
+    assert group * 5 * m**3 < sim._EIGH_INLINE_COST
+    rng = np.random.default_rng(0)
+    mics = jnp.asarray(rng.normal(0.0, 0.3, (m, 2)), jnp.float32)
+    freqs = jnp.arange(2 * group + 7, dtype=jnp.float32) * 21.5  # 3 groups, the last padded
+    g = sim.diffuse_coherence(mics, freqs, dim=3) + 1e-6 * jnp.eye(m)
+    gb = jnp.stack([g, g[::-1]])
+    lam, vec = jax.jit(jax.vmap(sim._eigh_inline))(gb)
+    lam0, vec0 = jax.jit(jnp.linalg.eigh)(gb)
+    np.testing.assert_array_equal(np.asarray(lam), np.asarray(lam0))
+    np.testing.assert_array_equal(np.asarray(vec), np.asarray(vec0))
+
+
 def test_perturb_mics():
     m = np.zeros((2000, 3))
     p = np.asarray(sim.perturb_mics(_key(17), m, np.array([0.01, 0.02, 0.0])))
