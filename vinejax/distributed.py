@@ -310,17 +310,7 @@ def _sharded_evaluate(mesh: Mesh, static: tuple, options: tuple | None):
 
 def evaluate_arrays(
     mesh: Mesh,
-    mics_batch,
-    band_masks,
-    stage_masks,
-    grid,
-    source,
-    snr,
-    keys,
-    err,
-    noise_sources,
-    refine,
-    *,
+    *inputs: Any,
     block: int | None = None,
     compiler_options: dict[str, Any] | None = None,
     **static: Any,
@@ -338,9 +328,11 @@ def evaluate_arrays(
 
     Args:
       mesh: from :func:`make_mesh`.
-      mics_batch ... refine, static: exactly the arguments of
-        :func:`vinejax.design.evaluate_arrays` (``band_masks`` ``(B, F)`` or
-        ``(B, T, F)``); :func:`vinejax.design.field_inputs` builds them.
+      inputs, static: exactly the arguments of :func:`vinejax.design.evaluate_arrays`
+        -- ``mics_batch (B, M, 2), band_masks (B, F) or (B, T, F), stage_masks,
+        grid, source, snr, keys, err, noise_sources, refine`` (a
+        :class:`vinejax.design.evaluate.FieldInputs`) and its static keywords;
+        :func:`vinejax.design.evaluate.field_inputs` builds both.
       block: geometries per sharded call (default all): device memory holds
         one block; blocks are concatenated on the host.
       compiler_options: XLA options for the compilation (``jax.jit``'s).
@@ -348,9 +340,17 @@ def evaluate_arrays(
     Returns:
       ``(estimates (B, T, S, 2), errors (B, T, S))`` numpy arrays.
     """
-    from vinejax.design.evaluate import _resolve_static, _static
+    from vinejax.design.evaluate import FieldInputs, _resolve_static, _static
 
     _check_mesh(mesh)
+    if len(inputs) != len(FieldInputs._fields):
+        raise ValueError(
+            f"expected the {len(FieldInputs._fields)} arrays {FieldInputs._fields} after mesh;"
+            f" got {len(inputs)}"
+        )
+    (mics_batch, band_masks, stage_masks, grid, source, snr, keys, err, noise_sources, refine) = (
+        inputs
+    )
     n_geo, n_scen = mesh.shape[GEOMETRY_AXIS], mesh.shape[SCENARIO_AXIS]
     mics_batch = np.asarray(mics_batch, np.float32)
     band_masks = np.asarray(band_masks, np.float32)

@@ -363,8 +363,9 @@ def make_frame_localizer(
     (``method="fast"``, its real-time lag-window path): PHAT cross-spectra in the
     band ``mask`` (``(F,)``, or ``(T, F)`` for one band per stage), GCC evaluated
     only at the lags ``-W..W`` of the TDOA window by a band-DFT matmul (even and
-    odd halves), normalised so an ideal pair peaks at 1, linear interpolation at
-    each pair's TDOA from a value + slope table (one gather per pair), grid
+    odd halves), normalised so an ideal pair peaks at 1, linear interpolation
+    ``r0 + frac (r1 - r0)`` at each pair's TDOA (frames-minor: one gather of the
+    lag pair per pair and grid point serves a sub-batch of 32 frames), grid
     argmax and quadratic refinement (``refine``: a
     :class:`vinejax.peaks.RefineTable` or None). Stage ``t`` sums only the pairs
     with ``pair_w[t] = 1`` (``(T, P)``), which equals the core localizer run on the
