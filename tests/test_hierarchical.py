@@ -170,6 +170,11 @@ def test_range_cells_cover_the_range_line():
         rel_got = cells[k] - centers[k]
         t_got = rel_got @ u
         assert np.max(np.linalg.norm(rel_got - t_got[:, None] * u, axis=1)) <= 2.5
+    # coarser levels: planes every `step` cells along the dominant axis
+    cells2 = np.asarray(H._range_cells(jnp.asarray(centers), jnp.asarray(toward), half, 2))
+    dom = np.argmax(np.abs(centers - toward), axis=1)
+    steps = np.take_along_axis(cells2 - centers[:, None], dom[:, None, None], axis=2)
+    np.testing.assert_array_equal(np.unique(steps), 2 * np.arange(-half, half + 1))
 
 
 def test_far_field_sphere_agrees():

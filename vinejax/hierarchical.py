@@ -834,26 +834,26 @@ def _cube(dim: int, r: int, step: int) -> np.ndarray:
     return np.stack([m.ravel() for m in mesh], -1).astype(np.int32)
 
 
-def _range_cells(centers, toward, half: int):
+def _range_cells(centers, toward, half: int, step: int = 1):
     """Cells ``(K, (2 half + 1) 3^(D-1), D)`` along each beam's range line.
 
     ``centers (K, D)`` are beam cells, ``toward (D,)`` the array centre (in
     cells). The line through a beam along ``centers - toward`` is cut by the
-    ``2 half + 1`` lattice planes ``-half..half`` steps along its dominant axis;
-    in each plane the cell nearest the line and its ``3^(D-1) - 1`` neighbours
-    in the plane are taken, so every cell whose centre lies within one cell of
-    the line (in the plane) is evaluated.
+    ``2 half + 1`` lattice planes ``step * (-half..half)`` cells along its
+    dominant axis; in each plane the cell nearest the line and its neighbours
+    at ``+-step`` cells in the plane are taken, so (for ``step = 1``) every cell
+    whose centre lies within one cell of the line, in the plane, is evaluated.
     """
     dim = centers.shape[-1]
     u = centers.astype(jnp.float32) - toward[None]
     dom = jnp.argmax(jnp.abs(u), axis=-1)  # (K,)
     udom = jnp.take_along_axis(u, dom[:, None], axis=-1)
-    slope = u / jnp.where(jnp.abs(udom) > 1e-6, udom, 1.0)  # one cell per step on ``dom``
-    s = jnp.arange(-half, half + 1, dtype=jnp.float32)
-    base = jnp.round(centers[:, None, :] + s[None, :, None] * slope[:, None, :])
+    slope = u / jnp.where(jnp.abs(udom) > 1e-6, udom, 1.0)  # one cell per cell on ``dom``
+    t = step * jnp.arange(-half, half + 1, dtype=jnp.float32)
+    base = jnp.round(centers[:, None, :] + t[None, :, None] * slope[:, None, :])
     across = np.zeros((dim, 3 ** (dim - 1), dim), np.int32)  # plane offsets per dominant axis
     for d in range(dim):
-        across[d][:, [e for e in range(dim) if e != d]] = _cube(dim - 1, 1, 1)
+        across[d][:, [e for e in range(dim) if e != d]] = _cube(dim - 1, 1, step)
     offs = jnp.asarray(across)[dom]  # (K, 3^(D-1), D)
     cells = base.astype(jnp.int32)[:, :, None, :] + offs[:, None, :, :]
     return cells.reshape(centers.shape[0], -1, dim)
@@ -893,7 +893,7 @@ def _lattice_localizer(mics, lat: Lattice, o: _Options):
         offsets.append(jnp.asarray(_cube(dim, r, strides[l])))
         cr = r if o.climb_radius is None else o.climb_radius
         climb_offsets.append(jnp.asarray(_cube(dim, cr, strides[l])))
-    step_offsets = jnp.asarray(_cube(dim, 1, 1))
+    step_offsets = [jnp.asarray(_cube(dim, 1, strides[l])) for l in range(len(strides))]
     do_range = o.range_search > 0 and last > 0
     toward = jnp.asarray((mics.mean(axis=0) - np.asarray(lat.origin)) / res, jnp.float32)
     rtable = _peaks.refine_table(ref * res) if o.refine else None
@@ -939,15 +939,15 @@ def _lattice_localizer(mics, lat: Lattice, o: _Options):
                 # its best cell, then climbs to the maximum of its own patch
                 centers, val = patch_best(centers, offsets[l - 1], l)
                 centers, val = climb(centers, val, climb_offsets[l - 1], l, o.climb)
-            if do_range:
-                # near-equal maxima along the range ridge: evaluate each beam's range
-                # line, move to its best cell if better, settle on a 3^D local maximum
-                line = _range_cells(centers, toward, o.range_search)
-                moved, mval = patch_best(centers, line, last)
-                better = mval > val
-                centers = jnp.where(better[:, None], moved, centers)
-                val = jnp.where(better, mval, val)
-                centers, val = climb(centers, val, step_offsets, last, o.climb + 1)
+                if do_range:
+                    # the range ridge: evaluate each beam's range line (cells of this
+                    # level), move to its best cell if better, settle on a 3^D maximum
+                    line = _range_cells(centers, toward, o.range_search, strides[l])
+                    moved, mval = patch_best(centers, line, l)
+                    better = mval > val
+                    centers = jnp.where(better[:, None], moved, centers)
+                    val = jnp.where(better, mval, val)
+                    centers, val = climb(centers, val, step_offsets[l], l, o.climb + 1)
             j = jnp.argmax(val)
             best, power = centers[j], val[j]
         index = jnp.sum(best * flat_strides).astype(jnp.int32)
@@ -963,7 +963,7 @@ def _lattice_localizer(mics, lat: Lattice, o: _Options):
 
     cand = coarse_int.shape[0] + sum(k0 * off.shape[0] for off in offsets)
     if do_range:
-        cand += k0 * (2 * o.range_search + 1) * 3 ** (dim - 1)
+        cand += last * k0 * (2 * o.range_search + 1) * 3 ** (dim - 1)
     info = dict(
         levels=tuple(strides),
         bands=tuple(bands),
