@@ -155,6 +155,8 @@ def test_bad_input():
         evaluate([], scen, spec)
     with pytest.raises(ValueError, match="drawn for 4"):
         evaluate(geometry.preset("circle", n_mics=5), scen, spec)
+    with pytest.raises(ValueError, match="needs a mesh"):
+        evaluate(geometry.preset("circle", n_mics=4), scen, spec, block=2)
     with pytest.raises(ValueError, match="same"):
         as_mics_batch([np.zeros((4, 2)), np.zeros((5, 2))])
     with pytest.raises(ValueError, match="n_mics"):
