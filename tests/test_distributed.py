@@ -187,5 +187,11 @@ def test_pad_and_mesh_helpers():
         D.shard_leading({"a": np.ones(3), "b": np.ones(4)}, mesh)
     with pytest.raises(ValueError, match="mesh"):
         D.evaluate_arrays("cpu", np.zeros((1, 2, 2)), np.zeros((1, 3)), *([None] * 8))
+    assert D.mesh_for_devices(None) is None
+    assert D.mesh_for_devices(1).size == 1
+    with pytest.raises(ValueError, match="XLA_FLAGS"):
+        D.mesh_for_devices(4096)  # this process' JAX started with fewer devices
+    with pytest.raises(ValueError, match="positive"):
+        D.mesh_for_devices(0)
     with pytest.raises(ValueError, match="num_processes"):
         D.initialize("localhost:1234", num_processes=0, process_id=0)

@@ -50,6 +50,7 @@ __all__ = [
     "SCENARIO_AXIS",
     "initialize",
     "make_mesh",
+    "mesh_for_devices",
     "pad_leading",
     "put",
     "gather",
@@ -159,6 +160,36 @@ def make_mesh(
         )
     grid = np.asarray(devs, dtype=object).reshape(int(geometries), int(scenarios))
     return Mesh(grid, (GEOMETRY_AXIS, SCENARIO_AXIS))
+
+
+def mesh_for_devices(n: int | None) -> Mesh | None:
+    """The mesh of a command's ``--devices N`` option (geometries over N local devices).
+
+    ``None`` -> ``None`` (the plain single-device call). On CPU, N host devices
+    are created when JAX has not started yet (``jax_num_cpu_devices``, the same
+    as ``XLA_FLAGS=--xla_force_host_platform_device_count=N``); on GPU the first
+    N visible GPUs are used.
+
+    Raises:
+      ValueError: N is not a positive integer, or fewer than N devices are
+        visible (JAX already started with fewer).
+    """
+    if n is None:
+        return None
+    if int(n) != n or n < 1:
+        raise ValueError(f"devices must be a positive integer, got {n!r}")
+    n = int(n)
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # a backend is already initialized: use what is there
+        pass
+    devs = jax.devices()
+    if len(devs) < n:
+        raise ValueError(
+            f"{n} devices requested but JAX sees {len(devs)}: JAX had started already; on CPU "
+            f"set XLA_FLAGS=--xla_force_host_platform_device_count={n} before running"
+        )
+    return make_mesh(n, 1, devices=devs[:n])
 
 
 # --------------------------------------------------------------------------- arrays
