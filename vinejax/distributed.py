@@ -23,13 +23,21 @@ Nothing here is a scheduler: the work is split with JAX's own machinery.
   one and scenarios in chunks), and across the batch by ``block`` (geometries
   per sharded call), so a sweep of millions of geometries never holds more
   than one block on the devices.
-* :func:`shard_leading` / :func:`gather` put any batched pytree (e.g. the
-  stacked design restarts) on the mesh and back; a jitted, vmapped function
-  called with such inputs runs sharded (GSPMD) with identical results.
+* :func:`shard_restarts` (no padding) and :func:`shard_leading` /
+  :func:`gather` (padding) put any batched pytree (e.g. the stacked design
+  restarts) on the mesh and back; a jitted, vmapped function called with such
+  inputs runs sharded (GSPMD) with identical results.
+* :func:`mesh_for_devices` turns a command's ``--devices N`` into a mesh.
 
 Every function works unchanged on one CPU (a 1x1 mesh), on N local devices and
-on several hosts (see ``docs/scaling.md``). ``vinejax.design.evaluate`` gains the
-same ability by calling :func:`evaluate_arrays` here when given a mesh.
+on several hosts (see ``docs/scaling.md``). ``vinejax.design.evaluate(...,
+mesh=...)`` calls :func:`evaluate_arrays` here.
+
+On XLA:CPU with forced host devices, jaxlib 0.10's batched LAPACK kernels
+(``eigh`` of the diffuse-noise synthesis) used to deadlock the sharded program:
+each blocks an intra-op pool thread waiting for sub-tasks queued on the same
+pool. :mod:`vinejax.simulate` keeps its ``eigh`` batches below jaxlib's
+parallel threshold (``docs/scaling.md``, "Known limits").
 """
 
 from __future__ import annotations
