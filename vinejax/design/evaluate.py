@@ -420,6 +420,18 @@ def make_frame_localizer(
             est = _peaks.quadratic_refine(m, grid, ind, refine, directions=(field == "far"))
         return jnp.where((status == 0)[..., None], est, 0.0), ind
 
+    def finish_minor(m, status):
+        """:func:`finish` of a frames-minor map ``(G, C)``: the argmax runs down the
+        grid axis, vectorised over the frames (the refinement takes ``(C, G)``)."""
+        mx = jnp.max(m, axis=0, keepdims=True)
+        iota = jax.lax.broadcasted_iota(jnp.int32, m.shape, 0)
+        hit = (m == mx) | jnp.isnan(m)  # first maximum, first NaN if any (as the core)
+        ind = jnp.min(jnp.where(hit, iota, m.shape[0]), axis=0).astype(jnp.int32)
+        est = jnp.take(grid, ind, axis=0)
+        if refine is not None:
+            est = _peaks.quadratic_refine(m.T, grid, ind, refine, directions=(field == "far"))
+        return jnp.where((status == 0)[..., None], est, 0.0), ind
+
     def one(frame):
         """Full periodic lag axis (``window = 0``), one frame: ``(T, D)``, ``(T,)``."""
         status = _srp._fast_status(frame)
@@ -475,7 +487,7 @@ def make_frame_localizer(
             m = pair_w[t, 0] * rt[0]
             for p in range(1, n_pairs):
                 m = m + pair_w[t, p] * rt[p]
-            est, ind = finish(m.T, status)  # (C, D), (C,)
+            est, ind = finish_minor(m, status)  # (C, D), (C,)
             ests.append(est)
             inds.append(ind)
         return jnp.stack(ests, 1), jnp.stack(inds, 1)
