@@ -21,14 +21,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's arguments."""
     parser.add_argument(
         "--mics",
-        nargs="*",
+        nargs="+",
+        action="extend",
         default=[],
         metavar="FILE.json",
         help="array JSON files (object with key 'mics' or a bare list)",
     )
     parser.add_argument(
         "--preset",
-        nargs="*",
+        nargs="+",
+        action="extend",
         default=[],
         metavar="NAME",
         help="geometry presets to include (e.g. linear circle sinusoid)",
@@ -83,15 +85,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid-extent", type=float, default=3.0, help="near grid side, m (3)")
     parser.add_argument("--grid-resolution", type=float, default=0.05, help="near grid step, m")
     parser.add_argument("--seed", type=int, default=0, help="scenario seed (0)")
+    parser.add_argument(
+        "--devices",
+        type=int,
+        help="shard the geometries over N local devices (GPUs, or N CPU host devices);"
+        " same table as the single-device run",
+    )
     parser.add_argument("--json", action="store_true", help="print the table as JSON")
 
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate and print the table."""
-    from vinejax import geometry
+    from vinejax import distributed, geometry
     from vinejax.cli import CommandError
     from vinejax.design import EvalConfig, ScenarioSpec, draw_scenarios, evaluate
 
+    try:  # first, while JAX can still create CPU host devices
+        mesh = distributed.mesh_for_devices(args.devices)
+    except ValueError as exc:
+        raise CommandError(f"--devices: {exc}") from None
     geos = {}
     try:
         for path in args.mics:
@@ -117,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
             near_resolution=args.grid_resolution,
         )
         scen = draw_scenarios(spec, n_mics, args.seed)
-        res = evaluate(geos, scen, spec, cfg)
+        res = evaluate(geos, scen, spec, cfg, mesh=mesh)
     except (ValueError, OSError) as exc:
         raise CommandError(str(exc)) from None
     if args.json:
