@@ -237,12 +237,22 @@ def test_stage_setup_and_bad_input():
     scen = draw_scenarios(spec, 3)
     with pytest.raises(ValueError, match="near-field"):
         make_objective(scen, spec, ObjectiveConfig(near_weight=1.0, far_weight=0.0))
+    with pytest.raises(ValueError, match="far_reference"):  # constraint without a reference
+        make_objective(scen, spec, ObjectiveConfig(far_limit_weight=1.0))
+    with pytest.raises(ValueError, match="shape"):
+        make_objective(scen, spec, ObjectiveConfig(far_limit_weight=1.0), far_reference=np.zeros(3))
+    with pytest.raises(ValueError, match="far_limit_margin"):
+        ObjectiveConfig(far_limit_margin=0.0)
 
 
 def test_objective_takes_a_fresh_draw_and_reverberation(tiny):
-    # one compile: the reverberant tiny objective with the scenario draw as an argument
-    spec, scen, cfg, obj, ps, vg = tiny
-    rcfg = ObjectiveConfig(**TINY, rt60=0.4, reverb_order=1)
+    # one compile: a reverberant near-field-only tiny objective, the draw as an argument
+    _, _, _, _, ps, _ = tiny
+    spec = ScenarioSpec(
+        n_near=2, near_distance=(0.4, 0.7), snr_db=(10.0, 10.0), noise="white", mic_sigma=0.01
+    )
+    scen = draw_scenarios(spec, 3, seed=3)
+    rcfg = ObjectiveConfig(**{**TINY, "far_weight": 0.0}, rt60=0.4, reverb_order=1)
     robj = make_objective(scen, spec, rcfg, chunk=2)
 
     def f(mics, sc):

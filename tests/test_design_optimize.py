@@ -62,6 +62,10 @@ def test_infeasible_and_bad_input():
         study_from_dict({**base, "bogus": 1})
     with pytest.raises(ValueError, match="held out"):
         study_from_dict({**base, "evaluation": {"seed": 0}})
+    with pytest.raises(ValueError, match="select_far_reference"):
+        study_from_dict({**base, "objective": {"far_limit_weight": 1.0}})
+    with pytest.raises(ValueError, match="select_far_reference"):
+        study_from_dict({**base, "evaluation": {"select_far_reference": "circle"}})  # no far
     with pytest.raises(ValueError, match="unknown path keys"):
         study_from_dict({**base, "path": {"n_mic": 5}})
     assert cli_main(["design", "--config", "/nonexistent/study.toml"]) == 2

@@ -439,16 +439,28 @@ def room_transfer(
 def diffuse_mixing(mics: jax.Array, freqs: jax.Array, *, dim: int = 3, c: float = 343.0):
     """``(K, M, M)`` real factor ``A`` with ``A A^T = Gamma(f_k)`` (unit row norms).
 
-    Same construction as the simulator (diagonal loading 1e-6, clipped
-    eigenvalues, rows renormalised). No gradient flows through it.
+    A Cholesky factor of the diffuse coherence with diagonal loading ``1e-4``, rows
+    renormalised to unit norm, so ``A z`` (``z`` white) has exactly the simulator's
+    noise distribution up to that loading (the simulator uses an eigen-factor: another
+    square root of the same matrix, hence the same distribution). The factorisation is
+    written out in ``jnp`` ops (M is small) instead of a LAPACK call: jaxlib 0.10's
+    batched CPU ``eigh`` parallelises over the batch on XLA's thread pool and
+    deadlocked when two of them ran at once in the design step (near and far terms)
+    on a 2-core machine. No gradient flows through it.
     """
     mics = jax.lax.stop_gradient(jnp.asarray(mics, jnp.float32))
     gamma = diffuse_coherence(mics, freqs, dim=dim, c=c)
     m = gamma.shape[-1]
-    gamma = (gamma + 1e-6 * jnp.eye(m, dtype=gamma.dtype)) / (1.0 + 1e-6)
-    lam, vec = jnp.linalg.eigh(gamma)
-    a = vec * jnp.sqrt(jnp.clip(lam, 0.0, None))[..., None, :]
-    return a / jnp.maximum(jnp.sqrt(jnp.sum(a * a, axis=-1, keepdims=True)), 1e-12)
+    gamma = gamma + 1e-4 * jnp.eye(m, dtype=gamma.dtype)
+    chol = jnp.zeros_like(gamma)
+    for j in range(m):
+        row = chol[:, j, :j]
+        d = jnp.sqrt(jnp.maximum(gamma[:, j, j] - jnp.sum(row * row, axis=-1), 1e-8))
+        chol = chol.at[:, j, j].set(d)
+        if j + 1 < m:
+            below = gamma[:, j + 1 :, j] - jnp.einsum("kij,kj->ki", chol[:, j + 1 :, :j], row)
+            chol = chol.at[:, j + 1 :, j].set(below / d[:, None])
+    return chol / jnp.maximum(jnp.sqrt(jnp.sum(chol * chol, axis=-1, keepdims=True)), 1e-12)
 
 
 def _cgauss(key, shape, var):
@@ -673,6 +685,11 @@ class Objective(NamedTuple):
     draw and may be traced. ``aux`` holds ``near`` (m) and ``far`` (rad)
     stage-weighted soft errors, the per-stage values ``near_stage`` / ``far_stage``
     (T,), and ``crb`` when used.
+
+    With a far-field constraint, ``far_ref_fn(beta, scenarios=None) -> ()`` is the
+    reference array's full-array soft far error; ``fn(..., far_ref=value)`` takes it
+    precomputed (the optimizer evaluates it once per step, outside its vmap over
+    restarts), otherwise ``fn`` computes it inline.
     """
 
     fn: Any
@@ -680,6 +697,7 @@ class Objective(NamedTuple):
     masks: np.ndarray
     weights: np.ndarray
     scenarios: ScenarioSet | None = None
+    far_ref_fn: Any = None
 
 
 def _check_in_room(points: np.ndarray, images: RoomImages) -> None:
@@ -831,7 +849,23 @@ def make_objective(
 
         crb_fn = make_crb_objective(scenarios, spec, config, masks, weights)
 
-    def fn(mics, beta, scen=None):
+    def far_ref_fn(beta, scen=None):
+        scen = scenarios if scen is None else scen
+        ref_t = term(
+            ref_mics,
+            beta,
+            scen.far_direction,
+            scen.far_snr,
+            scen.far_keys,
+            scen.far_mic_err,
+            scen.noise_sources,
+            "far",
+            far_grid,
+            far_freqs,
+        )
+        return jax.lax.stop_gradient(ref_t[full])
+
+    def fn(mics, beta, scen=None, far_ref=None):
         if scen is None:
             scen = scenarios
         elif not isinstance(scen, ScenarioSet):
@@ -884,22 +918,9 @@ def make_objective(
         loss = config.near_weight * near + config.far_weight * far
         aux = {"near": near, "far": far, "near_stage": near_t, "far_stage": far_t}
         if ref_mics is not None:
-            ref_t = jax.lax.stop_gradient(
-                term(
-                    ref_mics,
-                    beta,
-                    scen.far_direction,
-                    scen.far_snr,
-                    scen.far_keys,
-                    scen.far_mic_err,
-                    ns,
-                    "far",
-                    far_grid,
-                    far_freqs,
-                )
-            )
-            ratio = far_t[full] / (config.far_limit_margin * ref_t[full])
-            aux["far_ref_full"] = ref_t[full]
+            ref = far_ref_fn(beta, scen) if far_ref is None else jax.lax.stop_gradient(far_ref)
+            ratio = far_t[full] / (config.far_limit_margin * ref)
+            aux["far_ref_full"] = ref
             aux["far_excess"] = jax.nn.relu(ratio - 1.0)
             loss = loss + config.far_limit_weight * aux["far_excess"]
         if crb_fn is not None:
@@ -908,4 +929,6 @@ def make_objective(
             loss = loss + config.crb_weight * crb
         return loss, aux
 
-    return Objective(fn, config, masks, weights, scenarios)
+    return Objective(
+        fn, config, masks, weights, scenarios, far_ref_fn if ref_mics is not None else None
+    )

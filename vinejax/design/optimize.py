@@ -468,6 +468,9 @@ def optimize(
             "the training scenarios of each epoch"
         )
     scen = objective.scenarios
+    ref_fn = None
+    if getattr(objective, "far_ref_fn", None) is not None:
+        ref_fn = jax.jit(objective.far_ref_fn, compiler_options=compiler_options)
     sched = optax.cosine_decay_schedule(config.lr, steps, alpha=config.lr_final_frac)
     tx = optax.chain(optax.clip_by_global_norm(config.clip), optax.adam(sched))
     state = jax.vmap(tx.init)(params)
@@ -478,17 +481,17 @@ def optimize(
         t = min(1.0, i / n_anneal)
         return b0 * (b1 / b0) ** t
 
-    def total(p, beta, sc):
+    def total(p, beta, sc, ref):
         mics = params_to_mics(p, spec)
-        loss, aux = objective.fn(mics, beta, sc)
+        loss, aux = objective.fn(mics, beta, sc, ref)
         pen = penalties(p, spec)
         return loss + _penalty_total(pen, spec), (loss, aux, pen)
 
     @functools.partial(jax.jit, compiler_options=compiler_options)
-    def step(p, st, beta, sc):
+    def step(p, st, beta, sc, ref):
         (val, (loss, aux, pen)), g = jax.vmap(
-            jax.value_and_grad(total, has_aux=True), in_axes=(0, None, None)
-        )(p, beta, sc)
+            jax.value_and_grad(total, has_aux=True), in_axes=(0, None, None, None)
+        )(p, beta, sc, ref)
         gnorm = jax.vmap(optax.tree.norm)(g)
         upd, st = jax.vmap(tx.update)(g, st, p)
         p = optax.apply_updates(p, upd)
@@ -526,7 +529,11 @@ def optimize(
         if resample and i % resample == 0:
             scen = scenario_fn(i // resample)
         prev = jax.tree_util.tree_map(np.asarray, params)
-        params, state, val, loss, aux, pen, gnorm = step(params, state, jnp.float32(beta), scen)
+        # the far-field constraint's reference error: one separate call, outside the vmap
+        ref = None if ref_fn is None else ref_fn(jnp.float32(beta), scen).block_until_ready()
+        params, state, val, loss, aux, pen, gnorm = step(
+            params, state, jnp.float32(beta), scen, ref
+        )
         val = np.asarray(val)
         rec = {
             "loss": val.tolist(),

@@ -310,17 +310,23 @@ def run_study(
     metric = _weighted_metric(val_res, w_val, study.objective)[: len(names)]
     ok = np.ones(len(names), bool)
     far_limit = None
+    fallback = False
     if far_ref is not None:  # multi-objective: the far field must be no worse than the reference
         far_full = val_res.far_error[:, -1].mean(-1)
         far_limit = float(far_full[-1])
         ok = far_full[: len(names)] <= far_limit
-        if not np.any(ok):
-            log(
-                f"[{study.name}] no candidate's validation far-field error is within "
-                f"{far_ref}'s ({far_limit:.3f} deg); selecting on the metric alone"
-            )
-            ok[:] = True
-    masked = np.where(ok, metric, np.inf)
+    allowed = ok
+    if not np.any(ok):
+        fallback = True
+        excess = far_full[: len(names)] / far_limit - 1.0
+        # none reaches the reference: keep the candidates within 5 % of the smallest excess
+        allowed = excess <= excess.min() + 0.05
+        log(
+            f"[{study.name}] no candidate's validation far-field error is within "
+            f"{far_ref}'s ({far_limit:.3f} deg); choosing among those closest to it "
+            f"(excess <= {100 * (excess.min() + 0.05):.1f} %)"
+        )
+    masked = np.where(allowed, metric, np.inf)
     pick = names[int(np.argmin(masked))]
     selection = {
         "validation_seed": study.seed + 1,
@@ -328,6 +334,7 @@ def run_study(
         "n_far": val_spec.n_far,
         "far_reference": far_ref,
         "far_limit_deg": far_limit,
+        "far_fallback": fallback,
         "candidates": {
             n: {
                 "metric": float(metric[i]),
@@ -415,6 +422,10 @@ def _summarize(study, ev, w, res, pick, checks, t_opt, t_eval, t_total) -> dict[
         if ev.far_error.shape[-1]:
             d["far_mean_full_deg"] = rows[(g, full)]["far_mean"] if (g, full) in rows else math.nan
             d["far_mean_weighted_deg"] = weighted(g, "far_mean")
+        # the study's own criterion: objective-weighted hard errors (m + rad)
+        d["metric_weighted"] = study.objective.near_weight * d.get(
+            "near_mean_weighted", 0.0
+        ) + study.objective.far_weight * math.radians(d.get("far_mean_weighted_deg", 0.0))
         per[g] = d
     targets: dict[str, Any] = {}
     presets = [g for g in geos if g != "optimized"]
@@ -429,6 +440,7 @@ def _summarize(study, ev, w, res, pick, checks, t_opt, t_eval, t_total) -> dict[
         "all_presets": presets,
     }
     for key in (
+        "metric_weighted",
         "near_mean_weighted",
         "near_mean_full",
         "far_mean_weighted_deg",
