@@ -228,6 +228,7 @@ def test_level_band_rule():
         (dict(band="wide"), "band"),
         (dict(max_filter=-2), "max_filter"),
         (dict(range_search=-1), "range_search"),
+        (dict(final_keep=0), "final_keep"),
         (dict(climb=0), "climb"),
         (dict(climb_radius=0), "climb_radius"),
         (dict(alias_factor=float("nan")), "alias_factor"),

@@ -554,6 +554,7 @@ class _Options(NamedTuple):
     climb: int
     climb_radius: int | None
     range_search: int
+    final_keep: int
 
 
 def make_hierarchical_localizer(
@@ -575,8 +576,9 @@ def make_hierarchical_localizer(
     alias_factor: float = 2.0,
     max_filter: int = 0,
     climb: int = 6,
-    climb_radius: int | None = 2,
+    climb_radius: int | None = 3,
     range_search: int = 16,
+    final_keep: int | None = 2,
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted coarse-to-fine localizer (same contract as :func:`srp.make_localizer`).
 
@@ -620,14 +622,19 @@ def make_hierarchical_localizer(
         follows peaks that the coarser, band-limited level placed a few cells
         off (elongated near-field peaks of small arrays).
       climb_radius: half-width, in steps of the level's spacing, of the patches
-        evaluated while climbing; None: the same patch as the first one.
-      range_search: lattices only: half-length, in fine cells, of the range
-        line search of the last level. A near-field peak seen by a compact
-        array is a ridge along the range (the direction from the array centre),
-        and noise puts several near-equal maxima on it, further apart than a
-        patch; every final beam therefore also evaluates the fine cells within
-        about one cell of its range line, ``+-range_search`` cells long, and
-        then climbs ``3^D`` patches to the local maximum. 0 disables it.
+        evaluated while climbing (default 3: 7^3 cells); None: the same patch
+        as the first one (``margin``).
+      range_search: lattices only: half-length, in cells of each finer level,
+        of its range line search. A near-field peak seen by a compact array is
+        a ridge along the range (the direction from the array centre), the
+        band-limited coarser levels place a beam anywhere on it, and noise puts
+        several near-equal maxima on it, further apart than a patch; on every
+        finer level each beam therefore also evaluates the cells within about
+        one cell of its range line, ``+-range_search`` cells long, moves to the
+        best if it is better and climbs ``3^D`` patches to a local maximum.
+        0 disables it.
+      final_keep: beams followed into the last (fine, most expensive) level:
+        the best ones by the previous level's map; None: all ``keep``.
 
     Returns:
       ``f(frames (..., M, N)) -> Estimate`` with ``estimate (..., D)`` (a fine
@@ -680,6 +687,10 @@ def make_hierarchical_localizer(
             f"range_search must be a non-negative integer (fine cells; 0 disables it),"
             f" got {range_search!r}"
         )
+    if final_keep is not None and (int(final_keep) != final_keep or final_keep < 1):
+        raise ValueError(
+            f"final_keep must be None or a positive integer (beams), got {final_keep!r}"
+        )
     n = int(frame_len)
     if isinstance(band, str) and band != "auto":
         raise ValueError(f"band must be None, 'auto' or (fmin, fmax) in Hz, got {band!r}")
@@ -703,6 +714,7 @@ def make_hierarchical_localizer(
         int(climb),
         None if climb_radius is None else int(climb_radius),
         int(range_search),
+        int(keep) if final_keep is None else min(int(final_keep), int(keep)),
     )
 
     lat = None
@@ -917,7 +929,7 @@ def _lattice_localizer(mics, lat: Lattice, o: _Options):
             best, power = coarse_int[j], m0[j]
         else:
             peaks = _local_peaks_lattice(m0, coarse_shape)
-            _, sel = jax.lax.top_k(jnp.where(peaks, m0, -jnp.inf), k0)
+            val, sel = jax.lax.top_k(jnp.where(peaks, m0, -jnp.inf), k0)
             centers = coarse_int[sel]  # (K, D): the K best coarse local maxima
 
             def patch_best(ctr, offs, l):
@@ -935,6 +947,9 @@ def _lattice_localizer(mics, lat: Lattice, o: _Options):
                 return _climb(lambda c: patch_best(c, offs, l), centers, val, done, steps)
 
             for l in range(1, last + 1):
+                if l == last and l > 1 and o.final_keep < centers.shape[0]:
+                    _, top = jax.lax.top_k(val, o.final_keep)
+                    centers, val = centers[top], val[top]
                 # a patch of +-margin coarser cells around every beam; each beam moves to
                 # its best cell, then climbs to the maximum of its own patch
                 centers, val = patch_best(centers, offsets[l - 1], l)
@@ -961,9 +976,12 @@ def _lattice_localizer(mics, lat: Lattice, o: _Options):
             e = _finish(status, power, nb, vals, rtable, clip, o.field)
         return e._replace(index=index)
 
-    cand = coarse_int.shape[0] + sum(k0 * off.shape[0] for off in offsets)
+    beams = ([k0] * (last - 1) + [min(k0, o.final_keep) if last > 1 else k0])[:last]
+    cand = coarse_int.shape[0] + sum(
+        k * off.shape[0] for k, off in zip(beams, offsets, strict=True)
+    )
     if do_range:
-        cand += last * k0 * (2 * o.range_search + 1) * 3 ** (dim - 1)
+        cand += sum(beams) * (2 * o.range_search + 1) * 3 ** (dim - 1)
     info = dict(
         levels=tuple(strides),
         bands=tuple(bands),
@@ -1042,8 +1060,11 @@ def _explicit_localizer(mics, pts, o: _Options):
             if nbr0 is not None:
                 peaks = m0 >= jnp.max(m0[nbr0], axis=1)
                 m0 = jnp.where(peaks, m0, -jnp.inf)
-            _, beams = jax.lax.top_k(m0, k0)  # indices into level 0
+            val, beams = jax.lax.top_k(m0, k0)  # indices into level 0
             for l in range(1, last + 1):
+                if l == last and l > 1 and o.final_keep < beams.shape[0]:
+                    _, top = jax.lax.top_k(val, o.final_keep)
+                    beams = beams[top]
 
                 def patch_best(cand, l=l):
                     m = ev.evaluate(spec, gccs[l], jpts[l][cand.reshape(-1)], l)
@@ -1070,7 +1091,8 @@ def _explicit_localizer(mics, pts, o: _Options):
             e = _finish(status, power, nb, vals, _local_table(rtable, best), None, o.field)
         return e._replace(index=best)
 
-    cand = sizes[0] + sum(k0 * lk.shape[1] for lk in links)
+    beams = ([k0] * (last - 1) + [min(k0, o.final_keep) if last > 1 else k0])[:last]
+    cand = sizes[0] + sum(k * lk.shape[1] for k, lk in zip(beams, links, strict=True))
     info = dict(
         levels=tuple(sizes),
         bands=tuple(bands),
