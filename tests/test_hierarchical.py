@@ -52,7 +52,8 @@ def case3(mics3):
     spec = (0.8, 0.04, (0.0, 0.0, 0.0))
     grid = grids.near_grid_3d(*spec)
     exhaustive = srp.make_localizer(mics3, grid, FS, frame_len=N)
-    fast = H.make_hierarchical_localizer(mics3, spec, FS, frame_len=N, levels=(4, 2, 1))
+    # two levels keep the compile short; the 2D tests run three (final_keep, mid range step)
+    fast = H.make_hierarchical_localizer(mics3, spec, FS, frame_len=N, levels=(3, 1))
     return spec, grid, exhaustive, fast
 
 
@@ -100,8 +101,10 @@ def case2():
 def test_2d_grid_array_is_detected_and_agrees(case2):
     """Batch axes (2, 20), invalid frames flagged, agreement with the exhaustive argmax."""
     mics, grid, e, fr = case2
-    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N)
+    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, levels=(6, 2, 1))
     assert hl.lattice is not None and hl.lattice.counts == (50, 50)
+    assert H.default_levels((50, 50)) == (1,)  # small enough for one level by default
+    assert hl.candidates < 2500 / 2
     bad = np.array(fr).reshape(2, 20, *fr.shape[1:])
     bad[0, 1, 2, 5] = np.nan
     bad[1, 2] = 0.0
@@ -133,13 +136,15 @@ def test_single_level_is_exhaustive(case2):
 
 
 def test_exact_method_and_max_filter_options(case2):
-    """method='exact' and the ODAS max filter still find the exhaustive peak."""
+    """method='exact' and the ODAS max filter still find the exhaustive peak (the exact
+    steering map and the interpolated GCC map peak in the same cell but for ties)."""
     mics, grid, e, fr = case2
     ie = np.asarray(e.index)
-    exact = srp.make_localizer(mics, grid, FS, frame_len=N, method="exact")
-    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, method="exact")
-    assert np.mean(cell_distance(exact(fr).index, hl(fr).index, (50, 50)) <= 1) >= 0.9
-    mf = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, max_filter=2, alias_factor=1.0)
+    hl = H.make_hierarchical_localizer(mics, grid, FS, frame_len=N, method="exact", levels=(4, 1))
+    assert np.mean(cell_distance(ie, hl(fr).index, (50, 50)) <= 1) >= 0.9
+    mf = H.make_hierarchical_localizer(
+        mics, grid, FS, frame_len=N, levels=(4, 1), max_filter=2, alias_factor=1.0
+    )
     assert np.mean(cell_distance(ie, mf(fr).index, (50, 50)) <= 1) >= 0.9
 
 
