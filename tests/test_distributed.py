@@ -106,6 +106,23 @@ CHILD = textwrap.dedent(
     out["restarts"] = [bool(np.array_equal(D.gather(p_sh)[:n], np.asarray(p_ref))),
                        bool(np.array_equal(D.gather(v_sh)[:n], np.asarray(v_ref))),
                        len(p_sh.sharding.device_set), n]
+    # the design call itself: optimize(mesh=) == optimize() (restarts split over devices)
+    from vinejax.design import (DesignParams, ObjectiveConfig, OptimizerConfig, PathSpec,
+                                make_objective, optimize)
+    dspec = ScenarioSpec(n_near=2, near_distance=(0.5, 0.9), snr_db=(10.0, 10.0),
+                         noise="white", mic_sigma=0.01)
+    obj = make_objective(draw_scenarios(dspec, 3, seed=5), dspec,
+                         ObjectiveConfig(band=(400.0, 2000.0), bin_step=8, near_extent=1.0,
+                                         near_resolution=0.25, beta_start=10.0), chunk=1)
+    ps = PathSpec(n_mics=3, lead=0.0, seg_length=0.15, kappa_max=8.0)
+    starts = [DesignParams(jnp.full((ps.n_segments,), v, jnp.float32), jnp.float32(h))
+              for v, h in ((0.05, 0.0), (0.4, 0.3), (-0.3, 1.0), (0.2, -0.5))]
+    ocfg = OptimizerConfig(steps=3, lr=0.1, anneal_frac=0.0, patience=100)
+    plain = optimize(obj, ps, starts, list("abcd"), ocfg, progress=False)
+    spread = optimize(obj, ps, starts, list("abcd"), ocfg, progress=False,
+                      mesh=D.make_mesh(2, 1, devices=devs[:2]))
+    out["optimize"] = [np.asarray(plain.final.v).tolist(), np.asarray(spread.final.v).tolist(),
+                       plain.history["loss"], spread.history["loss"], plain.labels == spread.labels]
     # shard_restarts: no padding, the largest mesh axes that divide R
     p8 = D.shard_restarts(jnp.zeros((8, 3)), mesh)
     p6 = D.shard_restarts(jnp.zeros((6, 3)), D.make_mesh(2, 2))
@@ -164,6 +181,18 @@ def test_sharded_restarts_equal(sharded):
     p_equal, v_equal, n_devices, n = sharded["restarts"]
     assert p_equal and v_equal
     assert n_devices == NDEV and n == 6
+
+
+def test_design_optimize_on_a_mesh_equals_one_device(sharded):
+    """Restarts split over 2 devices give the single-device optimization to float32
+    rounding: XLA vectorizes a per-device batch of 2 restarts differently from 4, so
+    the last bit can differ (measured: <= 3e-8 after 3 steps), unlike evaluate(),
+    whose sharded blocks are bitwise equal."""
+    v_one, v_mesh, h_one, h_mesh, same_labels = sharded["optimize"]
+    assert np.shape(v_one) == np.shape(v_mesh) and len(v_one) == 4 and same_labels
+    np.testing.assert_allclose(v_mesh, v_one, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(h_mesh, h_one, rtol=1e-5)
+    assert not np.allclose(h_one[0], h_one[-1])  # the steps did move the restarts
 
 
 def test_shard_restarts_without_padding(sharded):

@@ -434,6 +434,7 @@ def optimize(
     callback: Callable[[int, dict], None] | None = None,
     compiler_options: dict[str, Any] | None = None,
     scenario_fn: Callable[[int], Any] | None = None,
+    mesh: Any = None,
 ) -> OptResult:
     """Run the vmapped multi-start optimisation (see the module docstring).
 
@@ -451,8 +452,16 @@ def optimize(
         dominates; None (default) = XLA's defaults.
       scenario_fn: ``epoch -> ScenarioSet`` with the shapes of the objective's draw;
         required when ``config.resample_every > 0`` (epoch 0 starts the run).
+      mesh: a :class:`jax.sharding.Mesh` (:func:`vinejax.distributed.make_mesh`): the
+        restarts are split over its devices (:func:`vinejax.distributed.shard_restarts`)
+        and each device runs its own; the step has no cross-restart reduction, so the
+        result equals the single-device run. None: one device.
     """
     params = stack_params(list(inits))
+    if mesh is not None:
+        from vinejax import distributed
+
+        params = distributed.shard_restarts(params, mesh)
     n_r = params.v.shape[0]
     if len(labels) != n_r:
         raise ValueError(f"labels must name the {n_r} starts; got {len(labels)}")
