@@ -50,6 +50,22 @@ def test_localize_signal_near_and_far_with_invalid_frames():
     assert np.all(np.abs(az - np.degrees(np.arctan2(0.25, 0.35))) < 8), az
 
 
+def test_localize_3d_coarse_to_fine_matches_exhaustive():
+    rng = np.random.default_rng(2)
+    mics = rng.uniform(-0.3, 0.3, (6, 3))
+    src = np.array([0.3, -0.15, 0.1])
+    x = np.concatenate(list(anechoic_frames(rng, mics, src, FS, 4, 512, snr_db=30)), axis=-1)
+    grid = grids.near_grid_3d(0.8, 0.04, mics.mean(0))  # 20^3 cells
+    kw = dict(grid=grid, frame=512, hop=512)
+    ex = vinejax.localize(x, mics, FS, **kw)
+    c2f = vinejax.localize(x, mics, FS, search="coarse-to-fine", **kw)
+    assert c2f.estimates.shape == ex.estimates.shape == (4, 3) and c2f.valid.all()
+    assert np.all(np.abs(c2f.estimates - ex.estimates).max(axis=1) <= 0.04 + 1e-6)
+    assert np.all(np.linalg.norm(c2f.estimates - src, axis=1) < 0.06)
+    with pytest.raises(ValueError, match="batching must be"):
+        vinejax.srp.make_localizer(mics, grid, FS, batching="threads")
+
+
 def test_localize_bad_input():
     mics = _circle()
     with pytest.raises(ValueError, match="4 microphones"):
