@@ -105,6 +105,32 @@ def test_demo_runs_and_writes_png(tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_localize_3d_with_coarse_to_fine_search(tmp_path, capsys, monkeypatch):
+    from vinejax import pipeline
+
+    seen, real = [], pipeline.localize
+    monkeypatch.setattr(
+        pipeline, "localize", lambda *a, **k: seen.append(k.get("search")) or real(*a, **k)
+    )
+    rng = np.random.default_rng(5)
+    mics = rng.uniform(-0.3, 0.3, (6, 3))
+    src = np.array([0.3, -0.15, 0.1])
+    x = np.concatenate(list(anechoic_frames(rng, mics, src, FS, 3, 512, snr_db=30)), -1)
+    wavfile.write(tmp_path / "r.wav", FS, (0.5 * x.T / np.abs(x).max() * 32767).astype(np.int16))
+    (tmp_path / "m.json").write_text(json.dumps((mics - 0.0).tolist()))
+    base = [str(tmp_path / "r.wav"), "--mics", str(tmp_path / "m.json"), "--frame", "512"]
+    base += ["--hop", "512", "--grid", "0.8,0.04", "--json"]
+    out = {}
+    for search in ("exhaustive", "coarse-to-fine"):
+        assert main(["localize", *base, "--search", search]) == 0
+        out[search] = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert seen == ["exhaustive", "coarse-to-fine"]  # the option reaches the library
+    for a, b in zip(out["exhaustive"], out["coarse-to-fine"], strict=True):
+        assert a["valid"] and b["valid"] and len(b["position"]) == 3
+        assert np.max(np.abs(np.subtract(a["position"], b["position"]))) <= 0.04 + 1e-4
+        assert np.linalg.norm(np.subtract(b["position"], src)) < 0.08
+
+
 def test_localize_in_a_fresh_process_with_fast_compilation(recording, monkeypatch):
     """The CLI sets an XLA:CPU compile option before JAX loads; it must be one XLA
     knows (XLA aborts on unknown flags) and give the same estimates."""

@@ -139,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
             hop=args.hop,
             method=args.method,
             band="auto" if args.band is None else tuple(args.band),
+            search=args.search,
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
