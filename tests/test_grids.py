@@ -56,3 +56,20 @@ def test_direction_roundtrip():
 def test_bad_grid_arguments(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_lattice_axes_recognise_regular_grids_only():
+    g = grids.near_grid_2d((1.0, 0.6), 0.1, (0.3, -0.2))
+    axes = grids.lattice_axes(g)
+    assert [a.size for a in axes] == [10, 6]
+    np.testing.assert_allclose(np.diff(axes[0]), 0.1, atol=1e-6)
+    jitter = g + np.random.default_rng(0).normal(0, 1e-8, g.shape)  # float noise only
+    assert grids.lattice_axes(jitter) is not None
+    aniso = np.stack(np.meshgrid(np.arange(5) * 0.1, np.arange(4) * 0.2, indexing="ij"), -1)
+    assert grids.grid_resolution(aniso.reshape(-1, 2)) == pytest.approx(0.1)
+    assert grids.lattice_axes(g[::-1]) is None  # not x-major
+    assert grids.lattice_axes(np.delete(g, 7, axis=0)) is None  # a missing cell
+    bent = g.copy()
+    bent[3, 1] += 0.03  # one point off its cell
+    assert grids.lattice_axes(bent) is None
+    assert grids.lattice_axes(grids.sphere_grid(50)) is None

@@ -141,35 +141,47 @@ def elevation_of(u) -> np.ndarray:
     return np.arctan2(u[..., 2], np.hypot(u[..., 0], u[..., 1]))
 
 
-def lattice_axes(grid) -> list[np.ndarray] | None:
+def lattice_axes(grid, *, rtol: float = 1e-4) -> list[np.ndarray] | None:
     """The axes of a regular Cartesian grid, or None if ``grid`` is not one.
 
     A grid is regular when it is the full product of evenly spaced axes in
     x-major (``meshgrid(..., indexing="ij")``) order, as :func:`near_grid_2d` and
-    :func:`near_grid_3d` build it. Regular grids get exact neighbour structure
-    by index arithmetic (no k-d tree).
+    :func:`near_grid_3d` build it, point for point within ``rtol`` of the spacing.
+    Regular grids get exact neighbour structure by index arithmetic (no k-d
+    tree); :func:`vinejax.hierarchical.detect_lattice` builds on this.
 
     Args:
       grid: ``(G, D)`` positions.
+      rtol: position tolerance relative to the smallest spacing.
 
     Returns:
-      ``D`` sorted 1-D coordinate arrays (float64, metres), or None.
+      ``D`` sorted 1-D coordinate arrays (float64, metres, rounded to 1e-6 m), or None.
     """
-    g = np.asarray(grid)
+    g = np.asarray(grid, dtype=np.float64)
     if g.ndim != 2 or g.shape[0] < 2:
         return None
-    axes = [np.unique(g[:, d]) for d in range(g.shape[1])]
-    if int(np.prod([a.size for a in axes])) != g.shape[0]:
+    axes = [np.unique(np.round(g[:, d], 6)) for d in range(g.shape[1])]
+    counts = tuple(a.size for a in axes)
+    if int(np.prod(counts)) != g.shape[0]:
         return None
-    for a in axes:
-        if a.size > 2:
-            step = np.diff(a.astype(np.float64))
-            if np.ptp(step) > 1e-3 * step.mean():
+    step = np.ones(len(axes))
+    for d, a in enumerate(axes):
+        if a.size > 1:
+            s = np.diff(a)
+            step[d] = float(np.median(s))
+            if step[d] <= 0 or np.max(np.abs(s - step[d])) > 1e-3 * step[d] + 1e-6:
                 return None
-    mesh = np.meshgrid(*axes, indexing="ij")
-    if not all(np.array_equal(m.ravel(), g[:, d]) for d, m in enumerate(mesh)):
+    # point for point in x-major order: the cell index of every position is its row
+    origin = np.array([a[0] for a in axes])
+    idx = np.rint((g - origin) / step).astype(np.int64)
+    if np.any(idx < 0) or np.any(idx >= np.asarray(counts)):
         return None
-    return [a.astype(np.float64) for a in axes]
+    tol = max(rtol * float(min(step[d] for d in range(len(axes)) if counts[d] > 1)), 1e-6)
+    if np.max(np.abs(g - (origin + step * idx))) > tol:
+        return None
+    if not np.array_equal(np.ravel_multi_index(idx.T, counts), np.arange(g.shape[0])):
+        return None
+    return axes
 
 
 def grid_resolution(grid) -> float:

@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vinejax import grids
 from vinejax import peaks as _peaks
 from vinejax import srp as _srp
 from vinejax.srp import (
@@ -166,6 +167,8 @@ def lattice(
 def detect_lattice(grid, *, rtol: float = 1e-4) -> Lattice | None:
     """Recognise a grid array produced by ``near_grid_2d/3d`` (regular, x-major order).
 
+    :func:`vinejax.grids.lattice_axes`, plus one spacing for all axes.
+
     Args:
       grid: ``(G, D)`` positions.
       rtol: tolerance relative to the spacing.
@@ -174,30 +177,19 @@ def detect_lattice(grid, *, rtol: float = 1e-4) -> Lattice | None:
       The :class:`Lattice` that reproduces ``grid`` point for point, or None.
     """
     g = np.asarray(grid, dtype=np.float64)
-    if g.ndim != 2 or g.shape[1] not in (2, 3) or g.shape[0] < 2:
+    if g.ndim != 2 or g.shape[1] not in (2, 3):
         return None
-    dim = g.shape[1]
-    axes = []
-    for d in range(dim):
-        u = np.unique(np.round(g[:, d], 6))
-        axes.append(u)
-    counts = tuple(len(a) for a in axes)
-    if int(np.prod(counts)) != g.shape[0]:
+    axes = grids.lattice_axes(g, rtol=rtol)
+    if axes is None:
         return None
     steps = np.concatenate([np.diff(a) for a in axes if len(a) > 1])
-    if steps.size == 0:
-        return None
     res = float(np.median(steps))
-    if res <= 0 or np.max(np.abs(steps - res)) > 1e-3 * res + 1e-6:
+    if np.max(np.abs(steps - res)) > 1e-3 * res + 1e-6:
         return None
+    counts = tuple(len(a) for a in axes)
     lat = Lattice(counts, res, tuple(float(a[0]) for a in axes))
-    # exact point-for-point check on the flat order
-    idx = np.rint((g - np.asarray(lat.origin)) / res).astype(np.int64)
-    if np.any(idx < 0) or np.any(idx >= np.asarray(counts)):
-        return None
+    idx = np.stack(np.unravel_index(np.arange(g.shape[0]), counts), axis=-1)
     if np.max(np.abs(g - (np.asarray(lat.origin) + res * idx))) > max(rtol * res, 1e-6):
-        return None
-    if not np.array_equal(np.ravel_multi_index(idx.T, counts), np.arange(g.shape[0])):
         return None
     return lat
 
