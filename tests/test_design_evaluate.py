@@ -161,3 +161,17 @@ def test_bad_input():
         as_mics_batch([np.zeros((4, 2)), np.zeros((5, 2))])
     with pytest.raises(ValueError, match="n_mics"):
         draw_scenarios(spec, 1)
+    with pytest.raises(ValueError, match="far_range"):
+        EvalConfig(far_range=-1.0)
+
+
+def test_far_range_sets_the_far_band():
+    from vinejax.design.evaluate import band_mask
+
+    mics = np.asarray(geometry.preset("circle", n_mics=5).positions())
+    grid = EvalConfig().far_grid()
+    kw = dict(fs=44100.0, frame_len=2048, band="auto", c=343.0)
+    near2 = band_mask(mics, grid, "far", **kw)  # 2 m: about 3.2 kHz
+    plane = band_mask(mics, grid, "far", **kw, far_range=float("inf"))
+    assert 0 < near2.sum() < plane.sum()
+    assert np.all(plane >= near2)

@@ -10,6 +10,7 @@ options (``FAST_COMPILE``).
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -335,5 +336,16 @@ def test_far_auto_weights_follow_the_core_auto_band():
         cross = float(np.asarray(freqs)[np.argmin(np.abs(w[t] - 0.5))])
         assert abs(cross - fmax) < 0.03 * fmax + 44100.0 / 2048, (t, cross, fmax)
     assert w[1].sum() < w[0].sum()  # the wider 4-mic stage gets fewer bins
+    # plane waves (far_range = inf): only the grid rule c / (d step) is left
+    w_inf = np.asarray(
+        far_auto_weights(
+            mics, pw, freqs, step_deg=1.0, far_range=math.inf, c=343.0, bin_width=44100.0 / 2048
+        )
+    )
+    assert np.all(w_inf >= w - 1e-6) and np.all(np.isfinite(w_inf))
+    assert w_inf[1].sum() > w[1].sum()
     with pytest.raises(ValueError, match="far_band"):
         ObjectiveConfig(far_band="wide")
+    with pytest.raises(ValueError, match="far_range"):
+        ObjectiveConfig(far_range=0.0)
+    assert ObjectiveConfig(far_range=math.inf).far_range == math.inf

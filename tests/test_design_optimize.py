@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -156,3 +157,18 @@ def test_perturbed_starts_and_resampled_scenarios():
     np.testing.assert_array_equal(res.best.v, res.final.v)  # resampling: best = last iterate
     with pytest.raises(ValueError, match="resample_every"):
         OptimizerConfig(resample_every=-1)
+
+
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parents[1] / "design").glob("*.toml")), ids=lambda p: p.stem
+)
+def test_shipped_studies_load_and_have_results(path):
+    """Every study in design/ parses, holds out its evaluation and has committed results."""
+    from vinejax.design import load_study
+
+    study = load_study(path)
+    assert study.name == path.stem
+    assert study.eval_seed not in (study.seed, study.seed + 1)
+    out = path.parent / "results" / study.name
+    for f in ("best_path.json", "evaluation.md", "summary.json", "design.png", "history.json"):
+        assert (out / f).is_file(), out / f

@@ -267,6 +267,22 @@ def test_bad_input_raises_clear_error(kwargs, match):
         srp.srp_map(args.pop("frames"), args.pop("mics"), args.pop("grid"), args.pop("fs"), **args)
 
 
+def test_auto_band_far_range():
+    mics = _circle(5, 0.33)
+    d = 0.66 * np.sin(np.deg2rad(72))  # largest distance of the 5-mic circle (m)
+    grid = grids.azimuth_grid(1.0)
+    grid_rule = 343.0 / (d * 2 * np.sin(np.deg2rad(0.5)))  # spacing = the chord of 1 degree
+    # 2 m (default): the plane-wave model's quarter-wavelength limit binds
+    assert srp.auto_band(grid, mics, "far", FS, 343.0)[1] == pytest.approx(
+        343.0 / (4 * (d / 2) ** 2 / 4.0), rel=1e-6
+    )
+    # plane waves: only the direction grid's rule, capped at Nyquist
+    far = srp.auto_band(grid, mics, "far", 96000.0, 343.0, far_range=np.inf)[1]
+    assert far == pytest.approx(min(grid_rule, 48000.0), rel=1e-6)
+    with pytest.raises(ValueError, match="far_range must be > 0"):
+        srp.auto_band(grid, mics, "far", FS, 343.0, far_range=0.0)
+
+
 def test_make_localizer_checks_frame_shape():
     loc = srp.make_localizer(_circle(3), grids.near_grid_2d(1.0, 0.25), FS, frame_len=256)
     with pytest.raises(ValueError, match="frame_len=256"):

@@ -34,6 +34,7 @@ arguments, so ``jax.vmap`` over geometries works.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -161,6 +162,8 @@ def auto_band(
     ``(d_max / 2)^2 / (2 far_range)`` across the array, which must stay below a
     quarter wavelength, ``f_max <= c / (4 * that)``. Without that limit a 2 m
     source seen by the 0.33 m circle is biased by ~6 degrees at full band.
+    ``far_range=math.inf`` (true plane waves, e.g. simulated far-field
+    scenarios) keeps only the grid rule.
 
     Returns:
       ``(0.0, f_max)`` in Hz, capped at Nyquist.
@@ -176,8 +179,12 @@ def auto_band(
     else:
         m = np.asarray(mics, dtype=np.float64)
         d_max = max(float(np.max(np.linalg.norm(m[:, None] - m[None], axis=-1))), 1e-6)
-        bend = (d_max / 2) ** 2 / (2 * far_range)
-        fmax = min(c / (d_max * res), c / (4 * bend))
+        if not far_range > 0:
+            raise ValueError(f"far_range must be > 0 m (math.inf: plane waves); got {far_range!r}")
+        fmax = c / (d_max * res)
+        if math.isfinite(far_range):
+            bend = (d_max / 2) ** 2 / (2 * far_range)
+            fmax = min(fmax, c / (4 * bend))
     return (0.0, float(min(fmax, fs / 2)))
 
 

@@ -73,6 +73,10 @@ class EvalConfig:
       near_extent, near_resolution, near_center: near-field grid (m), relative to
         the full array's centroid (default 3 m x 3 m at 5 cm = 3600 points).
       far_step_deg: far-field azimuth grid step (degrees).
+      far_range: source distance (m) the far-field auto band assumes
+        (:func:`vinejax.srp.auto_band`): 2.0 is the core's default for recordings
+        (the paper's far-field distance); ``math.inf`` matches simulated plane-wave
+        scenarios, whose band then only has to keep the direction grid alias-free.
       stages: microphone counts to evaluate (None: the full array only).
       near_outlier: near-field error counted as an outlier (m).
       far_outlier_deg: far-field error counted as an outlier (degrees).
@@ -89,6 +93,7 @@ class EvalConfig:
     near_resolution: float = 0.05
     near_center: tuple[float, float] = (0.0, 0.0)
     far_step_deg: float = 1.0
+    far_range: float = 2.0
     stages: tuple[int, ...] | None = None
     near_outlier: float = 0.3
     far_outlier_deg: float = 10.0
@@ -108,6 +113,8 @@ class EvalConfig:
         object.__setattr__(self, "near_center", tuple(float(v) for v in self.near_center))
         if int(self.chunk) != self.chunk or self.chunk < 1:
             raise ValueError(f"chunk must be a positive integer; got {self.chunk!r}")
+        if not self.far_range > 0:
+            raise ValueError(f"far_range must be > 0 m (inf: plane waves); got {self.far_range!r}")
         if not (self.near_outlier > 0 and self.far_outlier_deg > 0):
             raise ValueError("near_outlier (m) and far_outlier_deg must be > 0")
 
@@ -250,6 +257,7 @@ def band_mask(
     frame_len: int,
     band: tuple[float, float] | str | None,
     c: float,
+    far_range: float = 2.0,
 ) -> np.ndarray:
     """``(F,)`` 0/1 rfft-bin mask of the band the core localizer would use.
 
@@ -259,7 +267,7 @@ def band_mask(
     if isinstance(band, str):
         if band != "auto":
             raise ValueError(f"band must be None, 'auto' or (fmin, fmax) Hz; got {band!r}")
-        band = _srp.auto_band(grid, mics, field, fs, c)
+        band = _srp.auto_band(grid, mics, field, fs, c, far_range=far_range)
     bins = _srp.band_bins(frame_len, fs, band)
     mask = np.zeros(frame_len // 2 + 1, np.float32)
     mask[bins] = 1.0
@@ -795,6 +803,7 @@ def field_inputs(
                     frame_len=config.frame_len,
                     band=config.band,
                     c=config.c,
+                    far_range=config.far_range,
                 )
                 for t in range(stage_masks.shape[0])
             ]

@@ -195,8 +195,8 @@ class ObjectiveConfig:
             raise ValueError(
                 f"far_auto_step_deg must be in (0, 90] degrees; got {self.far_auto_step_deg!r}"
             )
-        if not (math.isfinite(self.far_range) and self.far_range > 0):
-            raise ValueError(f"far_range must be > 0 m; got {self.far_range!r}")
+        if not self.far_range > 0:
+            raise ValueError(f"far_range must be > 0 m (inf: plane waves); got {self.far_range!r}")
         if not (math.isfinite(self.far_fmax) and 0 < self.far_fmax <= self.fs / 2):
             raise ValueError(
                 f"far_fmax must be in (0, fs/2 = {self.fs / 2}] Hz; got {self.far_fmax!r}"
