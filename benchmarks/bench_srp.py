@@ -208,6 +208,7 @@ def _breakdown(mics, grid, frames):
 
     stages = {
         "dispatch only (x + 1)": lambda x: x + 1,
+        "(not cumulative) rfft of 1 x 64 samples": lambda x: jnp.fft.rfft(x[:1, :64]),
         "+ rfft (5 x 2048)": spec,
         "+ PHAT, cross-spectra, window DFT": gcc,
         "+ lag lookup (= map, 1 output)": fmap,
