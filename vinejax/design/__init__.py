@@ -22,6 +22,7 @@ from .evaluate import (
     evaluate,
     evaluate_arrays,
     make_frame_localizer,
+    paired_difference,
     simulate_scenario_frames,
     summarize_errors,
 )
@@ -55,7 +56,7 @@ from .optimize import (
     stack_params,
 )
 from .scenarios import ScenarioSet, ScenarioSpec, draw_scenarios
-from .study import Study, load_study, run_study, study_from_dict
+from .study import Study, load_study, reevaluate_study, run_study, study_from_dict
 
 __all__ = [
     "ScenarioSpec",
@@ -100,8 +101,10 @@ __all__ = [
     "make_frame_localizer",
     "simulate_scenario_frames",
     "summarize_errors",
+    "paired_difference",
     "Study",
     "load_study",
     "study_from_dict",
     "run_study",
+    "reevaluate_study",
 ]

@@ -55,6 +55,7 @@ __all__ = [
     "lag_window",
     "band_range",
     "summarize_errors",
+    "paired_difference",
     "simulate_scenario_frames",
     "make_frame_localizer",
 ]
@@ -733,6 +734,47 @@ def summarize_errors(errors: np.ndarray, outlier: float) -> dict[str, float]:
         "rmse": float(np.sqrt(np.mean(e * e))),
         "p90": float(np.quantile(e, 0.9)),
         "outlier_rate": float(np.mean(e > outlier)),
+    }
+
+
+def paired_difference(
+    reference: np.ndarray, candidate: np.ndarray, *, n_boot: int = 2000, seed: int = 0
+) -> dict[str, float]:
+    """How much lower ``candidate``'s errors are than ``reference``'s on the same scenarios.
+
+    Both arrays hold one error per scenario (``(S,)``, same order: the paired design
+    of a held-out comparison, which cancels the scenario-to-scenario spread).
+
+    Args:
+      reference, candidate: ``(S,)`` errors (any unit) on the same scenarios.
+      n_boot: bootstrap resamples of the scenarios for ``p_no_gain``.
+      seed: bootstrap seed (the result is deterministic).
+
+    Returns:
+      ``n``; ``mean``: mean of ``reference - candidate`` (> 0: the candidate is better);
+      ``se``: its standard error (sample std / sqrt(n)); ``p_no_gain``: the bootstrap
+      fraction of resampled means <= 0 (one-sided; small = a reliable gain).
+    """
+    a = np.asarray(reference, dtype=np.float64).ravel()
+    b = np.asarray(candidate, dtype=np.float64).ravel()
+    if a.shape != b.shape:
+        raise ValueError(
+            f"reference and candidate need one error per shared scenario; got {a.size} and {b.size}"
+        )
+    if a.size < 2:
+        raise ValueError(f"a paired difference needs at least 2 scenarios; got {a.size}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("errors contain NaN/inf: evaluate valid scenarios only")
+    if int(n_boot) != n_boot or n_boot < 1:
+        raise ValueError(f"n_boot must be a positive integer; got {n_boot!r}")
+    d = a - b
+    rng = np.random.default_rng(seed)
+    boot = d[rng.integers(0, d.size, size=(int(n_boot), d.size))].mean(axis=1)
+    return {
+        "n": int(d.size),
+        "mean": float(d.mean()),
+        "se": float(d.std(ddof=1) / math.sqrt(d.size)),
+        "p_no_gain": float(np.mean(boot <= 0.0)),
     }
 
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from vinejax import geometry as _geo
 
-from .evaluate import EvalConfig, evaluate
+from .evaluate import EvalConfig, evaluate, paired_difference
 from .objective import ObjectiveConfig, make_objective
 from .optimize import (
     DesignParams,
@@ -51,7 +51,15 @@ from .optimize import (
 )
 from .scenarios import ScenarioSpec, draw_scenarios
 
-__all__ = ["Study", "load_study", "study_from_dict", "run_study", "PAPER_PRESETS", "EXTRA_PRESETS"]
+__all__ = [
+    "Study",
+    "load_study",
+    "study_from_dict",
+    "run_study",
+    "reevaluate_study",
+    "PAPER_PRESETS",
+    "EXTRA_PRESETS",
+]
 
 #: The paper's four shapes (geometry presets), always in the comparison.
 PAPER_PRESETS = ("linear", "double-linear", "circle", "sinusoid")
@@ -217,6 +225,17 @@ def _ordered(arr: _geo.VineArray) -> np.ndarray:
     return pos - pos.mean(axis=0)
 
 
+def _saved_positions(d: dict[str, Any]) -> np.ndarray:
+    """:func:`_ordered` of an array as ``best_path.json`` stores it (positions to 1 um).
+
+    The held-out table is computed from these numbers, not from the in-memory array,
+    so that ``--reevaluate`` (and anyone who evaluates the committed file) gets the
+    same table: a micrometre can flip a scenario whose map has two near-equal peaks.
+    """
+    pos = np.asarray(d["mics"], np.float64)[np.asarray(d["deploy_order"], int)]
+    return pos - pos.mean(axis=0)
+
+
 def run_study(
     study: Study,
     out_dir: str | Path | None,
@@ -374,23 +393,8 @@ def run_study(
         f"optimisation {t_opt:.1f} s, {res.steps_run} steps"
     )
     # --- held-out evaluation against the presets
-    ev_spec = dataclasses.replace(spec, n_near=study.n_eval_near, n_far=study.n_eval_far)
-    held = draw_scenarios(ev_spec, m, study.eval_seed)
-    geos = {"optimized": _ordered(array)}
-    skipped = {}
-    for name in study.presets:
-        try:
-            arr = _geo.preset(name, n_mics=m, spacing=ps.spacing, placement=ps.placement)
-        except ValueError as exc:  # e.g. 7 mics at 0.30 m do not fit on the 0.33 m circle
-            if name in PAPER_PRESETS:
-                raise
-            skipped[name] = str(exc)
-            log(f"[{study.name}] preset {name!r} skipped: {exc}")
-            continue
-        geos[name] = _ordered(arr)
-    t_eval0 = time.perf_counter()
-    ev = evaluate(geos, held, ev_spec, study.evaluation)
-    t_eval = time.perf_counter() - t_eval0
+    saved = _saved_positions(_geo.array_to_dict(array))
+    ev, held, ev_spec, skipped, t_eval = _held_out(study, saved, log)
     w_ev = _stage_weights(study, ev.stages)
     summary = _summarize(
         study, ev, w_ev, res, pick, checks, t_opt, t_eval, time.perf_counter() - t_start
@@ -404,7 +408,116 @@ def run_study(
     return summary
 
 
+def reevaluate_study(study: Study, out_dir: str | Path, *, log=print) -> dict[str, Any]:
+    """Redo only the held-out evaluation of a study's committed result.
+
+    Reads ``out_dir/best_path.json`` (written by :func:`run_study`), evaluates it and
+    the presets on the held-out draw with the current code, and rewrites
+    ``evaluation.json`` / ``evaluation.md``; in ``summary.json`` the held-out keys
+    (``per_geometry``, ``targets``, ``paired``, ``held_out``, ``evaluation_s``,
+    ``skipped_presets``) are replaced, ``reevaluated`` is set and the optimisation
+    record is kept. Use it
+    after a change to the evaluator, or to add statistics to an existing result
+    without re-running the optimisation.
+
+    Raises:
+      ValueError: if the folder lacks ``best_path.json`` / ``summary.json`` or they
+        belong to another study.
+    """
+    out = Path(out_dir)
+    files = {n: out / f"{n}.json" for n in ("best_path", "summary")}
+    for f in files.values():
+        if not f.is_file():
+            raise ValueError(
+                f"{f} not found: --reevaluate needs the results of a previous "
+                f"'vinejax design' run of {study.name!r} in {out}"
+            )
+    saved = json.loads(files["best_path"].read_text())
+    old = json.loads(files["summary"].read_text())
+    for label, name in (("best_path.json", saved.get("study")), ("summary.json", old.get("study"))):
+        if name != study.name:
+            raise ValueError(f"{out / label} belongs to study {name!r}, not {study.name!r}")
+    n_saved = len(saved.get("mics", []))
+    if n_saved != study.path.n_mics or "deploy_order" not in saved:
+        raise ValueError(
+            f"{files['best_path']} holds {n_saved} microphones (and needs 'deploy_order'); "
+            f"the study has {study.path.n_mics}"
+        )
+    ev, _, _, skipped, t_eval = _held_out(study, _saved_positions(saved), log)
+    w = _stage_weights(study, ev.stages)
+    summary = dict(old)
+    summary.update(_evaluation_summary(study, ev, w))
+    summary["stage_weights"] = dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True))
+    summary["evaluation_s"] = t_eval
+    summary["skipped_presets"] = skipped
+    summary["reevaluated"] = True  # the held-out keys are newer than the optimisation record
+    _write_evaluation(out, study, ev, summary)
+    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    log(f"[{study.name}] re-evaluated {out} ({t_eval:.1f} s)")
+    return summary
+
+
+def _held_out(study: Study, optimized: np.ndarray, log):
+    """Hard-argmax evaluation of ``optimized`` ``(M, D)`` and the presets on the held-out draw."""
+    ps = study.path
+    m = ps.n_mics
+    ev_spec = dataclasses.replace(study.scenarios, n_near=study.n_eval_near, n_far=study.n_eval_far)
+    held = draw_scenarios(ev_spec, m, study.eval_seed)
+    geos = {"optimized": np.asarray(optimized)}
+    skipped = {}
+    for name in study.presets:
+        try:
+            arr = _geo.preset(name, n_mics=m, spacing=ps.spacing, placement=ps.placement)
+        except ValueError as exc:  # e.g. 7 mics at 0.30 m do not fit on the 0.33 m circle
+            if name in PAPER_PRESETS:
+                raise
+            skipped[name] = str(exc)
+            log(f"[{study.name}] preset {name!r} skipped: {exc}")
+            continue
+        geos[name] = _ordered(arr)
+    t0 = time.perf_counter()
+    ev = evaluate(geos, held, ev_spec, study.evaluation)
+    return ev, held, ev_spec, skipped, time.perf_counter() - t0
+
+
 def _summarize(study, ev, w, res, pick, checks, t_opt, t_eval, t_total) -> dict[str, Any]:
+    return {
+        "study": study.name,
+        "description": study.description,
+        "picked_start": pick,
+        "steps_run": res.steps_run,
+        "stopped_early": res.stopped_early,
+        "stage_weights": dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True)),
+        "optimization_s": t_opt,
+        "evaluation_s": t_eval,
+        "total_s": t_total,
+        "constraints": checks,
+        **_evaluation_summary(study, ev, w),
+        "machine": {"devices": [str(d) for d in jax.devices()]},
+    }
+
+
+def _paired(study, ev, w) -> dict[str, dict[str, dict[str, float]]]:
+    """Paired held-out differences ``preset - optimized`` per scenario (> 0: optimized better)."""
+    full = study.path.n_mics
+    series = {}
+    for field, err in (("near", ev.near_error), ("far", ev.far_error)):
+        if not err.shape[-1]:
+            continue
+        unit = "" if field == "near" else "_deg"
+        if full in ev.stages:
+            series[f"{field}_full{unit}"] = err[:, ev.stages.index(full)]
+        series[f"{field}_weighted{unit}"] = np.tensordot(w, err, axes=([0], [1]))
+    opt = ev.names.index("optimized")
+    return {
+        g: {k: paired_difference(v[b], v[opt]) for k, v in series.items()}
+        for b, g in enumerate(ev.names)
+        if b != opt
+    }
+
+
+def _evaluation_summary(study, ev, w) -> dict[str, Any]:
+    """The held-out part of the summary: per-geometry errors, targets, paired differences."""
     full = study.path.n_mics
     rows = {(r["geometry"], r["n_mics"]): r for r in ev.table}
     geos = ev.names
@@ -460,24 +573,14 @@ def _summarize(study, ev, w, res, pick, checks, t_opt, t_eval, t_total) -> dict[
                 per["optimized"]["far_mean_full_deg"] <= per[circ]["far_mean_full_deg"]
             )
     return {
-        "study": study.name,
-        "description": study.description,
-        "picked_start": pick,
-        "steps_run": res.steps_run,
-        "stopped_early": res.stopped_early,
-        "stage_weights": dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True)),
-        "optimization_s": t_opt,
-        "evaluation_s": t_eval,
-        "total_s": t_total,
-        "constraints": checks,
         "per_geometry": per,
         "targets": targets,
+        "paired": _paired(study, ev, w),
         "held_out": {
             "seed": study.eval_seed,
             "n_near": study.n_eval_near,
             "n_far": study.n_eval_far,
         },
-        "machine": {"devices": [str(d) for d in jax.devices()]},
     }
 
 
@@ -527,6 +630,23 @@ def evaluation_markdown(ev, summary: dict[str, Any]) -> str:
     lines.append("|---|" + "---|" * len(next(iter(summary["per_geometry"].values()))))
     for g, d in summary["per_geometry"].items():
         lines.append(f"| {g} | " + " | ".join(f"{v:.4g}" for v in d.values()) + " |")
+    paired = summary.get("paired") or {}
+    if paired:
+        keys = list(next(iter(paired.values())))
+        lines.append("")
+        lines.append(
+            "Paired held-out differences, preset minus optimized on the same scenarios "
+            "(> 0: the optimized path is better): mean +- standard error "
+            "[bootstrap P(no gain)]:"
+        )
+        lines.append("")
+        lines.append("| preset | " + " | ".join(keys) + " |")
+        lines.append("|---|" + "---|" * len(keys))
+        for g, d in paired.items():
+            cells = [
+                f"{d[k]['mean']:+.4g} +- {d[k]['se']:.2g} [{d[k]['p_no_gain']:.3f}]" for k in keys
+            ]
+            lines.append(f"| {g} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Targets: " + json.dumps(_jsonable(summary["targets"])))
     return "\n".join(lines) + "\n"
@@ -545,6 +665,14 @@ def _write_outputs(out, study, array, res, ev, summary, held, ev_spec) -> None:
     hist = dict(res.history)
     hist["labels"] = res.labels
     (out / "history.json").write_text(json.dumps(_jsonable(hist)))
+    _write_evaluation(out, study, ev, summary)
+    try:
+        _figure(out / "design.png", study, array, res, held, ev_spec)
+    except Exception as exc:  # a plotting failure must not lose the results
+        (out / "design_png_error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
+
+
+def _write_evaluation(out: Path, study, ev, summary) -> None:
     (out / "evaluation.json").write_text(
         json.dumps(_jsonable({"table": ev.table, "summary": summary}), indent=2)
     )
@@ -552,10 +680,6 @@ def _write_outputs(out, study, array, res, ev, summary, held, ev_spec) -> None:
         f"# {study.name}: held-out evaluation (seed {study.eval_seed})\n\n{study.description}\n\n"
         + evaluation_markdown(ev, summary)
     )
-    try:
-        _figure(out / "design.png", study, array, res, held, ev_spec)
-    except Exception as exc:  # a plotting failure must not lose the results
-        (out / "design_png_error.txt").write_text(f"{type(exc).__name__}: {exc}\n")
 
 
 def _figure(path, study, array, res, held, ev_spec) -> None:
