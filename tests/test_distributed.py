@@ -7,12 +7,12 @@ of 1, 2 and 4 of those devices (geometry axis, scenario axis, both) and
 compares each result with the plain single-device call, bit for bit.
 
 History: with jax 0.10.2 this program used to deadlock on a 2-core machine
-with 2 or more forced devices. jaxlib's CPU ``eigh`` kernel (used by the
+with 2 or more forced devices. jaxlib's CPU ``eigh`` kernel (then used by the
 diffuse-noise synthesis) splits large batches into tasks on XLA's intra-op
 thread pool (2 threads here) and blocks its own pool thread until they finish;
 two devices running it at once left no thread to run the tasks.
-``vinejax.simulate`` now calls ``eigh`` in groups below jaxlib's parallel
-threshold (bitwise the same results), and these tests run by default.
+``vinejax.simulate`` now factors the coherence with a Cholesky written in jnp
+ops (no LAPACK call), and these tests run by default.
 """
 
 from __future__ import annotations

@@ -431,22 +431,24 @@ def test_diffuse_coherence_matrix():
     np.testing.assert_allclose(g[2, 0, 1], np.sinc(2 * 4000.0 * d / C), atol=1e-5)
 
 
-def test_grouped_eigh_is_bitwise_the_batched_eigh():
-    # the diffuse-noise eigh runs in groups small enough for jaxlib to keep on the calling
-    # thread (a batched call blocks an XLA pool thread: deadlock on forced host devices);
-    # each matrix must come out exactly as from one batched call, also under vmap
-    m = 5
-    group = sim._inline_group(m)
-    assert group * 5 * m**3 < sim._EIGH_INLINE_COST
+def test_diffuse_mixing_factors_the_coherence():
+    # A A^T = Gamma (+ the loading), unit rows, lower triangular; also for a pair of
+    # nearly coincident microphones (a rank-deficient coherence) and at DC (all ones)
     rng = np.random.default_rng(0)
-    mics = jnp.asarray(rng.normal(0.0, 0.3, (m, 2)), jnp.float32)
-    freqs = jnp.arange(2 * group + 7, dtype=jnp.float32) * 21.5  # 3 groups, the last padded
-    g = sim.diffuse_coherence(mics, freqs, dim=3) + 1e-6 * jnp.eye(m)
-    gb = jnp.stack([g, g[::-1]])
-    lam, vec = jax.jit(jax.vmap(sim._eigh_inline))(gb)
-    lam0, vec0 = jax.jit(jnp.linalg.eigh)(gb)
-    np.testing.assert_array_equal(np.asarray(lam), np.asarray(lam0))
-    np.testing.assert_array_equal(np.asarray(vec), np.asarray(vec0))
+    mics = rng.normal(0.0, 0.3, (6, 2))
+    mics[1] = mics[0] + 1e-3
+    freqs = np.array([0.0, 100.0, 1000.0, 8000.0])
+    for dim in (2, 3):
+        a = np.asarray(sim.diffuse_mixing(mics, freqs, dim=dim), np.float64)
+        g = np.asarray(sim.diffuse_coherence(mics, freqs, dim=dim), np.float64)
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a @ np.swapaxes(a, 1, 2), g, atol=3e-6)
+        np.testing.assert_allclose(np.linalg.norm(a, axis=-1), 1.0, atol=1e-6)
+        assert np.all(np.triu(a, 1) == 0.0)
+    loose = np.asarray(sim.diffuse_mixing(mics, freqs, loading=1e-2))
+    assert np.abs(loose @ np.swapaxes(loose, 1, 2) - g).max() > 1e-3  # the loading counts
+    with pytest.raises(ValueError, match="loading"):
+        sim.diffuse_mixing(mics, freqs, loading=0.0)
 
 
 def test_perturb_mics():

@@ -91,6 +91,7 @@ __all__ = [
     "direction",
     "propagation",
     "diffuse_coherence",
+    "diffuse_mixing",
     "simulate_signals",
     "simulate_frames",
     "simulate_spectra",
@@ -111,12 +112,10 @@ TransferFn = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
 # Sub-key stream ids (fold_in), one per random component.
 _K_SOURCE, _K_AMBIENT, _K_DIRECTIONAL, _K_SENSOR = 0, 1, 2, 3
-# Diagonal loading of the coherence matrix before the eigendecomposition.
+# Diagonal loading of the coherence matrix before its Cholesky factorisation.
 _LOADING = 1e-6
 # rfft bins per chunk when mixing diffuse noise for long signals.
 _DIFFUSE_CHUNK = 8192
-# jaxlib 0.10's CPU eigh parallelises a batch of cost >= this (see _inline_group).
-_EIGH_INLINE_COST = 200_000
 # Extra zero padding (samples) for a given signal, so edge ringing does not wrap.
 _PAD_MARGIN = 256
 
@@ -412,80 +411,65 @@ def diffuse_coherence(mics, freqs, *, dim: int = 3, c: float = SPEED_OF_SOUND) -
     raise ValueError(f"dim must be 2 or 3; got {dim!r}")
 
 
-def _inline_group(m: int) -> int:
-    """Matrices per LAPACK ``syevd`` call that jaxlib runs on the calling thread.
+def diffuse_mixing(
+    mics: jax.Array,
+    freqs: jax.Array,
+    *,
+    dim: int = 3,
+    c: float = SPEED_OF_SOUND,
+    loading: float = _LOADING,
+) -> jax.Array:
+    """``(F, M, M)`` real factor ``A`` with ``A A^T = Gamma(f)``: colours white noise diffuse.
 
-    jaxlib 0.10's CPU eigh kernel splits a batch whose cost ``batch * 5 m^3``
-    reaches 200,000 into tasks on XLA's intra-op thread pool and blocks that
-    thread until they finish (``jax::ParallelBatchMap``). When as many such
-    calls run at once as the pool has threads -- e.g. one per forced host
-    device with ``--xla_force_host_platform_device_count`` on a machine with
-    that many cores -- every pool thread waits for tasks no thread is left to
-    run, and the program deadlocks. Batches below the threshold run inline.
+    ``A z`` with ``z`` white (iid circular Gaussian per microphone and bin) has the
+    coherence :func:`diffuse_coherence` and unit power at every microphone. ``A`` is
+    the lower Cholesky factor of ``Gamma + loading I`` (the loading keeps the
+    nearly rank-one coherence of low frequencies or close microphones positive
+    definite), rows renormalised to unit norm. It is written out in ``jnp`` ops, one
+    column at a time (M is small): about 7x faster than batched LAPACK ``eigh`` for
+    the millions of 5 x 5 matrices of a batch evaluation, and free of jaxlib 0.10's
+    CPU ``eigh`` thread-pool deadlock when several of them run at once. No gradient
+    flows through it (the geometry is ``stop_gradient``-ed).
+
+    Args:
+      mics: ``(M, D)`` true microphone positions (m).
+      freqs: ``(F,)`` frequencies (Hz).
+      dim: 3 (spherically isotropic) or 2 (cylindrically isotropic) noise.
+      c: speed of sound (m/s).
+      loading: diagonal loading (relative to the unit diagonal), > 0.
+
+    Returns:
+      ``(F, M, M)`` float32 lower-triangular factors, unit row norms.
     """
-    return max(1, (_EIGH_INLINE_COST - 1) // (5 * m**3))
-
-
-@jax.custom_batching.custom_vmap
-def _eigh_inline(gamma):
-    """``jnp.linalg.eigh`` of ``(B, m, m)`` in groups small enough to run inline.
-
-    Each matrix is decomposed by the same LAPACK routine as one batched
-    ``eigh`` call, so the results are bitwise identical; only the grouping of
-    the batch changes (:func:`_inline_group`). vmap folds the mapped axis into
-    the batch (a vmapped ``lax.map`` would batch every group again).
-    """
-    b, m = gamma.shape[0], gamma.shape[-1]
-    g = _inline_group(m)
-    if b <= g:
-        lam, vec = jnp.linalg.eigh(gamma)
-        return lam, vec
-    n = -(-b // g)
-    pad = n * g - b
-    gp = jnp.concatenate([gamma, jnp.broadcast_to(jnp.eye(m, dtype=gamma.dtype), (pad, m, m))])
-    lam, vec = jax.lax.map(jnp.linalg.eigh, gp.reshape(n, g, m, m))
-    return lam.reshape(n * g, m)[:b], vec.reshape(n * g, m, m)[:b]
-
-
-@_eigh_inline.def_vmap
-def _eigh_inline_vmap(axis_size, in_batched, gamma):
-    (batched,) = in_batched
-    if not batched:
-        lam, vec = _eigh_inline(gamma)
-        return (lam, vec), (False, False)
-    lam, vec = _eigh_inline(gamma.reshape(-1, *gamma.shape[-2:]))
-    shape = gamma.shape[:-2]
-    return (lam.reshape(*shape, -1), vec.reshape(*shape, *vec.shape[-2:])), (True, True)
-
-
-def _mixing(gamma):
-    """PSD-safe factor ``A`` with ``A A^T = Gamma`` (unit row norms).
-
-    Diagonal loading, ``eigh`` (:func:`_eigh_inline`), negative eigenvalues
-    clipped to 0, rows renormalised so each microphone gets exactly unit noise
-    power.
-    """
+    if not loading > 0:
+        raise ValueError(f"loading must be > 0; got {loading!r}")
+    mics = jax.lax.stop_gradient(jnp.asarray(mics, jnp.float32))
+    gamma = diffuse_coherence(mics, freqs, dim=dim, c=c)
     m = gamma.shape[-1]
-    gamma = (gamma + _LOADING * jnp.eye(m, dtype=gamma.dtype)) / (1.0 + _LOADING)
-    batch = gamma.shape[:-2]
-    lam, vec = _eigh_inline(gamma.reshape(-1, m, m))
-    lam, vec = lam.reshape(*batch, m), vec.reshape(*batch, m, m)
-    a = vec * jnp.sqrt(jnp.clip(lam, 0.0, None))[..., None, :]
-    return a / jnp.maximum(_norm(a)[..., None], 1e-12)
+    gamma = gamma + loading * jnp.eye(m, dtype=gamma.dtype)
+    chol = jnp.zeros_like(gamma)
+    for j in range(m):
+        row = chol[:, j, :j]
+        d = jnp.sqrt(jnp.maximum(gamma[:, j, j] - jnp.sum(row * row, axis=-1), 1e-8))
+        chol = chol.at[:, j, j].set(d)
+        if j + 1 < m:
+            below = gamma[:, j + 1 :, j] - jnp.einsum("kij,kj->ki", chol[:, j + 1 :, :j], row)
+            chol = chol.at[:, j + 1 :, j].set(below / d[:, None])
+    return chol / jnp.maximum(jnp.sqrt(jnp.sum(chol * chol, axis=-1, keepdims=True)), 1e-12)
 
 
 def _diffuse_mix(z, mics, freqs, c, dim, chunk: int = _DIFFUSE_CHUNK):
     """Colour independent spectra ``z (..., M, F)`` with the diffuse coherence.
 
-    The geometry enters through ``stop_gradient(mics)``: eigendecomposition
-    gradients are unstable at degenerate eigenvalues, so design gradients flow
-    through the source (and directional-noise) delays, not the coherence.
+    The geometry enters through ``stop_gradient(mics)`` (:func:`diffuse_mixing`):
+    factorisation gradients are unstable at degenerate coherence matrices, so design
+    gradients flow through the source (and directional-noise) delays, not the
+    coherence.
     """
-    mics = jax.lax.stop_gradient(mics)
     n_bins = z.shape[-1]
 
     def mix(zc, fc):
-        a = _mixing(diffuse_coherence(mics, fc, dim=dim, c=c))  # (C, M, M) real
+        a = diffuse_mixing(mics, fc, dim=dim, c=c)  # (C, M, M) real
         return jnp.einsum("fmj,...jf->...mf", a.astype(zc.dtype), zc)
 
     if n_bins <= chunk:

@@ -60,8 +60,9 @@ import numpy as np
 
 from vinejax import grids as _grids
 from vinejax import peaks as _peaks
+from vinejax import simulate as _sim
 from vinejax import srp as _srp
-from vinejax.simulate import diffuse_coherence, propagation
+from vinejax.simulate import propagation
 
 from .scenarios import ScenarioSet, ScenarioSpec
 
@@ -439,28 +440,12 @@ def room_transfer(
 def diffuse_mixing(mics: jax.Array, freqs: jax.Array, *, dim: int = 3, c: float = 343.0):
     """``(K, M, M)`` real factor ``A`` with ``A A^T = Gamma(f_k)`` (unit row norms).
 
-    A Cholesky factor of the diffuse coherence with diagonal loading ``1e-4``, rows
-    renormalised to unit norm, so ``A z`` (``z`` white) has exactly the simulator's
-    noise distribution up to that loading (the simulator uses an eigen-factor: another
-    square root of the same matrix, hence the same distribution). The factorisation is
-    written out in ``jnp`` ops (M is small) instead of a LAPACK call: jaxlib 0.10's
-    batched CPU ``eigh`` parallelises over the batch on XLA's thread pool and
-    deadlocked when two of them ran at once in the design step (near and far terms)
-    on a 2-core machine. No gradient flows through it.
+    :func:`vinejax.simulate.diffuse_mixing` -- the simulator's own factor -- with
+    diagonal loading ``1e-4`` (the objective's training draws were made with it;
+    the simulator uses ``1e-6``), so ``A z`` has the simulator's noise distribution
+    up to that loading. No gradient flows through it.
     """
-    mics = jax.lax.stop_gradient(jnp.asarray(mics, jnp.float32))
-    gamma = diffuse_coherence(mics, freqs, dim=dim, c=c)
-    m = gamma.shape[-1]
-    gamma = gamma + 1e-4 * jnp.eye(m, dtype=gamma.dtype)
-    chol = jnp.zeros_like(gamma)
-    for j in range(m):
-        row = chol[:, j, :j]
-        d = jnp.sqrt(jnp.maximum(gamma[:, j, j] - jnp.sum(row * row, axis=-1), 1e-8))
-        chol = chol.at[:, j, j].set(d)
-        if j + 1 < m:
-            below = gamma[:, j + 1 :, j] - jnp.einsum("kij,kj->ki", chol[:, j + 1 :, :j], row)
-            chol = chol.at[:, j + 1 :, j].set(below / d[:, None])
-    return chol / jnp.maximum(jnp.sqrt(jnp.sum(chol * chol, axis=-1, keepdims=True)), 1e-12)
+    return _sim.diffuse_mixing(mics, freqs, dim=dim, c=c, loading=1e-4)
 
 
 def _cgauss(key, shape, var):
