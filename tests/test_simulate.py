@@ -352,7 +352,7 @@ def test_grad_wrt_mics_and_source_matches_finite_differences():
 
 
 def test_grad_finite_with_all_noise_components_under_jit():
-    """Diffuse coherence is stop-gradient'ed: no NaN from eigh, even for coincident mics."""
+    """Diffuse coherence is stop-gradient'ed: no NaN from its factor, even for coincident mics."""
     mics = jnp.asarray(np.vstack([MICS2, MICS2[:1]]), jnp.float32)  # duplicate mic
 
     @jax.jit

@@ -34,10 +34,10 @@ on several hosts (see ``docs/scaling.md``). ``vinejax.design.evaluate(...,
 mesh=...)`` calls :func:`evaluate_arrays` here.
 
 On XLA:CPU with forced host devices, jaxlib 0.10's batched LAPACK kernels
-(``eigh`` of the diffuse-noise synthesis) used to deadlock the sharded program:
+(the ``eigh`` the diffuse-noise synthesis used) deadlocked the sharded program:
 each blocks an intra-op pool thread waiting for sub-tasks queued on the same
-pool. :mod:`vinejax.simulate` keeps its ``eigh`` batches below jaxlib's
-parallel threshold (``docs/scaling.md``, "Known limits").
+pool. :mod:`vinejax.simulate` now factors the noise coherence with jnp ops and
+calls no LAPACK kernel (``docs/scaling.md``, "Known limits").
 """
 
 from __future__ import annotations
