@@ -416,9 +416,8 @@ def reevaluate_study(study: Study, out_dir: str | Path, *, log=print) -> dict[st
     ``evaluation.json`` / ``evaluation.md``; in ``summary.json`` the held-out keys
     (``per_geometry``, ``targets``, ``paired``, ``held_out``, ``evaluation_s``,
     ``skipped_presets``) are replaced, ``reevaluated`` is set and the optimisation
-    record is kept. Use it
-    after a change to the evaluator, or to add statistics to an existing result
-    without re-running the optimisation.
+    record is kept. Use it after a change to the evaluator, or to add statistics to
+    an existing result without re-running the optimisation.
 
     Raises:
       ValueError: if the folder lacks ``best_path.json`` / ``summary.json`` or they
