@@ -225,6 +225,12 @@ def _ordered(arr: _geo.VineArray) -> np.ndarray:
     return pos - pos.mean(axis=0)
 
 
+def _preset_positions(name: str, ps: PathSpec) -> np.ndarray:
+    """:func:`_ordered` of preset ``name`` at the design's microphone count, spacing and
+    placement (raises ValueError if the preset cannot be built that way)."""
+    return _ordered(_geo.preset(name, n_mics=ps.n_mics, spacing=ps.spacing, placement=ps.placement))
+
+
 def _saved_positions(d: dict[str, Any]) -> np.ndarray:
     """:func:`_ordered` of an array as ``best_path.json`` stores it (positions to 1 um).
 
@@ -274,11 +280,7 @@ def run_study(
     train = draw_scenarios(spec, m, study.seed)
     far_ref_mics = None
     if study.objective.far_limit_weight > 0:
-        far_ref_mics = _ordered(
-            _geo.preset(
-                study.select_far_reference, n_mics=m, spacing=ps.spacing, placement=ps.placement
-            )
-        )
+        far_ref_mics = _preset_positions(study.select_far_reference, ps)
     obj = make_objective(train, spec, study.objective, far_reference=far_ref_mics)
     log(
         f"[{study.name}] {len(inits)} starts, {spec.n_near} near + {spec.n_far} far scenarios/step"
@@ -321,9 +323,7 @@ def run_study(
     val_geos = {n: np.asarray(params_to_mics(cand[n], ps)) for n in names}
     far_ref = study.select_far_reference
     if far_ref is not None:
-        val_geos[f"ref:{far_ref}"] = _ordered(
-            _geo.preset(far_ref, n_mics=m, spacing=ps.spacing, placement=ps.placement)
-        )
+        val_geos[f"ref:{far_ref}"] = _preset_positions(far_ref, ps)
     val_res = evaluate(val_geos, val, val_spec, study.evaluation)
     w_val = _stage_weights(study, val_res.stages)
     metric = _weighted_metric(val_res, w_val, study.objective)[: len(names)]
@@ -414,8 +414,8 @@ def reevaluate_study(study: Study, out_dir: str | Path, *, log=print) -> dict[st
     Reads ``out_dir/best_path.json`` (written by :func:`run_study`), evaluates it and
     the presets on the held-out draw with the current code, and rewrites
     ``evaluation.json`` / ``evaluation.md``; in ``summary.json`` the held-out keys
-    (``per_geometry``, ``targets``, ``paired``, ``held_out``, ``evaluation_s``,
-    ``skipped_presets``) are replaced, ``reevaluated`` is set and the optimisation
+    (``stage_weights``, ``per_geometry``, ``targets``, ``paired``, ``held_out``,
+    ``evaluation_s``, ``skipped_presets``) are replaced, ``reevaluated`` is set and the optimisation
     record is kept. Use it after a change to the evaluator, or to add statistics to
     an existing result without re-running the optimisation.
 
@@ -446,7 +446,6 @@ def reevaluate_study(study: Study, out_dir: str | Path, *, log=print) -> dict[st
     w = _stage_weights(study, ev.stages)
     summary = dict(old)
     summary.update(_evaluation_summary(study, ev, w))
-    summary["stage_weights"] = dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True))
     summary["evaluation_s"] = t_eval
     summary["skipped_presets"] = skipped
     summary["reevaluated"] = True  # the held-out keys are newer than the optimisation record
@@ -466,14 +465,12 @@ def _held_out(study: Study, optimized: np.ndarray, log):
     skipped = {}
     for name in study.presets:
         try:
-            arr = _geo.preset(name, n_mics=m, spacing=ps.spacing, placement=ps.placement)
+            geos[name] = _preset_positions(name, ps)
         except ValueError as exc:  # e.g. 7 mics at 0.30 m do not fit on the 0.33 m circle
             if name in PAPER_PRESETS:
                 raise
             skipped[name] = str(exc)
             log(f"[{study.name}] preset {name!r} skipped: {exc}")
-            continue
-        geos[name] = _ordered(arr)
     t0 = time.perf_counter()
     ev = evaluate(geos, held, ev_spec, study.evaluation)
     return ev, held, ev_spec, skipped, time.perf_counter() - t0
@@ -486,7 +483,6 @@ def _summarize(study, ev, w, res, pick, checks, t_opt, t_eval, t_total) -> dict[
         "picked_start": pick,
         "steps_run": res.steps_run,
         "stopped_early": res.stopped_early,
-        "stage_weights": dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True)),
         "optimization_s": t_opt,
         "evaluation_s": t_eval,
         "total_s": t_total,
@@ -572,6 +568,7 @@ def _evaluation_summary(study, ev, w) -> dict[str, Any]:
                 per["optimized"]["far_mean_full_deg"] <= per[circ]["far_mean_full_deg"]
             )
     return {
+        "stage_weights": dict(zip([int(s) for s in ev.stages], w.tolist(), strict=True)),
         "per_geometry": per,
         "targets": targets,
         "paired": _paired(study, ev, w),
