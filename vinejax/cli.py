@@ -105,6 +105,22 @@ def prefer_fast_compilation() -> bool:
     return True
 
 
+def _one_line_warnings(command: str) -> None:
+    """Show the library's own warnings as ``vinejax CMD: warning: ...`` (no source line)."""
+    import warnings
+
+    default = getattr(warnings.showwarning, "_vinejax_default", warnings.showwarning)
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if category.__module__.startswith("vinejax"):
+            print(f"vinejax {command}: warning: {message}", file=file or sys.stderr)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    show._vinejax_default = default  # a second main() in one process does not stack
+    warnings.showwarning = show
+
+
 def main(argv: list[str] | None = None) -> int:
     _persistent_compilation_cache()
     parser = build_parser()
@@ -112,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    _one_line_warnings(args.command)
     try:
         return int(args._run(args) or 0)
     except CommandError as exc:

@@ -23,7 +23,26 @@ __all__ = [
     "elevation_of",
     "grid_resolution",
     "lattice_axes",
+    "MAX_GRID_POINTS",
+    "MAX_EXHAUSTIVE_POINTS",
+    "cartesian_count",
+    "check_grid_size",
 ]
+
+#: largest grid any constructor here materializes (20 M points = 240 MB in 3D float32);
+#: beyond it the candidates alone outgrow a laptop, and no search finishes in minutes.
+MAX_GRID_POINTS = 20_000_000
+
+#: largest grid an exhaustive search takes (a command refuses more): 1 M points x 10
+#: pairs is ~1.1 GB of lag tables and maps and ~25 ms a frame on one core; the
+#: coarse-to-fine search visits a few thousand of them instead.
+MAX_EXHAUSTIVE_POINTS = 1_000_000
+
+#: measured cost of the fast exhaustive search on one core (``benchmarks/bench_srp.py``:
+#: 85 us a frame for 3600 points and 10 pairs), seconds per point and pair
+_SECONDS_PER_POINT_PAIR = 85e-6 / (3600 * 10)
+#: frames mapped per batch by :func:`vinejax.localize` (its ``batch=256``)
+_BATCH = 256
 
 
 def _as_extent(extent: float | Sequence[float], dim: int, name: str = "extent") -> np.ndarray:
@@ -40,6 +59,13 @@ def _cartesian(extent, resolution: float, center, dim: int) -> np.ndarray:
     ctr = np.zeros(dim) if center is None else np.asarray(center, dtype=np.float64)
     if ctr.shape != (dim,) or not np.all(np.isfinite(ctr)):
         raise ValueError(f"center must be {dim} finite coordinates, got {center!r}")
+    n_points = cartesian_count(ext, resolution, dim)
+    if n_points > MAX_GRID_POINTS:
+        raise ValueError(
+            f"a {' x '.join(f'{e:g}' for e in ext)} m grid at {resolution:g} m has"
+            f" {n_points:,} points, more than the {MAX_GRID_POINTS:,} that fit in memory and"
+            " time: use a coarser resolution or a smaller extent"
+        )
     counts = np.maximum(1, np.round(ext / resolution).astype(int))
     axes = [
         ctr[d] + (np.arange(counts[d]) - (counts[d] - 1) / 2.0) * resolution for d in range(dim)
@@ -117,6 +143,8 @@ def sphere_grid(n: int = 2000, *, hemisphere: bool = False) -> np.ndarray:
     """
     if int(n) != n or n < 2:
         raise ValueError(f"n must be an integer >= 2, got {n!r}")
+    if n > MAX_GRID_POINTS:
+        raise ValueError(f"n must be at most {MAX_GRID_POINTS:,} directions, got {n:,}")
     n = int(n)
     i = np.arange(n) + 0.5
     z = 1.0 - 2.0 * i / n
@@ -201,3 +229,46 @@ def grid_resolution(grid) -> float:
 
     d, _ = cKDTree(g).query(g, k=2)
     return float(np.median(d[:, 1]))
+
+
+def cartesian_count(extent: float | Sequence[float], resolution: float, dim: int) -> int:
+    """Number of cells :func:`near_grid_2d` / :func:`near_grid_3d` would build (no allocation).
+
+    Args:
+      extent: side length(s) in metres, scalar or ``(dim,)``.
+      resolution: cell size in metres.
+      dim: 2 or 3.
+    """
+    ext = _as_extent(extent, dim)
+    if not np.isfinite(resolution) or resolution <= 0:
+        raise ValueError(f"resolution must be a positive number of metres, got {resolution!r}")
+    counts = np.maximum(1.0, np.round(ext / float(resolution)))
+    return int(min(np.prod(counts), 2**62))
+
+
+def check_grid_size(n_points: int, n_mics: int, *, search: str = "exhaustive") -> None:
+    """Refuse a grid that an exhaustive search (or any search) cannot finish, with the fix.
+
+    Args:
+      n_points: number of candidates ``G``.
+      n_mics: number of microphones ``M`` (the cost scales with ``M (M - 1) / 2`` pairs).
+      search: "exhaustive" (limit :data:`MAX_EXHAUSTIVE_POINTS`) or "coarse-to-fine"
+        (limit :data:`MAX_GRID_POINTS`).
+
+    Raises:
+      ValueError: naming the size, the estimated memory and time per frame, and what
+        to change.
+    """
+    limit = MAX_EXHAUSTIVE_POINTS if search == "exhaustive" else MAX_GRID_POINTS
+    if n_points <= limit:
+        return
+    pairs = max(1, n_mics * (n_mics - 1) // 2)
+    gb = n_points * (8 * pairs + 4 * _BATCH) / 1e9
+    ms = n_points * pairs * _SECONDS_PER_POINT_PAIR * 1e3
+    fix = "use a coarser resolution or a smaller extent"
+    if search == "exhaustive":
+        fix += ", or the coarse-to-fine search (--search coarse-to-fine)"
+    raise ValueError(
+        f"the grid has {n_points:,} points (limit {limit:,} for the {search} search): about"
+        f" {gb:.3g} GB and {ms:.3g} ms a frame on one core; {fix}"
+    )

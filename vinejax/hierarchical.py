@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vinejax import arraycheck as _arraycheck
 from vinejax import grids
 from vinejax import peaks as _peaks
 from vinejax import srp as _srp
@@ -123,6 +124,12 @@ class Lattice(NamedTuple):
     @property
     def size(self) -> int:
         return int(np.prod(self.counts))
+
+    def corners(self) -> np.ndarray:
+        """The ``2**D`` corner cells, ``(2**D, D)`` float64 (metres): the lattice's hull."""
+        last = np.asarray(self.counts) - 1
+        pick = np.array(np.meshgrid(*[[0, 1]] * self.dim, indexing="ij")).reshape(self.dim, -1)
+        return np.asarray(self.origin) + self.resolution * (pick.T * last)
 
     def points(self) -> np.ndarray:
         """Materialise the lattice: ``(G, D)`` float32 (only sensible for small lattices)."""
@@ -649,6 +656,12 @@ def make_hierarchical_localizer(
     if not np.all(np.isfinite(mics_np)):
         raise ValueError("mics contains NaN or inf")
     dim = mics_np.shape[1]
+    # zero aperture / coincident microphones refused; mirror ambiguity warned once (an
+    # implicit Lattice is checked by its corners, which span the same sides)
+    if isinstance(grid, Lattice):
+        _arraycheck.check_array(mics_np, grid.corners(), field, resolution=grid.resolution)
+    else:
+        _arraycheck.check_array(mics_np, grid, field)
     _check_fs(fs)
     if field not in _srp.FIELDS:
         raise ValueError(f"field must be 'near' or 'far', got {field!r}")

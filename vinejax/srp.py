@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vinejax import arraycheck as _arraycheck
 from vinejax import peaks as _peaks
 
 __all__ = [
@@ -229,6 +230,8 @@ def _check_geometry(mics, grid, field: str, *, num_channels: int | None = None) 
     for name, arr in (("mics", mics), ("grid", grid)):
         if _is_concrete(arr) and not bool(np.all(np.isfinite(np.asarray(arr)))):
             raise ValueError(f"{name} contains NaN or inf")
+    if _is_concrete(mics):
+        _arraycheck.check_mics(np.asarray(mics))  # zero aperture, coincident microphones
 
 
 def _check_frames(frames) -> None:
@@ -892,6 +895,7 @@ def make_localizer(
     grid = jnp.asarray(grid, dtype=jnp.float32)
     _check_fs(fs)
     _check_geometry(mics, grid, field)
+    _arraycheck.check_array(np.asarray(mics), np.asarray(grid), field)  # warns once if limited
     if method not in METHODS:
         raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
     if int(frame_len) != frame_len or frame_len < 4:

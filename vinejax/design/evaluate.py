@@ -39,6 +39,7 @@ import numpy as np
 from vinejax import grids as _grids
 from vinejax import peaks as _peaks
 from vinejax import srp as _srp
+from vinejax.arraycheck import check_mics
 from vinejax.simulate import simulate_spectra
 
 from .objective import stage_setup
@@ -202,6 +203,8 @@ def as_mics_batch(geometries: Any) -> tuple[np.ndarray, list[str]]:
     batch = np.stack(mics)
     if not np.all(np.isfinite(batch)):
         raise ValueError("geometries contain NaN or inf")
+    for name, m in zip(names, batch, strict=True):  # zero aperture, coincident microphones
+        check_mics(m, name=f"geometry {name!r}")
     batch = batch - batch.mean(axis=1, keepdims=True)
     return batch.astype(np.float32), [str(n) for n in names]
 
