@@ -71,7 +71,9 @@ def float_range(
         low_bad = lo is not None and (value <= lo if lo_open else value < lo)
         if low_bad or (hi is not None and value > hi):
             left = "(" if lo_open else "["
-            rng = f"{left}{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]"
+            low = "-inf" if lo is None else f"{lo:g}"
+            high = "inf" if hi is None else f"{hi:g}"
+            rng = f"{left}{low}, {high}]"
             raise argparse.ArgumentTypeError(f"must be a number in {rng}, got {text}")
         return value
 
