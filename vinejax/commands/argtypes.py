@@ -114,9 +114,9 @@ def check_writable(path: str, flag: str, *, directory: bool = False) -> None:
         raise CommandError(f"{flag} {path} exists and is a file; give a folder (new or existing)")
     if not directory and os.path.isdir(path):
         raise CommandError(f"{flag} {path} is a folder; give a file name")
-    parent = os.path.abspath(path if directory and os.path.isdir(path) else os.path.dirname(
-        os.path.abspath(path)
-    ))
+    parent = os.path.abspath(
+        path if directory and os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
+    )
     while not os.path.exists(parent):
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent):
