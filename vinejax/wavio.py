@@ -5,8 +5,10 @@ tenth of what ``vinejax localize`` may spend on a whole recording. This reader
 handles the encodings recorders write — PCM 8/16/24/32-bit and IEEE float
 32/64-bit, plain or WAVE_FORMAT_EXTENSIBLE — and tolerates a truncated file
 (a recorder killed mid-write): the data size is the smaller of the header's and
-what the file holds, rounded down to whole frames. Anything else raises
-:class:`UnsupportedWav` so callers can fall back to SciPy.
+what the file holds, rounded down to whole frames, and :func:`read_wav_info`
+says how many frames the header promised, so a caller can report what is
+missing. Anything else raises :class:`UnsupportedWav` so callers can fall back
+to SciPy.
 """
 
 from __future__ import annotations
@@ -14,14 +16,26 @@ from __future__ import annotations
 import os
 import struct
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["PCM", "FLOAT", "UnsupportedWav", "read_wav", "wav_to_float"]
+__all__ = [
+    "PCM",
+    "FLOAT",
+    "UnsupportedWav",
+    "TruncatedWavWarning",
+    "WavData",
+    "read_wav",
+    "read_wav_info",
+    "wav_to_float",
+]
 
 #: WAV format tags
 PCM, FLOAT = 1, 3
 _EXTENSIBLE = 0xFFFE
+#: data-chunk sizes that streaming writers leave when they never learn the size
+_UNKNOWN_SIZES = (0, 0xFFFFFFFF)
 
 _DTYPES = {
     (PCM, 8): "u1",
@@ -36,8 +50,34 @@ class UnsupportedWav(ValueError):
     """A RIFF/WAVE file whose encoding this reader does not decode (SciPy may)."""
 
 
+class TruncatedWavWarning(UserWarning):
+    """A WAV file holds fewer samples than its header says (e.g. a copy cut short)."""
+
+
+class WavData(NamedTuple):
+    """What :func:`read_wav_info` read.
+
+    Attributes:
+      samples: ``(T, M)`` in the file's type (see :func:`read_wav`).
+      fs: sample rate (Hz).
+      format_tag: :data:`PCM` or :data:`FLOAT` (the sub-format of an extensible file).
+      bits: bits per sample.
+      declared_frames: frames the data chunk's header promises, or None when the
+        size field is a streaming placeholder (0 or 0xFFFFFFFF).
+      missing_frames: ``declared_frames - T`` when the file is shorter than its
+        header (a trailing partial frame counts as missing), else 0.
+    """
+
+    samples: np.ndarray
+    fs: int
+    format_tag: int
+    bits: int
+    declared_frames: int | None
+    missing_frames: int
+
+
 def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int, int, int]:
-    """Read a WAV file.
+    """Read a WAV file (:func:`read_wav_info` also says whether it is truncated).
 
     Args:
       path: file path.
@@ -51,6 +91,14 @@ def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int, int, int]:
       FileNotFoundError: no such file.
       UnsupportedWav: a WAVE file in an encoding not listed above.
       ValueError: not a RIFF/WAVE file, or no fmt/data chunk.
+    """
+    return read_wav_info(path)[:4]
+
+
+def read_wav_info(path: str | os.PathLike) -> WavData:
+    """Read a WAV file and how many frames its header promised (see :class:`WavData`).
+
+    Raises the same errors as :func:`read_wav`.
     """
     data = Path(path).read_bytes()
     if len(data) < 12 or data[:4] != b"RIFF" or data[8:12] != b"WAVE":
@@ -69,7 +117,11 @@ def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int, int, int]:
         elif cid == b"data":
             if fmt is None:
                 raise ValueError(f"{path}: data chunk before fmt chunk")
-            return (*_decode(path, data, body, size, *fmt), fmt[0], fmt[4])
+            samples, fs = _decode(path, data, body, size, *fmt)
+            align = fmt[3]
+            declared = None if size in _UNKNOWN_SIZES else size // align
+            missing = 0 if declared is None else max(0, declared - samples.shape[0])
+            return WavData(samples, fs, fmt[0], fmt[4], declared, missing)
         pos = body + size + (size & 1)
     raise ValueError(f"{path}: no data chunk")
 
