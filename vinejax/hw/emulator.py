@@ -153,42 +153,79 @@ class FaultSpec:
         "device_drop": "device_drop",
     }
 
+    #: every key :meth:`parse` accepts, with its meaning (the ``--faults`` help lists them)
+    KEYS_HELP = {
+        "drop": "P: a packet is lost on the link",
+        "corrupt": "P: one bit of a packet is flipped (the CRC catches it)",
+        "truncate": "P: a packet is cut short",
+        "garbage": "P: random bytes are sent before a packet",
+        "devdrop": "P (alias device_drop): the device loses a block; the next packet is DISCONT",
+        "disconnect": "T[:D]: unplug at device time T s for D s (default 1); repeatable",
+        "reboot": "an unplug also restarts the device clock and seq (power loss)",
+        "seed": "N: seed of the fault generator (an integer >= 0)",
+    }
+
     @classmethod
     def parse(cls, text: str) -> FaultSpec:
         """Parse ``"drop=0.01,corrupt=0.001,devdrop=0.001,disconnect=5:1,reboot,seed=3"``.
 
-        Keys: drop, corrupt, truncate, garbage, devdrop (probabilities in [0, 1]),
-        disconnect=T[:D] (repeatable; D defaults to 1 s), reboot, seed=N.
+        Keys (see :attr:`KEYS_HELP`): drop, corrupt, truncate, garbage, devdrop
+        (probabilities in [0, 1]), disconnect=T[:D] (repeatable; T >= 0, D > 0 seconds,
+        D defaults to 1 s), reboot (no value), seed=N (N >= 0). A key given twice (other
+        than disconnect) is refused rather than letting the last one win.
         """
+        import math
+
         spec = cls()
+        seen: set[str] = set()
+        keys = ", ".join(cls.KEYS_HELP)
         for item in filter(None, (s.strip() for s in text.split(","))):
-            key, _, val = item.partition("=")
+            key, eq, val = item.partition("=")
             key = key.strip().lower()
-            try:
-                if key in cls._KEYS:
+            val = val.strip()
+            if key not in cls._KEYS and key not in ("disconnect", "reboot", "seed"):
+                raise ValueError(f"faults: unknown key {key!r} in {text!r}; use {keys}")
+            canon = cls._KEYS.get(key, key)
+            if canon in seen and canon != "disconnect":
+                raise ValueError(f"faults: {key!r} is given twice in {text!r}; give it once")
+            seen.add(canon)
+            if key in cls._KEYS:
+                try:
                     p = float(val)
-                    if not 0.0 <= p <= 1.0:
-                        raise ValueError
-                    setattr(spec, cls._KEYS[key], p)
-                elif key == "disconnect":
-                    t, _, d = val.partition(":")
-                    spec.disconnect.append((float(t), float(d) if d else 1.0))
-                elif key == "reboot":
-                    spec.reboot = True
-                elif key == "seed":
-                    spec.seed = int(val)
-                else:
-                    raise KeyError(key)
-            except KeyError:
-                raise ValueError(
-                    f"faults: unknown key {key!r} in {text!r}; use drop, corrupt, truncate, "
-                    "garbage, devdrop (probabilities), disconnect=T[:D], reboot, seed=N"
-                ) from None
-            except ValueError:
-                raise ValueError(
-                    f"faults: bad value in {item!r}; probabilities are numbers in [0, 1], "
-                    "disconnect is T[:D] in seconds, seed an integer"
-                ) from None
+                except ValueError:
+                    p = math.nan
+                if not 0.0 <= p <= 1.0:
+                    raise ValueError(
+                        f"faults: {key} takes a probability in [0, 1] (probabilities are per "
+                        "packet), "
+                        f"got {val!r} in {item!r}"
+                    )
+                setattr(spec, canon, p)
+            elif key == "disconnect":
+                t_txt, _, d_txt = val.partition(":")
+                try:
+                    t = float(t_txt)
+                    d = float(d_txt) if d_txt else 1.0
+                except ValueError:
+                    t = d = math.nan
+                if not (math.isfinite(t) and t >= 0 and math.isfinite(d) and d > 0):
+                    raise ValueError(
+                        f"faults: disconnect is T[:D] with T >= 0 and D > 0 seconds (e.g. "
+                        f"disconnect=5:1), got {item!r}"
+                    )
+                spec.disconnect.append((t, d))
+            elif key == "reboot":
+                if eq:
+                    raise ValueError(f"faults: reboot takes no value, got {item!r}")
+                spec.reboot = True
+            else:  # seed
+                try:
+                    seed = int(val)
+                except ValueError:
+                    seed = -1
+                if seed < 0:
+                    raise ValueError(f"faults: seed must be an integer >= 0, got {item!r}")
+                spec.seed = seed
         return spec
 
 

@@ -14,8 +14,13 @@ rewritten atomically (temporary file + ``os.replace``) after the WAV.
 
 Gaps are not zero-filled: the WAV holds exactly the samples received, and
 ``segments`` maps WAV positions to device sample indices (a gap is where two
-segments meet). Float values read back (:func:`read_recording`) equal the
-protocol's conversion exactly: int16 / 2**15, int32 / 2**31.
+segments meet). What is missing at the end is not a gap between segments; it is
+stated in ``end_loss`` (the device vanished and did not come back, or stopped
+sending) and, for a recording asked to last ``duration_s``, ``requested_samples``
+versus ``covered_samples`` (device samples spanned: WAV frames plus gaps).
+
+Float values read back (:func:`read_recording`) equal the protocol's
+conversion exactly: int16 / 2**15, int32 / 2**31.
 """
 
 from __future__ import annotations
@@ -170,6 +175,11 @@ class Recorder:
         flush_interval: seconds between flushes (bounds what a crash can lose).
         metadata: extra JSON-able fields for the sidecar.
         fsync: also fsync at each flush (survives power loss, costs latency).
+        overwrite: replace a recording already in ``out_dir``.
+        duration_s: record exactly ``round(duration_s * fs)`` device samples from the
+            first AUDIO packet (the last packet is cut to fit); :attr:`full` turns True
+            then and later packets are ignored. Gaps count towards the duration (they are
+            device time), so WAV frames + missing samples = the requested samples.
 
     The stream format (rate, channels, sample format) is taken from the first
     AUDIO packet; a later change raises ``ValueError``.
@@ -185,16 +195,25 @@ class Recorder:
         metadata: dict | None = None,
         fsync: bool = False,
         overwrite: bool = False,
+        duration_s: float | None = None,
     ) -> None:
-        if flush_interval <= 0:
+        if not flush_interval > 0:
             raise ValueError(f"flush_interval must be > 0 seconds, got {flush_interval}")
+        if duration_s is not None and not (np.isfinite(duration_s) and duration_s > 0):
+            raise ValueError(f"duration_s must be a finite number > 0 seconds, got {duration_s}")
         self.dir = Path(out_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         if (self.dir / SIDECAR_NAME).exists() and not overwrite:
             raise FileExistsError(
-                f"{self.dir} already holds a recording ({SIDECAR_NAME}); choose another --out "
-                "directory or pass overwrite=True"
+                f"{self.dir} already holds a recording ({SIDECAR_NAME}); choose another "
+                "directory or pass overwrite=True (`vinejax record --overwrite`)"
             )
+        if overwrite:  # an old WAV would outlive a new recording that gets no audio
+            (self.dir / WAV_NAME).unlink(missing_ok=True)
+        self.duration_s = None if duration_s is None else float(duration_s)
+        self.target: int | None = None  # samples, known from the first AUDIO packet
+        self._gap_samples = 0
+        self._lost: dict | None = None  # link lost and no audio since
         self.flush_interval = float(flush_interval)
         self.fsync = fsync
         self.wav: WavWriter | None = None
@@ -204,6 +223,7 @@ class Recorder:
         self._pending_reason: str | None = None
         self._last_flush = time.monotonic()
         self._t0_mono = time.monotonic()
+        self._closed = False
         t0 = time.time()
         mics_list = None if mics is None else np.asarray(mics, dtype=float).tolist()
         self.meta: dict = {
@@ -225,6 +245,10 @@ class Recorder:
             "gaps": [],
             "eversion_events": [],
             "link_events": [],
+            "end_loss": None,
+            "requested_duration_s": self.duration_s,
+            "requested_samples": None,
+            "covered_samples": 0,
             "device_info": {},
             "parser_stats": {},
             "reader_stats": {},
@@ -238,6 +262,18 @@ class Recorder:
         """Samples per channel written so far."""
         return 0 if self.wav is None else self.wav.frames_written
 
+    @property
+    def covered(self) -> int:
+        """Device samples spanned since the first AUDIO packet: frames plus gap samples."""
+        return self.frames + self._gap_samples
+
+    @property
+    def full(self) -> bool:
+        """Whether the requested ``duration_s`` is complete (always False without one)."""
+        return self.target is not None and (
+            self.covered >= self.target or self.meta["end_loss"] is not None
+        )
+
     def elapsed(self) -> float:
         """Host seconds since the recorder was created."""
         return time.monotonic() - self._t0_mono
@@ -249,7 +285,7 @@ class Recorder:
             if info:
                 self.meta["device_info"] = info
             return
-        if not pkt.is_audio:
+        if not pkt.is_audio or self.full:
             return
         key = (pkt.sample_rate, pkt.n_channels, pkt.sample_format)
         if self.wav is None:
@@ -260,11 +296,19 @@ class Recorder:
                 "record each configuration into its own directory"
             )
         host_t = (pkt.host_time or time.monotonic()) - self._t0_mono
+        self._lost = None
+        n = pkt.n_samples
         if self._next_index is None or pkt.sample_index != self._next_index:
-            self._new_segment(pkt, host_t)
+            if self._new_segment(pkt, host_t):
+                self.flush()
+                return  # the gap ran past the requested duration
         assert self.wav is not None
-        self.wav.write(raw_to_wav(pkt.raw(), pkt.sample_format))
-        self.meta["segments"][-1]["n"] += pkt.n_samples
+        if self.target is not None:
+            n = min(n, self.target - self.covered)
+        raw = pkt.raw()
+        self.wav.write(raw_to_wav(raw if n == pkt.n_samples else raw[:n], pkt.sample_format))
+        self.meta["segments"][-1]["n"] += n
+        self.meta["covered_samples"] = self.covered
         self._next_index = pkt.end_index
         self._last_host_time = host_t
         if time.monotonic() - self._last_flush >= self.flush_interval:
@@ -282,6 +326,19 @@ class Recorder:
         )
         if kind in ("disconnected", "reconnected"):
             self._pending_reason = "disconnect"
+        if kind == "disconnected" and self._lost is None:
+            self._lost = {"reason": "disconnect", "time_s": round(self.elapsed(), 6)}
+
+    def note_end_loss(self, reason: str, detail: str = "") -> None:
+        """State that the stream ended early: ``reason`` e.g. "stalled" (no audio arrives).
+
+        :meth:`close` writes it to ``end_loss`` with what is missing; a disconnect the
+        device never came back from is noted by :meth:`note_link_event` already.
+        """
+        if self._lost is None:
+            self._lost = {"reason": reason, "time_s": round(self.elapsed(), 6)}
+        if detail:
+            self._lost["detail"] = detail
 
     def mark_eversion(self, mic: int, time_s: float | None = None) -> dict:
         """Microphone ``mic`` (channel index) cleared the tail now (or at ``time_s``).
@@ -315,13 +372,44 @@ class Recorder:
         self._write_sidecar()
         self._last_flush = time.monotonic()
 
-    def close(self) -> None:
-        """Final flush; marks the sidecar ``complete``."""
+    def close(self, *, interrupted: bool = False) -> None:
+        """Final flush; marks the sidecar ``complete``.
+
+        What did not arrive by the end is stated in ``end_loss``: a disconnect with no
+        audio after it, a stall noted by :meth:`note_end_loss`, or (``interrupted``, e.g.
+        Ctrl-C) the part of the requested duration not recorded. Its ``missing_samples``
+        is exact against a requested duration and estimated from the host clock otherwise.
+        """
+        if self._closed:
+            return
+        self._closed = True
         if self.wav is not None:
             self.wav.close()
             self.meta["frames"] = self.wav.frames_flushed
+        elapsed = self.elapsed()
+        short = None if self.target is None else self.target - self.covered
+        lost = self._lost
+        if lost is None and short is not None and short > 0:
+            lost = {"reason": "interrupted" if interrupted else "ended", "time_s": elapsed}
+        if lost is not None and self.meta["end_loss"] is None and (short is None or short > 0):
+            fs = self.meta["sample_rate"]
+            if short is not None:
+                missing, estimated = int(short), False
+            elif fs:
+                missing, estimated = max(0, int(round((elapsed - lost["time_s"]) * fs))), True
+            else:
+                missing, estimated = None, True
+            self.meta["end_loss"] = {
+                **lost,
+                "time_s": round(float(lost["time_s"]), 6),
+                "wav_sample": self.frames,
+                "missing_samples": missing,
+                "duration_s": None if missing is None or not fs else round(missing / fs, 6),
+                "estimated": estimated,
+            }
+        self.meta["covered_samples"] = self.covered
         self.meta["complete"] = True
-        self.meta["duration_s"] = round(self.elapsed(), 6)
+        self.meta["duration_s"] = round(elapsed, 6)
         self._write_sidecar()
 
     def __enter__(self) -> Recorder:
@@ -344,6 +432,9 @@ class Recorder:
             wav_format_tag=tag,
             wav_bits=bits,
         )
+        if self.duration_s is not None:
+            self.target = max(1, int(round(self.duration_s * fs)))
+            m["requested_samples"] = self.target
         if m["channel_map"] is None:
             m["channel_map"] = [f"mic{i}" for i in range(nch)]
         if m["mics"] is not None and len(m["mics"]) != nch:
@@ -352,7 +443,8 @@ class Recorder:
                 "pass one position per channel"
             )
 
-    def _new_segment(self, pkt: P.Packet, host_t: float) -> None:
+    def _new_segment(self, pkt: P.Packet, host_t: float) -> bool:
+        """Start a segment at ``pkt`` (recording the gap before it); True: past the target."""
         segs = self.meta["segments"]
         if segs:
             fs = self.meta["sample_rate"]
@@ -371,6 +463,18 @@ class Recorder:
                 reason = "device_drop"
             else:
                 reason = "link_loss"
+            if self.target is not None and self.covered + missing >= self.target:
+                self.meta["end_loss"] = {
+                    "reason": reason,
+                    "time_s": round(host_t, 6),
+                    "wav_sample": self.frames,
+                    "missing_samples": int(self.target - self.covered),
+                    "duration_s": round((self.target - self.covered) / fs, 6),
+                    "estimated": estimated,
+                }
+                self._gap_samples += self.target - self.covered
+                return True
+            self._gap_samples += int(missing)
             self.meta["gaps"].append(
                 {
                     "wav_sample": self.frames,
@@ -392,6 +496,7 @@ class Recorder:
                 "time_s": round(max(0.0, host_t - pkt.n_samples / pkt.sample_rate), 6),
             }
         )
+        return False
 
     def _write_sidecar(self) -> None:
         _atomic_write_json(self.dir / SIDECAR_NAME, self.meta)
@@ -458,46 +563,121 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def parse_eversion_file(path: str | os.PathLike) -> list[tuple[int, float]]:
-    """Read eversion timestamps: one ``mic,time_s`` (or ``mic time_s``) per line.
+def read_eversion_file(path: str | os.PathLike) -> list[tuple[int, int, float]]:
+    """Eversion timestamps with their line numbers: ``(lineno, mic, time_s)`` per event.
 
-    ``mic`` is the channel index (0-based) that cleared the tail, ``time_s`` the
-    host seconds since the recording started. Blank lines, ``#`` comments and a
-    header line (non-numeric) are skipped.
+    The format is :func:`parse_eversion_file`'s. Raises ``ValueError`` naming the file and
+    line for anything else: a line that is not two numbers (only the first line may be a
+    non-numeric header), a non-integer or negative channel, a time that is negative, NaN
+    or infinite, a file that is not text, or one that holds no event.
     """
-    out = []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file; expected 'mic,time_s' lines") from None
+    out: list[tuple[int, int, float]] = []
+    first = True
+    for lineno, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
         parts = line.replace(",", " ").replace(";", " ").split()
+        is_header = first and not all(_is_number(t) for t in parts)
+        first = False
+        if is_header:
+            continue
         try:
             if len(parts) != 2:
                 raise ValueError
-            out.append((int(parts[0]), float(parts[1])))
+            mic, t = int(parts[0]), float(parts[1])
         except ValueError:
-            if not out and not all(_is_number(t) for t in parts):
-                continue  # a header line
-
             raise ValueError(
                 f"{path}:{lineno}: expected 'mic,time_s' (channel index, seconds), got {line!r}"
             ) from None
+        if mic < 0:
+            raise ValueError(f"{path}:{lineno}: mic must be a channel index >= 0, got {mic}")
+        if not (np.isfinite(t) and t >= 0):
+            raise ValueError(
+                f"{path}:{lineno}: time_s must be seconds >= 0 since the recording started, "
+                f"got {parts[1]}"
+            )
+        out.append((lineno, mic, t))
+    if not out:
+        raise ValueError(f"{path}: no eversion events; expected 'mic,time_s' lines")
     return out
 
 
-def add_eversion_events(path: str | os.PathLike, events: list[tuple[int, float]]) -> dict:
-    """Add (mic, time_s) eversion events to a recording's sidecar (atomically); returns it."""
+def parse_eversion_file(path: str | os.PathLike) -> list[tuple[int, float]]:
+    """Read eversion timestamps: one ``mic,time_s`` (or ``mic time_s``) per line.
+
+    ``mic`` is the channel index (0-based) that cleared the tail, ``time_s`` the
+    host seconds since the recording started (>= 0). Blank lines, ``#`` comments and a
+    header line (the first line, non-numeric) are skipped; anything else that is not an
+    event is a ``ValueError`` naming the line (see :func:`read_eversion_file`).
+    """
+    return [(mic, t) for _, mic, t in read_eversion_file(path)]
+
+
+def recording_end_s(meta: dict) -> float:
+    """Host seconds from the recording's start to its last sample (the sidecar's clock)."""
+    fs = meta.get("sample_rate") or 0
+    end = float(meta.get("duration_s") or 0.0)
+    for seg in meta.get("segments") or []:
+        if fs:
+            end = max(end, float(seg["time_s"]) + seg["n"] / fs)
+    return end
+
+
+def add_eversion_events(
+    path: str | os.PathLike,
+    events: list[tuple[int, float]],
+    *,
+    replace: bool = False,
+    lines: list[int] | None = None,
+) -> dict:
+    """Add (mic, time_s) eversion events to a recording's sidecar (atomically); returns it.
+
+    Every event is checked before anything is written: ``mic`` a channel of the
+    recording, ``time_s`` finite, >= 0 and not past the recording's end
+    (:func:`recording_end_s`), and each microphone at most once (a microphone clears the
+    tail once) counting the events already in the sidecar, unless ``replace`` (those
+    are dropped first). ``lines`` (one per event) names the file lines in errors.
+    """
     d = Path(path)
-    meta = json.loads((d / SIDECAR_NAME).read_text())
+    side = d / SIDECAR_NAME
+    if not side.exists():
+        raise FileNotFoundError(f"{d} holds no recording ({SIDECAR_NAME} is missing)")
+    try:
+        meta = json.loads(side.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{side} is not valid JSON ({exc}); is it a recording?") from None
+    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
+        raise ValueError(f"{side} is not a {SIDECAR_FORMAT} sidecar")
     n_ch = meta.get("n_channels")
-    for mic, t in events:
+    end = recording_end_s(meta)
+    old = [] if replace else list(meta.get("eversion_events") or [])
+    seen = {int(e["mic"]): f"already in the recording at {e['time_s']} s" for e in old}
+    new = []
+    for k, (mic, t) in enumerate(events):
+        where = f"line {lines[k]}" if lines is not None else f"event {k + 1}"
         if mic < 0 or (n_ch is not None and mic >= n_ch):
-            raise ValueError(f"eversion event mic must be in [0, {n_ch}), got {mic}")
-        meta["eversion_events"].append(
-            {"mic": int(mic), "time_s": float(t), "wav_sample": time_to_wav_sample(meta, float(t))}
-        )
-    meta["eversion_events"].sort(key=lambda e: e["wav_sample"])
-    _atomic_write_json(d / SIDECAR_NAME, meta)
+            raise ValueError(f"{where}: eversion event mic must be in [0, {n_ch}), got {mic}")
+        if not (np.isfinite(t) and t >= 0):
+            raise ValueError(f"{where}: time_s must be seconds >= 0, got {t}")
+        if t > end + 1e-6:
+            raise ValueError(
+                f"{where}: time {t:g} s is past the recording's end ({end:.3f} s); times are "
+                "host seconds since the recording started"
+            )
+        if mic in seen:
+            raise ValueError(
+                f"{where}: mic {mic} has two eversion events ({seen[mic]}); a microphone "
+                "clears the tail once (replace the recording's events with --overwrite)"
+            )
+        seen[mic] = f"{where} at {t:g} s"
+        new.append({"mic": int(mic), "time_s": float(t), "wav_sample": time_to_wav_sample(meta, t)})
+    meta["eversion_events"] = sorted(old + new, key=lambda e: e["wav_sample"])
+    _atomic_write_json(side, meta)
     return meta
 
 
@@ -508,43 +688,91 @@ def record_from_reader(
     seconds: float | None = None,
     stop=None,
     on_packet=None,
-) -> None:
+    on_event=None,
+    lock=None,
+    stall: float = 2.0,
+) -> str:
     """Move packets from a started :class:`~vinejax.hw.serial_reader.SerialReader` into
-    ``recorder`` until ``seconds`` of host time have passed or ``stop`` (a
-    ``threading.Event``) is set. Link events and parser/reader statistics go to
-    the sidecar. ``on_packet(pkt)`` is called for each packet written (e.g. a
-    progress display). The recorder is flushed but not closed.
+    ``recorder`` until one of:
+
+    * ``stop`` (a ``threading.Event``) is set: returns ``"stopped"``;
+    * the recorder is :attr:`~Recorder.full` (its ``duration_s`` of device samples is
+      complete, sample-exact): ``"complete"``;
+    * with a recorder ``duration_s``: that much host time has passed and no audio came
+      for ``stall`` seconds, or twice that plus 10 s passed (a stream far slower than
+      real time): the shortfall is noted (:meth:`Recorder.note_end_loss`), ``"stalled"``;
+    * without one, ``seconds`` of host time have passed: ``"time"``.
+
+    Link events and parser/reader statistics go to the sidecar. ``on_packet(pkt)`` is
+    called for each packet written (e.g. a progress display), ``on_event(event)`` for
+    each link event; ``lock`` (e.g. a ``threading.Lock``) is held while the recorder is
+    touched, for a thread that marks eversions. The recorder is flushed but not closed.
     """
+    import contextlib
+
     from vinejax.hw.serial_reader import ReaderEvent
 
-    t_end = None if seconds is None else time.monotonic() + seconds
+    guard = lock if lock is not None else contextlib.nullcontext()
+    t0 = time.monotonic()
+    limit = recorder.duration_s
+    t_end = None if (seconds is None or limit is not None) else t0 + seconds
+    t_cap = None if limit is None else t0 + 2 * limit + 10.0
+    last_audio = t0
     last_stats = 0.0
+    why = "stopped"
+
+    def handle(item) -> None:
+        nonlocal last_audio
+        with guard:
+            if isinstance(item, ReaderEvent):
+                recorder.note_link_event(item.kind, item.detail)
+            else:
+                recorder.write_packet(item)
+                if item.is_audio:
+                    last_audio = time.monotonic()
+        if isinstance(item, ReaderEvent):
+            if on_event is not None:
+                on_event(item)
+        elif on_packet is not None:
+            on_packet(item)
+
     while True:
         now = time.monotonic()
-        if (stop is not None and stop.is_set()) or (t_end is not None and now >= t_end):
+        if stop is not None and stop.is_set():
+            why = "stopped"
+            break
+        if recorder.full:
+            why = "complete"
+            break
+        if t_end is not None and now >= t_end:
+            why = "time"
+            break
+        late = t_cap is not None and now >= t_cap
+        if limit is not None and ((now - t0 >= limit and now - last_audio >= stall) or late):
+            gone = now - last_audio
+            with guard:
+                recorder.note_end_loss(
+                    "stalled", f"no audio for {gone:.1f} s at {now - t0:.1f} s of {limit:g} s"
+                )
+            why = "stalled"
             break
         wait = 0.1 if t_end is None else max(0.0, min(0.1, t_end - now))
         item = reader.get(timeout=wait)
         if item is None:
             continue
-        if isinstance(item, ReaderEvent):
-            recorder.note_link_event(item.kind, item.detail)
-            continue
-        recorder.write_packet(item)
-        if on_packet is not None:
-            on_packet(item)
+        handle(item)
         if now - last_stats >= recorder.flush_interval:
-            recorder.update_stats(reader.parser.stats.as_dict(), reader.stats.as_dict())
+            with guard:
+                recorder.update_stats(reader.parser.stats.as_dict(), reader.stats.as_dict())
             last_stats = now
-    # drain what already arrived
+    # drain what already arrived (a full recorder ignores the audio)
     while True:
         try:
             item = reader.queue.get_nowait()
         except Exception:
             break
-        if isinstance(item, ReaderEvent):
-            recorder.note_link_event(item.kind, item.detail)
-        else:
-            recorder.write_packet(item)
-    recorder.update_stats(reader.parser.stats.as_dict(), reader.stats.as_dict())
-    recorder.flush()
+        handle(item)
+    with guard:
+        recorder.update_stats(reader.parser.stats.as_dict(), reader.stats.as_dict())
+        recorder.flush()
+    return why
