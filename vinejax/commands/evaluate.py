@@ -51,11 +51,17 @@ class EvaluationWarning(UserWarning):
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", help="recording directory (vinejax record --out)")
     g = p.add_argument_group("ground truth (one of: --mocap, --mics/--source, the sidecar)")
-    g.add_argument("--mocap", metavar="CSV", help="motion-capture export (long or wide layout)")
     g.add_argument(
-        "--mic-markers", help="with --mocap: marker id of each channel, comma separated (required)"
+        "--mocap", metavar="CSV", help="motion-capture export, long or wide layout (default none)"
     )
-    g.add_argument("--source-marker", help="with --mocap: marker id of the source (required)")
+    g.add_argument(
+        "--mic-markers",
+        metavar="IDS",
+        help="with --mocap: marker id of each channel, comma separated (required)",
+    )
+    g.add_argument(
+        "--source-marker", metavar="ID", help="with --mocap: marker id of the source (required)"
+    )
     g.add_argument(
         "--units", choices=MOCAP_UNITS, default=None, help="with --mocap: its units (default mm)"
     )
@@ -94,6 +100,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     s.add_argument(
         "--initial-mics",
+        metavar="CH,CH",
         default="",
         help="channels deployed before the first event, comma separated (default none)",
     )
@@ -152,7 +159,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="exhaustive: every grid point; coarse-to-fine: hierarchical, for large grids"
         " (default exhaustive)",
     )
-    p.add_argument("--out", default=None, help="output directory (default DIR)")
+    p.add_argument("--out", metavar="FOLDER", default=None, help="output directory (default DIR)")
     p.add_argument("--no-plot", action="store_true", help="skip the figure (default: plot)")
 
 
@@ -273,7 +280,8 @@ def _check_meta(meta: dict, side: str, n_channels: int, n_samples: int, need_tim
         for s in clean:
             s["n"] = max(0, min(s["n"], n_samples - s["wav_start"]))
     meta["segments"] = clean
-    evs = meta.get("eversion_events") or []
+    evs = meta.get("eversion_events")
+    evs = [] if evs is None else evs
     if not isinstance(evs, list):
         raise CommandError(f"{side}: 'eversion_events' must be a list, got {type(evs).__name__}")
     for i, ev in enumerate(evs):
@@ -606,7 +614,12 @@ def plan(args, rec) -> dict:
         flag = "--source" if args.source is not None else "the sidecar's source"
         raise CommandError(f"--dims {dims} needs 3 source coordinates, {flag} has {src.size}")
     mics, src = mics[:, :dims], src[:dims]
-    direction = field == "far" and not args.mocap
+    # a far-field source is a direction when --source gives it (as emulate takes it) or the
+    # sidecar's is (the emulator's far field); a mocap or near-field source is a position
+    recorded = _sidecar_field(meta, side)
+    direction = field == "far" and (
+        args.source is not None or (not args.mocap and recorded != "near")
+    )
     if direction:
         norm = float(np.linalg.norm(src))
         if norm == 0:
