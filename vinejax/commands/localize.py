@@ -1,52 +1,205 @@
-"""``vinejax localize RECORDING.wav --mics MICS.json``: localize every frame of a WAV file."""
+"""``vinejax localize RECORDING.wav --mics MICS.json``: localize every frame of a WAV file.
+
+Every argument is checked before any JAX work, in this order: the microphone file
+(shape, zero aperture, coincident microphones), the recording (readable, long
+enough, a sample rate that carries sound, its ``recording.json`` sidecar if
+``vinejax record`` wrote one), the band (below Nyquist, at least one FFT bin) and
+the grid's size (counted, never built, until it is known to fit). Only then are the
+grid built, the array checked against it (mirror ambiguity, aperture below the
+grid's resolution: one warning each) and the localizer compiled.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
 import sys
+import warnings
+
+from vinejax.commands.argtypes import int_range, nonnegative_float, positive_int
+
+#: longest frame taken (samples): 2**20 is ~24 s at 44.1 kHz, far beyond any SRP frame
+MAX_FRAME = 1 << 20
+#: grids above this many candidates get a line on stderr saying what is happening
+LARGE_GRID = 100_000
+#: expected runs above this many seconds get that line too
+LONG_RUN_S = 10.0
+#: measured cost of the fast exhaustive search on one core (benchmarks/bench_srp.py:
+#: 85 us a frame for 3600 points and 10 pairs), seconds per frame, point and pair
+_S_PER_POINT_PAIR = 85e-6 / (3600 * 10)
+_SIDECAR = "recording.json"
+_SIDECAR_FORMAT = "vinejax-recording"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("recording", help="multichannel WAV file; channel k is microphone k")
-    p.add_argument("--mics", required=True, help='JSON: [[x, y], ...] or {"mics": [...]} (m)')
-    p.add_argument("--field", choices=("near", "far"), default="near")
+    p.add_argument(
+        "recording",
+        help="multichannel WAV file (channel k is microphone k), or a `vinejax record`"
+        " folder; with a recording.json sidecar next to the WAV, times are device time"
+        " (gaps counted) and frames spanning a gap are marked not localized",
+    )
+    p.add_argument(
+        "--mics",
+        help='JSON: [[x, y], ...] or {"mics": [...]} in metres (default: the positions in'
+        " the recording's sidecar; required without one)",
+    )
+    p.add_argument(
+        "--field",
+        choices=("near", "far"),
+        default="near",
+        help="near: source positions on a Cartesian grid (m); far: source directions"
+        " (plane waves) (default: near)",
+    )
     p.add_argument(
         "--grid",
-        help="near field: EXTENT,RESOLUTION in metres (default 3,0.05 centred on the array);"
-        " far field: azimuth STEP in degrees (2D, default 1) or number of directions (3D,"
-        " default 2000); or a .json/.npy file holding a (G, D) array of candidates",
+        help="near field: EXTENT,RESOLUTION in metres (default 3,0.05 in 2D, 3,0.1 in 3D,"
+        " centred on the array); far field: azimuth STEP in degrees (2D, default 1) or"
+        " number of directions (3D, default 2000); or a .json/.npy file holding a (G, D)"
+        " array of candidates. Grids over 1,000,000 points need --search coarse-to-fine"
+        " (up to 20,000,000)",
     )
-    p.add_argument("--frame", type=int, default=2048, help="frame length, samples (2048)")
-    p.add_argument("--hop", type=int, default=2048, help="hop, samples (2048)")
+    p.add_argument(
+        "--frame",
+        type=int_range(4, MAX_FRAME),
+        default=2048,
+        help=f"frame length in samples, 4 to {MAX_FRAME} (default 2048)",
+    )
+    p.add_argument(
+        "--hop", type=positive_int, default=2048, help="hop between frames, samples (default 2048)"
+    )
     p.add_argument(
         "--band",
-        type=float,
+        type=nonnegative_float,
         nargs=2,
         metavar=("FMIN", "FMAX"),
-        help="frequency band in Hz (default: the band the grid resolves without aliasing)",
+        help="frequency band in Hz, FMIN < FMAX <= the Nyquist frequency (default: the band"
+        " the grid resolves without aliasing)",
     )
-    p.add_argument("--method", choices=("fast", "exact"), default="fast")
+    p.add_argument(
+        "--method",
+        choices=("fast", "exact"),
+        default="fast",
+        help="fast: GCC lag-window lookup; exact: frequency-domain steering of every"
+        " candidate (slower, the reference) (default: fast)",
+    )
     p.add_argument(
         "--search",
         choices=("exhaustive", "coarse-to-fine"),
         default="exhaustive",
-        help="coarse-to-fine: hierarchical search for large 3D / sphere grids",
+        help="exhaustive: every grid point (up to 1,000,000); coarse-to-fine: hierarchical"
+        " search for large 3D / sphere grids (up to 20,000,000) (default: exhaustive)",
     )
-    p.add_argument("--json", action="store_true", help="one JSON object per frame")
+    p.add_argument(
+        "--json", action="store_true", help="one JSON object per frame (default: a table)"
+    )
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _locate(path: str):
+    """``(wav path, sidecar dict or None, sidecar path or None)`` for a WAV or a record folder."""
+    from vinejax.cli import CommandError
+
+    if os.path.isdir(path):
+        side = os.path.join(path, _SIDECAR)
+        if not os.path.isfile(side):
+            raise CommandError(
+                f"cannot read {path} as a WAV file: it is a directory (and holds no {_SIDECAR};"
+                " give a WAV file or a `vinejax record` folder)"
+            )
+        meta = _read_sidecar(side, required=True)
+        return os.path.join(path, str(meta.get("wav") or "audio.wav")), meta, side
+    side = os.path.join(os.path.dirname(os.path.abspath(path)), _SIDECAR)
+    if os.path.isfile(path) and os.path.isfile(side):
+        meta = _read_sidecar(side, required=False)
+        if meta is not None and meta.get("wav", "audio.wav") == os.path.basename(path):
+            return path, meta, side
+    return path, None, None
+
+
+def _read_sidecar(side: str, *, required: bool):
+    from vinejax.cli import CommandError
+
+    try:
+        with open(side, encoding="utf-8") as fh:
+            meta = json.load(fh)
+    except (OSError, ValueError) as exc:
+        raise CommandError(
+            f"cannot read the recording sidecar {side}: {exc}; fix it or move it away"
+        ) from None
+    if not isinstance(meta, dict) or meta.get("format") != _SIDECAR_FORMAT:
+        if required:
+            raise CommandError(f"{side} is not a {_SIDECAR_FORMAT} sidecar (`vinejax record`)")
+        return None  # someone else's recording.json next to this WAV
+    return meta
+
+
+def _sidecar_gaps(meta: dict, side: str, n_samples: int) -> list[tuple[int, int]]:
+    from vinejax.cli import CommandError
+
+    gaps = meta.get("gaps") or []
+    out = []
+    try:
+        if not isinstance(gaps, list):
+            raise TypeError("not a list")
+        for g in gaps:
+            w, m = g["wav_sample"], g["missing_samples"]
+            if isinstance(w, bool) or isinstance(m, bool) or int(w) != w or int(m) != m:
+                raise TypeError("not integers")
+            if not 0 <= int(w) <= n_samples or int(m) < 0:
+                raise ValueError(f"wav_sample {w} / missing_samples {m} out of range")
+            out.append((int(w), int(m)))
+    except (TypeError, ValueError, KeyError) as exc:
+        raise CommandError(
+            f"{side}: 'gaps' must list {{'wav_sample': int in [0, {n_samples}],"
+            f" 'missing_samples': int >= 0}} objects ({exc}); fix the sidecar or move it away"
+        ) from None
+    return out
+
+
+def _load_mics(args, meta, side):
+    import numpy as np
+
+    from vinejax.arraycheck import check_mics
+    from vinejax.cli import CommandError
+    from vinejax.geometry import load_mics
+
+    if args.mics is None:
+        if meta is None or meta.get("mics") is None:
+            where = f"the sidecar {side} lists none" if meta is not None else "no sidecar"
+            raise CommandError(f"give --mics MICS.json (microphone positions; {where})")
+        source, name = meta["mics"], f"the microphone positions in {side}"
+    else:
+        source, name = args.mics, args.mics
+    try:
+        mics = np.asarray(load_mics(source), dtype=np.float64)
+    except (OSError, ValueError, TypeError, KeyError) as exc:
+        raise CommandError(f"cannot read microphone positions from {name}: {exc}") from None
+    if mics.ndim != 2 or mics.shape[1] not in (2, 3) or mics.shape[0] < 2:
+        raise CommandError(f"{name} must list at least 2 positions [x, y] or [x, y, z]")
+    try:  # zero aperture, coincident microphones: refused before the WAV is read
+        check_mics(mics, name=name)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    return mics
 
 
 def _read_wav(path: str):
-    """``(fs, signals (M, T) float32)``; numpy reader first (SciPy's import alone costs
-    ~0.3 s of the command's start-up), SciPy for encodings it does not decode."""
+    """``(fs, signals (M, T) float32, frames missing from a truncated file)``; numpy reader
+    first (SciPy's import alone costs ~0.3 s of the command's start-up), SciPy for
+    encodings it does not decode."""
     import numpy as np
 
     from vinejax.cli import CommandError
-    from vinejax.wavio import read_wav, wav_to_float
+    from vinejax.wavio import read_wav_info, wav_to_float
 
+    missing = 0
     try:
-        data, fs, _, _ = read_wav(path)
+        info = read_wav_info(path)
+        data, fs, missing = info.samples, info.fs, info.missing_frames
     except FileNotFoundError:
         raise CommandError(f"no such file: {path}") from None
     except IsADirectoryError:
@@ -57,12 +210,10 @@ def _read_wav(path: str):
         data = data[:, None]
     if data.shape[0] == 0:
         raise CommandError(f"{path} holds no samples")
-    return float(fs), np.ascontiguousarray(wav_to_float(data).T)
+    return float(fs), np.ascontiguousarray(wav_to_float(data).T), int(missing)
 
 
 def _read_wav_scipy(path: str):
-    import warnings
-
     from scipy.io import wavfile
 
     from vinejax.cli import CommandError
@@ -76,34 +227,121 @@ def _read_wav_scipy(path: str):
     return data, fs
 
 
-def _grid(spec: str | None, field: str, mics):
-    import numpy as np
+# --------------------------------------------------------------------------- grid
 
-    from vinejax import grids, pipeline
+
+class _GridPlan:
+    """A grid counted but not yet built: ``count`` candidates, ``build()`` makes them."""
+
+    def __init__(self, count: int, build, what: str):
+        self.count, self.build, self.what = count, build, what
+
+
+def _plan_grid(spec: str | None, field: str, mics, search: str) -> _GridPlan:
+    """Parse ``--grid`` and count its candidates without allocating them."""
+
+    from vinejax import grids
     from vinejax.cli import CommandError
 
-    if spec is None:
-        return pipeline.default_grid(mics, field)
     dim = mics.shape[1]
+    if spec is None:
+        spec = (
+            ("3,0.05" if dim == 2 else "3,0.1") if field == "near" else "1" if dim == 2 else "2000"
+        )
     if spec.endswith((".json", ".npy")):
-        try:
-            g = np.load(spec) if spec.endswith(".npy") else np.asarray(json.load(open(spec)))
-        except (OSError, ValueError) as exc:
-            raise CommandError(f"cannot read grid file {spec}: {exc}") from None
-        if g.ndim != 2 or g.shape[1] != dim:
-            raise CommandError(f"grid file {spec} must hold a (G, {dim}) array, got {g.shape}")
-        return g.astype(np.float32)
+        return _plan_grid_file(spec, field, dim)
     try:
         parts = [float(v) for v in spec.split(",")]
-        if field == "near":
-            extent, res = parts
-            center = mics.mean(axis=0)
+    except ValueError:
+        parts = []
+    if field == "near":
+        if len(parts) != 2:
+            raise CommandError(
+                f"bad --grid {spec!r}: the near field takes EXTENT,RESOLUTION in metres"
+                " (e.g. 3,0.05) or a .json/.npy file of candidates"
+            )
+        extent, res = parts
+        try:
+            count = grids.cartesian_count(extent, res, dim)
+        except ValueError as exc:
+            raise CommandError(f"bad --grid {spec!r}: {exc}") from None
+        if res > extent / 2:
+            raise CommandError(
+                f"bad --grid {spec!r}: a resolution of {res:g} m leaves fewer than 2 cells"
+                f" across {extent:g} m; use a resolution below {extent / 2:g} m"
+            )
+        center = mics.mean(axis=0)
+
+        def build():
+            if search == "coarse-to-fine":  # an implicit lattice: never materialized
+                try:  # the coarse-to-fine search lives in the srp package
+                    from vinejax.srp import lattice
+                except ImportError:  # releases with a top-level vinejax.hierarchical
+                    from vinejax.hierarchical import lattice
+
+                return lattice(extent, res, center, dim)
             make = grids.near_grid_2d if dim == 2 else grids.near_grid_3d
             return make(extent, res, center)
-        (value,) = parts
-        return grids.azimuth_grid(value) if dim == 2 else grids.sphere_grid(int(value))
-    except ValueError as exc:
-        raise CommandError(f"bad --grid {spec!r}: {exc}") from None
+
+        return _GridPlan(
+            count, build, f"a {extent:g} m {'square' if dim == 2 else 'cube'} at {res:g} m"
+        )
+    if len(parts) != 1 or not math.isfinite(parts[0]):
+        what = (
+            "azimuth STEP in degrees (e.g. 1)" if dim == 2 else "number of directions (e.g. 2000)"
+        )
+        raise CommandError(f"bad --grid {spec!r}: the far field takes one {what} or a grid file")
+    (value,) = parts
+    if dim == 2:
+        if not 0 < value <= 180:
+            raise CommandError(f"bad --grid {spec!r}: the azimuth step must be in (0, 180] degrees")
+        count = int(round(360.0 / value))
+        return _GridPlan(count, lambda: grids.azimuth_grid(value), f"azimuth every {value:g} deg")
+    if value != int(value) or value < 2:
+        raise CommandError(f"bad --grid {spec!r}: the number of directions must be an integer >= 2")
+    count = int(min(value, 2**62))
+    return _GridPlan(count, lambda: grids.sphere_grid(count), f"{count:,} directions")
+
+
+def _plan_grid_file(spec: str, field: str, dim: int) -> _GridPlan:
+    import numpy as np
+
+    from vinejax.cli import CommandError
+
+    try:
+        if spec.endswith(".npy"):
+            g = np.load(spec, mmap_mode="r")  # the shape first: a huge file is not read yet
+        else:
+            with open(spec, encoding="utf-8") as fh:
+                obj = json.load(fh)
+            if isinstance(obj, dict) and "grid" in obj:
+                obj = obj["grid"]
+            g = np.asarray(obj, dtype=np.float64)
+    except (OSError, ValueError, TypeError) as exc:
+        raise CommandError(f"cannot read grid file {spec}: {exc}") from None
+    if g.ndim != 2 or g.shape[1] != dim or g.dtype.kind not in "fiu":
+        raise CommandError(
+            f"grid file {spec} must hold a (G, {dim}) array of numbers, got shape {g.shape}"
+            f" of {g.dtype}"
+        )
+    if g.shape[0] < 2:
+        raise CommandError(f"grid file {spec} holds {g.shape[0]} candidate(s); give at least 2")
+
+    def build():
+        a = np.asarray(g, dtype=np.float32)
+        if not np.all(np.isfinite(a)):
+            raise CommandError(f"grid file {spec} contains NaN or inf")
+        if field == "far" and np.max(np.abs(np.linalg.norm(a, axis=1) - 1)) > 1e-3:
+            raise CommandError(
+                f"grid file {spec}: far-field candidates must be unit vectors (directions);"
+                " normalise them, or use --field near for positions"
+            )
+        return a
+
+    return _GridPlan(int(g.shape[0]), build, f"the {g.shape[0]:,} candidates of {spec}")
+
+
+# --------------------------------------------------------------------------- run
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,22 +350,99 @@ def run(args: argparse.Namespace) -> int:
     prefer_fast_compilation()  # one-shot batch job: compile time dominates (before JAX loads)
     import numpy as np
 
+    wav_path, meta, side = _locate(args.recording)
+    mics = _load_mics(args, meta, side)
+    fs, signals, missing = _read_wav(wav_path)
     from vinejax import grids, pipeline
-    from vinejax.geometry import load_mics
+    from vinejax.arraycheck import check_array
+    from vinejax.wavio import TruncatedWavWarning
 
-    try:
-        mics = np.asarray(load_mics(args.mics), dtype=np.float64)
-    except (OSError, ValueError, TypeError, KeyError) as exc:
-        raise CommandError(f"cannot read microphone positions from {args.mics}: {exc}") from None
-    if mics.ndim != 2 or mics.shape[1] not in (2, 3) or mics.shape[0] < 2:
-        raise CommandError(f"{args.mics} must list at least 2 positions [x, y] or [x, y, z]")
-    fs, signals = _read_wav(args.recording)
+    gaps: list[tuple[int, int]] = []
+    notes: list[tuple[str, type]] = []
+    if meta is not None:
+        rate = meta.get("sample_rate")
+        if rate is not None and rate != fs:
+            raise CommandError(
+                f"{side} says {rate} Hz but {wav_path} is sampled at {fs:g} Hz: the sidecar"
+                " belongs to another recording; move it away"
+            )
+        frames = meta.get("frames")
+        if not meta.get("complete", True) and isinstance(frames, int) and frames < signals.shape[1]:
+            signals = signals[:, : max(frames, 0)]
+            notes.append(
+                (
+                    f"{side} says the recording was not closed (complete: false); localizing"
+                    f" the {frames} samples it flushed",
+                    pipeline.RecordingWarning,
+                )
+            )
+        if signals.shape[1] == 0:
+            raise CommandError(f"{wav_path} holds no samples (per {side})")
+        gaps = _sidecar_gaps(meta, side, signals.shape[1])
     if signals.shape[0] != mics.shape[0]:
         raise CommandError(
-            f"{args.recording} has {signals.shape[0]} channels but {args.mics} lists"
+            f"{wav_path} has {signals.shape[0]} channels but {args.mics or side} lists"
             f" {mics.shape[0]} microphones (channel k must be microphone k)"
         )
-    grid = _grid(args.grid, args.field, mics)
+    if fs < pipeline.MIN_SAMPLE_RATE:
+        raise CommandError(
+            f"{wav_path} is sampled at {fs:g} Hz, too low to localize sound (at least"
+            f" {pipeline.MIN_SAMPLE_RATE:g} Hz; microphones are recorded at 16-48 kHz)"
+        )
+    n_samples = signals.shape[1]
+    if n_samples < args.frame:
+        raise CommandError(
+            f"{wav_path} holds {n_samples} samples ({n_samples / fs:.3g} s), fewer than one"
+            f" --frame of {args.frame}: give a shorter --frame or a longer recording"
+        )
+    if args.band is not None:
+        try:
+            pipeline.check_band(args.band, fs, args.frame, name="--band")
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+    plan = _plan_grid(args.grid, args.field, mics, args.search)
+    try:
+        grids.check_grid_size(plan.count, mics.shape[0], search=args.search)
+        grid = plan.build()
+        band = "auto" if args.band is None else tuple(args.band)
+        pipeline.resolve_band(band, grid, mics, args.field, fs, args.frame, name="--band")
+        mics32 = mics.astype(np.float32)  # as the localizer sees them: one warning, not two
+        if hasattr(grid, "corners"):  # implicit lattice, checked by its hull like the search
+            check_array(
+                mics32,
+                grid.corners(),
+                args.field,
+                name=args.mics or side,
+                resolution=grid.resolution,
+            )
+        else:
+            check_array(mics32, grid, args.field, name=args.mics or side)
+    except ValueError as exc:
+        raise CommandError(f"--grid: {exc}" if "points (limit" in str(exc) else str(exc)) from None
+    # warnings only now, so a refused command prints one line
+    if missing:
+        notes.append(
+            (
+                f"{wav_path} is truncated: its header promises {missing + n_samples} samples"
+                f" per channel but the file holds {n_samples}; the last {missing}"
+                f" ({missing / fs:.3g} s) are missing",
+                TruncatedWavWarning,
+            )
+        )
+    n_frames = 1 + (n_samples - args.frame) // args.hop
+    if gaps:
+        lost = sum(m for _, m in gaps)
+        notes.append(
+            (
+                f"{side} lists {len(gaps)} gap(s) in the recording ({lost} samples,"
+                f" {lost / fs:.3g} s missing): times are device time, frames spanning a gap"
+                " are not localized",
+                pipeline.RecordingWarning,
+            )
+        )
+    for note, category in notes:
+        warnings.warn(note, category, stacklevel=2)
+    _announce(plan, args, mics.shape[0], n_frames)
     try:
         res = pipeline.localize(
             signals,
@@ -138,30 +453,64 @@ def run(args: argparse.Namespace) -> int:
             frame=args.frame,
             hop=args.hop,
             method=args.method,
-            band="auto" if args.band is None else tuple(args.band),
+            band=band,
             search=args.search,
+            gaps=gaps or None,
         )
     except ValueError as exc:
         raise CommandError(str(exc)) from None
+    _print(res, args, mics.shape[1])
+    return 0
+
+
+def _announce(plan: _GridPlan, args, n_mics: int, n_frames: int) -> None:
+    """One line on stderr before a search long enough to wonder about."""
+    pairs = n_mics * (n_mics - 1) // 2
+    if args.search == "exhaustive":
+        est = (
+            n_frames * plan.count * pairs * _S_PER_POINT_PAIR * (4 if args.method == "exact" else 1)
+        )
+        if plan.count > LARGE_GRID or est > LONG_RUN_S:
+            print(
+                f"vinejax localize: exhaustive search of {plan.what} ({plan.count:,} points x"
+                f" {pairs} pairs) over {n_frames:,} frames: about {max(est, 0.1):.2g} s on one"
+                " core after compiling",
+                file=sys.stderr,
+            )
+    elif plan.count > LARGE_GRID:
+        print(
+            f"vinejax localize: coarse-to-fine search of {plan.what} ({plan.count:,} points)"
+            f" over {n_frames:,} frames: building its levels and compiling takes seconds to"
+            " a minute",
+            file=sys.stderr,
+        )
+
+
+def _print(res, args, dim: int) -> None:
+    from vinejax import grids
+
     out = sys.stdout
     far = args.field == "far"
     if not args.json:
         cols = (
-            "azimuth_deg" + (" elevation_deg" if mics.shape[1] == 3 else "")
+            "azimuth_deg" + (" elevation_deg" if dim == 3 else "")
             if far
-            else ("x_m      y_m" + ("      z_m" if mics.shape[1] == 3 else ""))
+            else ("x_m      y_m" + ("      z_m" if dim == 3 else ""))
         )
         print(f"{'frame':>6} {'t_s':>8} {'power':>7}  {cols}", file=out)
+    gap = res.gap_samples
     for i in range(len(res.times)):
         est = res.estimates[i]
         rec = {"frame": i, "t": round(float(res.times[i]), 6)}
+        if gap is not None and gap[i]:
+            rec["gap_samples"] = int(gap[i])
         if not res.valid[i]:
             rec.update(valid=False, reason=res.reasons[i])
         else:
             rec.update(valid=True, power=round(float(res.power[i]), 4))
             if far:
                 rec["azimuth_deg"] = round(math.degrees(float(grids.azimuth_of(est))), 3)
-                if mics.shape[1] == 3:
+                if dim == 3:
                     rec["elevation_deg"] = round(math.degrees(float(grids.elevation_of(est))), 3)
             else:
                 rec["position"] = [round(float(v), 4) for v in est]
@@ -180,4 +529,3 @@ def run(args: argparse.Namespace) -> int:
                 + " ".join(f"{v:8.3f}" for v in vals),
                 file=out,
             )
-    return 0
