@@ -1,20 +1,36 @@
 """Figures of vine arrays: path, body outline, microphones, deployment order; the Fig. 3 panel.
 
-matplotlib is imported inside the functions, so importing this module is cheap. 3D arrays
-are drawn as their xy projection.
+matplotlib and vinejax.geometry (JAX) are imported inside the functions, so importing
+this module is cheap (a command checks its --plot name with :func:`check_figure_path`
+first). 3D arrays are drawn as their xy projection.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from vinejax import geometry as geo
+if TYPE_CHECKING:  # JAX is imported by the functions that draw, not by this module
+    from vinejax import geometry as geo
 
-__all__ = ["plot_array", "plot_paper_shapes", "plot_stages", "save_figure"]
+__all__ = [
+    "LABEL_LIMIT",
+    "MAX_STAGE_PANELS",
+    "check_figure_path",
+    "plot_array",
+    "plot_paper_shapes",
+    "plot_stages",
+    "save_figure",
+]
+
+#: plot_array labels every microphone of arrays up to this size by default
+LABEL_LIMIT = 40
+#: plot_stages draws one 3.2-inch panel per stage; more than this is refused (the figure
+#: would be wider than a screen, and past ~130 panels wider than matplotlib can render)
+MAX_STAGE_PANELS = 12
 
 
 def _outline(xy: np.ndarray, half_width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -31,7 +47,7 @@ def plot_array(
     ax: Any = None,
     *,
     body: bool = True,
-    labels: bool = True,
+    labels: bool | None = None,
     everted_length: float | None = None,
     clearance: float = 0.0,
     azimuth_rays: bool = False,
@@ -45,7 +61,9 @@ def plot_array(
       ax: matplotlib Axes; a new figure is made if None.
       body: draw the inflated body outline (width ``array.diameter``).
       labels: label microphones ``1..M`` (index + 1); when the deployment order differs
-        from the index order the rank is added as ``i (d#k)``.
+        from the index order the rank is added as ``i (d#k)``. Default (None): label up to
+        :data:`LABEL_LIMIT` microphones (more labels overlap into a blot and take seconds
+        each hundred to draw).
       everted_length: if given (m), draw the body only up to that everted length, deployed
         microphones filled and the others hollow.
       clearance: deployment clearance (m) used with ``everted_length``.
@@ -57,6 +75,8 @@ def plot_array(
       The Axes.
     """
     import matplotlib.pyplot as plt
+
+    from vinejax import geometry as geo
 
     if not isinstance(array, geo.VineArray):
         raise ValueError(f"array must be a VineArray; got {type(array).__name__}")
@@ -130,6 +150,8 @@ def plot_array(
             s=60,
             zorder=5,
         )
+    if labels is None:
+        labels = m <= LABEL_LIMIT
     if labels:
         in_order = np.array_equal(order, np.arange(m))
         for i in range(m):
@@ -168,6 +190,8 @@ def plot_paper_shapes(
     """
     import matplotlib.pyplot as plt
 
+    from vinejax import geometry as geo
+
     if fig is None:
         fig = plt.figure(figsize=(8, 8))
     axes = fig.subplots(2, 2, sharex=True, sharey=True)
@@ -201,6 +225,11 @@ def plot_stages(
     from vinejax.eversion import stage_arrays
 
     stages = stage_arrays(array, counts, clearance)
+    if len(stages) > MAX_STAGE_PANELS:
+        raise ValueError(
+            f"plot_stages draws one panel per stage; {len(stages)} stages is more than "
+            f"{MAX_STAGE_PANELS}: pass counts= (a few stage sizes) or plot the array alone"
+        )
     if fig is None:
         fig = plt.figure(figsize=(3.2 * len(stages), 3.4))
     axes = np.atleast_1d(fig.subplots(1, len(stages), sharex=True, sharey=True))
@@ -214,6 +243,39 @@ def plot_stages(
         )
     fig.tight_layout()
     return fig
+
+
+def check_figure_path(path: str) -> str:
+    """The format matplotlib will save ``path`` in, from its extension; ValueError if none.
+
+    Call it before drawing, so an unsupported name fails at once (naming the formats)
+    instead of after the figure is made.
+    """
+    import os
+
+    from matplotlib.figure import Figure
+
+    supported = sorted(Figure().canvas.get_supported_filetypes())
+    ext = os.path.splitext(str(path))[1].lower().lstrip(".")
+    if not ext:
+        raise ValueError(
+            f"{path!r} has no extension; name the format, e.g. {path}.png (supported: "
+            + ", ".join(supported)
+            + ")"
+        )
+    if ext == "pgf":  # the pgf backend measures text with a TeX engine
+        import shutil
+
+        import matplotlib
+
+        tex = matplotlib.rcParams["pgf.texsystem"]
+        if shutil.which(tex) is None:
+            raise ValueError(f"{path!r}: saving .pgf needs {tex}, which is not installed")
+    if ext not in supported:
+        raise ValueError(
+            f"{path!r}: matplotlib cannot save .{ext} figures; use one of " + ", ".join(supported)
+        )
+    return ext
 
 
 def save_figure(fig: Any, path: str, dpi: int = 150) -> None:

@@ -17,8 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any
+
+from vinejax.commands.argtypes import int_range, nonnegative_float, positive_float
 
 #: Names accepted besides the presets.
 SPECIAL = ("list", "paper-shapes")
@@ -31,6 +34,24 @@ _PRESET_NAMES = (
     "sinusoid",
     "semicircle",
 )
+#: Most microphones a preset is built with: the SRP cost of every command that uses the
+#: array grows with its M (M - 1) / 2 pairs (1000 mics: half a million), and the Teensy
+#: link carries at most 255 channels.
+MAX_MICS = 1000
+
+#: What each preset's --param keys take (kept in sync with vinejax.geometry.PRESETS by a
+#: test), checked before anything is built: "length" (m, > 0), "offset" (m, >= 0),
+#: "number" (finite), "count" (integer >= 2), "bool", a (lo, hi) open interval, or a
+#: tuple of strings (the choices).
+PARAMS: dict[str, dict[str, Any]] = {
+    "linear": {"lead": "offset", "trail": "offset"},
+    "double-linear": {"separation": "length", "stagger": "number"},
+    "double-linear-hairpin": {"separation": "length", "bend_start": "offset"},
+    "circle": {"radius": "length", "uniform": "bool", "ring": ("body", "mics")},
+    "circle-arc": {"radius": "length", "ring": ("body", "mics")},
+    "sinusoid": {"contraction": (0.0, 1.0), "wavelength": "length"},
+    "semicircle": {"n_arc": "count", "radius": "length"},
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,7 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="array preset (" + ", ".join(_PRESET_NAMES) + "), 'paper-shapes' for the four "
         "shapes of the paper's Fig. 3, or 'list'",
     )
-    parser.add_argument("--plot", metavar="FILE.png", help="write a figure of the array")
+    parser.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="write a figure of the array; the extension names the format (png, pdf, svg, ...)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--out", metavar="FILE.json", help="write the JSON to FILE")
     parser.add_argument(
@@ -57,9 +82,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("side", "top"),
         help="offset in the plane on the outer side (side) or along +z (top); default side",
     )
-    parser.add_argument("--n-mics", type=int, default=5, help="number of microphones (5)")
     parser.add_argument(
-        "--spacing", type=float, default=0.30, help="arc spacing between mics, m (0.30)"
+        "--n-mics",
+        type=int_range(2, MAX_MICS),
+        default=5,
+        help=f"number of microphones, 2 to {MAX_MICS} (5)",
+    )
+    parser.add_argument(
+        "--spacing",
+        type=positive_float,
+        default=0.30,
+        help="arc spacing between mics, m, > 0 (0.30)",
     )
     parser.add_argument("--dim", type=int, default=2, choices=(2, 3), help="2D or 3D (2)")
     parser.add_argument(
@@ -72,39 +105,100 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="preset parameter, e.g. radius=0.3, wavelength=0.9, ring=mics (repeatable)",
+        help="preset parameter (repeatable): "
+        + "; ".join(f"{name}: {', '.join(keys)}" for name, keys in PARAMS.items())
+        + " (lengths in m; ring=body|mics; uniform=true|false; contraction in (0.403, 1))",
     )
     parser.add_argument(
         "--stages",
         action="store_true",
-        help="also print the eversion stages (and plot them if --plot is given)",
+        help="also print the eversion stages (and plot them if --plot is given, one panel per "
+        "stage: at most 13 mics)",
     )
     parser.add_argument(
-        "--clearance", type=float, default=0.0, help="deployment clearance past the tip, m (0)"
+        "--clearance",
+        type=nonnegative_float,
+        default=0.0,
+        help="deployment clearance past the tip, m, >= 0 (0)",
     )
     parser.add_argument(
-        "--speed", type=float, default=None, help="growth speed, m/s: adds deployment times"
+        "--speed",
+        type=positive_float,
+        default=None,
+        help="growth speed, m/s, > 0: adds deployment times",
     )
 
 
-def _parse_params(items: list[str]) -> dict[str, Any]:
+def _value(key: str, kind: Any, text: str) -> Any:
+    """One --param value of ``kind`` (see :data:`PARAMS`), or a CommandError saying why."""
     from vinejax.cli import CommandError
 
+    raw = text.strip()
+    if isinstance(kind, tuple) and isinstance(kind[0], str):
+        if raw not in kind:
+            raise CommandError(f"--param {key}={text}: {key} must be one of {', '.join(kind)}")
+        return raw
+    if kind == "bool":
+        low = raw.lower()
+        if low not in ("true", "false"):
+            raise CommandError(f"--param {key}={text}: {key} must be true or false")
+        return low == "true"
+    if kind == "count":
+        try:
+            n = int(raw)
+        except ValueError:
+            n = None
+        if n is None or n < 2:
+            raise CommandError(f"--param {key}={text}: {key} must be an integer >= 2")
+        return n
+    try:
+        x = float(raw)
+    except ValueError:
+        x = math.nan
+    if isinstance(kind, tuple):
+        lo, hi = kind
+        ok, want = lo < x < hi, f"a number in ({lo:g}, {hi:g})"
+    elif kind == "length":
+        ok, want = math.isfinite(x) and x > 0, "a length in metres > 0"
+    elif kind == "offset":
+        ok, want = math.isfinite(x) and x >= 0, "a length in metres >= 0"
+    else:
+        ok, want = math.isfinite(x), "a finite number"
+    if not ok:
+        raise CommandError(f"--param {key}={text}: {key} must be {want}")
+    return x
+
+
+def _parse_params(items: list[str], preset: str | None = None) -> dict[str, Any]:
+    """--param KEY=VALUE items, each checked against the preset's :data:`PARAMS`."""
+    from vinejax.cli import CommandError
+
+    if items and preset == "paper-shapes":
+        raise CommandError(
+            "--param does not apply to paper-shapes (four presets with their paper "
+            "parameters); give one preset to change its parameters"
+        )
+    known = PARAMS.get(preset) if preset else None
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
             raise CommandError(f"--param must look like KEY=VALUE; got {item!r}")
         key, value = item.split("=", 1)
         key = key.strip().replace("-", "_")
-        low = value.strip().lower()
-        if low in ("true", "false"):
-            out[key] = low == "true"
+        if key in out:
+            raise CommandError(f"--param {key} is given twice; give it once")
+        if known is None:  # no table (a caller outside this command): numbers or text
+            low = value.strip().lower()
+            try:
+                num = float(value)
+                out[key] = int(num) if num.is_integer() and "." not in value else num
+            except ValueError:
+                out[key] = low == "true" if low in ("true", "false") else value.strip()
             continue
-        try:
-            num = float(value)
-            out[key] = int(num) if num.is_integer() and "." not in value else num
-        except ValueError:
-            out[key] = value.strip()
+        if key not in known:
+            takes = ", ".join(known) or "no parameters"
+            raise CommandError(f"--param {key}: preset {preset} takes {takes}")
+        out[key] = _value(key, known[key], value)
     return out
 
 
@@ -121,6 +215,15 @@ def _build(name: str, args: argparse.Namespace, params: dict[str, Any]):
         mount=args.mount,
         **params,
     )
+
+
+def _host(array):
+    """The array with numpy leaves: its stage subsets index numpy, not JAX (no compile per
+    stage size, which made ``--n-mics 1000`` take minutes)."""
+    import jax
+    import numpy as np
+
+    return jax.tree_util.tree_map(np.asarray, array)
 
 
 def _table(array, times=None) -> str:
@@ -154,13 +257,35 @@ def run(args: argparse.Namespace) -> int:
             print(f"{name:24s} {doc}")
         print(f"{'paper-shapes':24s} the four shapes of the paper's Fig. 3 (use with --plot)")
         return 0
-    params = _parse_params(args.param)
+    # every check before any work (and before JAX is imported)
+    from vinejax.commands.argtypes import check_writable
+
+    params = _parse_params(args.param, args.preset)
+    if args.out:
+        check_writable(args.out, "--out")
     if args.plot:
+        if args.stages and args.preset != "paper-shapes":
+            from vinejax.plot_geometry import MAX_STAGE_PANELS
+
+            if args.n_mics - 1 > MAX_STAGE_PANELS:
+                raise CommandError(
+                    f"--stages --plot draws one panel per stage: {args.n_mics - 1} stages is "
+                    f"more than {MAX_STAGE_PANELS}; use --n-mics {MAX_STAGE_PANELS + 1} or "
+                    "fewer, or drop --stages to plot the array alone"
+                )
         import matplotlib
 
         matplotlib.use("Agg")
+        from vinejax.plot_geometry import check_figure_path
+
+        try:
+            check_figure_path(args.plot)
+        except ValueError as exc:
+            raise CommandError(f"--plot {exc}") from None
+        check_writable(args.plot, "--plot")
     from vinejax import eversion as ev
     from vinejax import geometry as geo
+    from vinejax.arraycheck import check_mics
 
     try:
         if args.preset == "paper-shapes":
@@ -172,9 +297,19 @@ def run(args: argparse.Namespace) -> int:
             times = [
                 ev.deployment_times(a, speed=args.speed, clearance=args.clearance) for a in arrays
             ]
-        stages = [ev.stage_arrays(a, clearance=args.clearance) for a in arrays]
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
+        stages = None
+        if args.stages:
+            stages = [ev.stage_arrays(_host(a), clearance=args.clearance) for a in arrays]
+    except (ValueError, ArithmeticError) as exc:
+        given = " with " + " ".join(args.param) if args.param else ""
+        raise CommandError(f"preset {args.preset}{given}: {exc}") from None
+    for a in arrays:
+        try:
+            check_mics(a.positions(), name=f"preset {a.name}")
+        except ValueError as exc:
+            raise CommandError(
+                f"{exc} (a larger --spacing or radius, or fewer --n-mics, separates them)"
+            ) from None
 
     docs = []
     for k, a in enumerate(arrays):
@@ -184,7 +319,7 @@ def run(args: argparse.Namespace) -> int:
         if times is not None:
             extra["deploy_times"] = [round(float(t), 6) for t in times[k]]
             extra["speed"] = args.speed
-        if args.stages:
+        if stages is not None:
             extra["stages"] = [
                 {
                     "n_mics": s.n_mics,
@@ -201,7 +336,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         for k, a in enumerate(arrays):
             print(_table(a, None if times is None else times[k]))
-            if args.stages:
+            if stages is not None:
                 for s in stages[k]:
                     idx = ", ".join(str(i + 1) for i in s.indices)
                     print(f"  stage {s.n_mics} mics [{idx}] from L = {s.everted_length:.3f} m")
@@ -231,7 +366,7 @@ def run(args: argparse.Namespace) -> int:
             pg.plot_array(arrays[0], ax, azimuth_rays=True)
         try:
             pg.save_figure(fig, args.plot)
-        except OSError as exc:
+        except (OSError, ValueError, RuntimeError) as exc:
             raise CommandError(f"cannot write --plot {args.plot}: {exc}") from None
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
