@@ -361,3 +361,65 @@ def test_wav_info_reports_the_missing_frames(rec):
     info = read_wav_info(d / "stream.wav")
     assert info.declared_frames is None and info.missing_frames == 0
     assert info.samples.shape == (2048, 4)
+
+
+def test_unclosed_recording_is_localized_up_to_its_last_flush(rec, capsys, tmp_path):
+    _, x = rec
+    d = _recording_dir(tmp_path, x, complete=False, frames=3 * N)
+    rc, out, err = _run([d, *SMALL, "--json"], capsys)
+    assert rc == 0 and len(out.splitlines()) == 3
+    (line,) = err.strip().splitlines()
+    assert "not closed" in line and f"the {3 * N} samples it flushed" in line
+
+
+def test_sidecar_of_another_wav_is_not_used(rec, capsys, tmp_path):
+    _, x = rec
+    d = _recording_dir(tmp_path, x, [{"wav_sample": 700, "missing_samples": 160}])
+    wavfile.write(d / "other.wav", FS, x.T)  # recording.json names audio.wav, not this file
+    _one_line_error([d / "other.wav", *SMALL], capsys, "give --mics")
+
+
+class _Reached(Exception):
+    """Raised by the stubbed library call: every check before the work passed."""
+
+
+def test_fuzz_arguments_give_no_traceback(rec, capsys, monkeypatch):
+    """Random values for every option: an argparse error, a one-line CommandError or a
+    call into the library (stubbed, so nothing compiles), never another exception."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    d, _ = rec
+
+    def stop(*a, **k):
+        raise _Reached
+
+    monkeypatch.setattr(pipeline, "localize", stop)
+    num = st.one_of(
+        st.integers(-5, 5000).map(str),
+        st.floats(-1e4, 1e6).map(repr),
+        st.sampled_from(["", "abc", "1e400", "0x10", "nan", "-inf", "3,", ",", "1,2,3"]),
+    )
+    grid = st.one_of(num, st.tuples(num, num).map(lambda t: f"{t[0]},{t[1]}"))
+    option = st.one_of(
+        st.tuples(st.just("--frame"), num).map(list),
+        st.tuples(st.just("--hop"), num).map(list),
+        st.tuples(st.just("--band"), num, num).map(list),
+        st.tuples(st.just("--grid"), grid).map(lambda t: [f"--grid={t[1]}"]),
+        st.tuples(st.just("--field"), st.sampled_from(["near", "far", "x"])).map(list),
+        st.tuples(st.just("--search"), st.sampled_from(["exhaustive", "coarse-to-fine"])).map(list),
+        st.tuples(st.just("--method"), st.sampled_from(["fast", "exact", ""])).map(list),
+    )
+
+    @settings(max_examples=80, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(st.lists(option, max_size=4))
+    def one(options):
+        argv = [d / "a.wav", "--mics", d / "mics.json"] + [v for o in options for v in o]
+        try:
+            rc, _, err = _run(argv, capsys)
+        except _Reached:
+            capsys.readouterr()
+            return
+        assert rc == 2 and err.strip().splitlines()[-1].startswith("vinejax localize: error")
+
+    one()
