@@ -480,3 +480,83 @@ def test_mocap_units_match_the_mocap_module():
     from vinejax.hw.mocap import UNITS
 
     assert sorted(MOCAP_UNITS) == sorted(UNITS)
+
+
+def test_coarse_to_fine_search_on_an_implicit_lattice(recs, tmp_path, capsys):
+    out = tmp_path / "c2f"
+    rc, _, err = _run(
+        ["evaluate", str(recs["near"]), "--out", str(out), "--search", "coarse-to-fine"]
+        + ["--resolution", "0.1", *FAST],
+        capsys,
+    )
+    assert rc == 0, err
+    (st,) = json.loads((out / "evaluation.json").read_text())["stages"]
+    assert st["n"] == N // 1024 and st["mean"] < 0.15
+
+
+# -- fuzz: random values for every option never give a traceback ---------------------------------
+
+_NUMBERS = ["0", "1", "-1", "2", "3", "5", "16", "64", "1024", "2048", "99999999", "0.01", "0.5",
+            "1e308", "-1e-9", "nan", "inf", "-inf", "", "abc", "1,2", "0x10", "1e3"]  # fmt: skip
+_FLAGS = {
+    "--frame": 1, "--hop": 1, "--extent": 1, "--resolution": 1, "--min-mics": 1,
+    "--initial-mics": 1, "--dims": 1, "--source": None, "--field": ["near", "far", "x"],
+    "--method": ["fast", "exact", ""], "--search": ["exhaustive", "coarse-to-fine", "?"],
+    "--units": ["m", "mm", "yd"], "--axes": ["x,y,z", "x,-z,y", "q", ""],
+    "--mic-markers": ["a,b", ""], "--mocap": ["/nonexistent.csv"],
+}  # fmt: skip
+
+
+def _tokens(flag: str, values: list[str]) -> list[str]:
+    """``--flag=V`` for one value (so ``-1`` is a value), ``--flag V1 V2 ...`` for several."""
+    return [f"{flag}={values[0]}"] if len(values) == 1 else [flag, *values]
+
+
+def test_fuzz_arguments_never_give_a_traceback(recs, tmp_path_factory, monkeypatch):
+    """Random option values (hypothesis): exit 0 or 2, never another exception.
+
+    The localization itself is replaced by a stub: this drives the parser, the checks and
+    the plan, which is where bad values go wrong; the real localization is tested above.
+    """
+    import contextlib
+    import io
+
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as hs
+
+    import vinejax.commands.evaluate as ev
+
+    monkeypatch.setattr(ev, "evaluate", lambda signals, p, **kw: {"stages": []})
+    out = tmp_path_factory.mktemp("fuzz")
+
+    def value(flag):
+        choices = _FLAGS[flag]
+        if choices is None:  # --source: 1 to 4 numbers
+            return hs.lists(hs.sampled_from(_NUMBERS), min_size=1, max_size=4)
+        if choices == 1:
+            return hs.sampled_from(_NUMBERS).map(lambda v: [v])
+        return hs.sampled_from(choices).map(lambda v: [v])
+
+    argv_strategy = hs.lists(hs.sampled_from(sorted(_FLAGS)), max_size=5, unique=True).flatmap(
+        lambda flags: hs.tuples(*(value(f).map(lambda v, f=f: _tokens(f, v)) for f in flags))
+    )
+
+    @settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(argv_strategy, hs.sampled_from(["near", "far"]))
+    def check(parts, which):
+        argv = ["evaluate", str(recs[which]), "--no-plot", "--out", str(out)]
+        for part in parts:
+            argv += part
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            try:
+                rc = main(argv)
+            except SystemExit as exc:
+                rc = exc.code
+        assert rc in (0, 2), (argv, err.getvalue())
+        assert "Traceback" not in err.getvalue(), argv
+        outcomes[rc] = outcomes.get(rc, 0) + 1
+
+    outcomes: dict[int, int] = {}
+    check()
+    assert outcomes.get(0, 0) > 0 and outcomes.get(2, 0) > 0, outcomes  # both paths were driven

@@ -638,7 +638,7 @@ def plan(args, rec) -> dict:
         except ValueError as exc:
             raise CommandError(f"--extent {extent:g} --resolution {resolution:g}: {exc}") from None
         if args.search == "coarse-to-fine":  # an implicit lattice, never materialised
-            grid, check_grid = (extent, resolution, center), _hull(center, extent)
+            grid, check_grid = ("lattice", extent, resolution, center), _hull(center, extent)
         else:
             make = grids.near_grid_2d if dims == 2 else grids.near_grid_3d
             grid = check_grid = make(extent, resolution, center)
@@ -744,6 +744,14 @@ def evaluate(
     from vinejax.srp import make_localizer
 
     fs, field, frame, mics, source = p["fs"], p["field"], p["frame"], p["mics"], p["source"]
+    grid = p["grid"]
+    if isinstance(grid, tuple) and grid[0] == "lattice":  # implicit, for coarse-to-fine
+        try:
+            from vinejax.srp import lattice
+        except ImportError:  # the layout before vinejax.srp became a package
+            from vinejax.hierarchical import lattice
+
+        grid = lattice(*grid[1:], p["dims"])
     out = []
     for st in p["stages"]:
         sub, starts = st["mics"], st["starts"]
@@ -763,7 +771,7 @@ def evaluate(
         with warnings.catch_warnings():  # reported once for all stages by plan()
             warnings.simplefilter("ignore", ArrayGeometryWarning)
             loc = make_localizer(
-                mics[sub], p["grid"], fs, frame_len=frame, field=field, method=method,
+                mics[sub], grid, fs, frame_len=frame, field=field, method=method,
                 search=search,
             )  # fmt: skip
         b = min(batch, 1 << int(np.ceil(np.log2(starts.size))))  # few distinct shapes
