@@ -423,3 +423,16 @@ def test_fuzz_arguments_give_no_traceback(rec, capsys, monkeypatch):
         assert rc == 2 and err.strip().splitlines()[-1].startswith("vinejax localize: error")
 
     one()
+
+
+def test_long_frames_get_smaller_batches_with_the_same_estimates(rec, monkeypatch):
+    from vinejax import grids
+
+    _, x = rec
+    sig = x[:, : 3 * N].astype(np.float32) / 32768
+    kw = dict(grid=grids.near_grid_2d(1.6, 0.04, _circle().mean(0)), frame=N, hop=N)
+    full = pipeline.localize(sig, _circle(), FS, **kw)
+    monkeypatch.setattr(pipeline, "MAX_BATCH_SAMPLES", 2 * 4 * N)  # 2 frames a call, 1 padded
+    small = pipeline.localize(sig, _circle(), FS, **kw)
+    np.testing.assert_allclose(small.estimates, full.estimates, atol=1e-6)
+    assert small.valid.tolist() == full.valid.tolist() == [True] * 3

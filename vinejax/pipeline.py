@@ -22,6 +22,11 @@ from vinejax import srp as _srp
 #: (~6 minutes of 44.1 kHz audio at a 2048-sample hop).
 SCAN_FRAMES = 8192
 
+#: samples (frames x channels x frame length) one jitted call takes at most: 2**24 float32
+#: samples are 64 MB of input (a few hundred MB with its spectra); the paper's 256 frames
+#: of 5 x 2048 are 2.6 M. Longer frames get smaller batches instead of an out-of-memory.
+MAX_BATCH_SAMPLES = 1 << 24
+
 #: lowest sample rate :func:`localize` takes: below it no band carries delays an array of
 #: centimetres to a metre can resolve (recorders run at 16-48 kHz)
 MIN_SAMPLE_RATE = 1000.0
@@ -315,7 +320,8 @@ def localize(
       frame, hop: frame length and hop in samples (paper: 2048 and 2048).
       method, band, c, refine: see :func:`vinejax.srp.localize_frames`; an explicit
         band must lie below the Nyquist frequency (:func:`check_band`).
-      batch: frames per jitted call (one compilation serves all batches). Up to
+      batch: frames per jitted call (one compilation serves all batches; fewer if
+        they would hold more than :data:`MAX_BATCH_SAMPLES` samples). Up to
         :data:`SCAN_FRAMES` frames in all run one after the other inside the call
         (``batching="scan"`` of :func:`vinejax.srp.make_localizer`: compiles ~0.4 s
         faster), longer recordings vectorized (~1.5x the throughput).
@@ -369,7 +375,7 @@ def localize(
         search_options=search_options,
         batching="scan" if n <= SCAN_FRAMES else "vmap",
     )
-    batch = max(1, min(int(batch), n))
+    batch = max(1, min(int(batch), n, MAX_BATCH_SAMPLES // (mics.shape[0] * int(frame))))
     parts = []
     for start in range(0, n, batch):
         chunk = np.ascontiguousarray(view[:, start : start + batch].transpose(1, 0, 2))
