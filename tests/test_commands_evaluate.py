@@ -145,6 +145,7 @@ REC_ERRORS = [
     (["--initial-mics", "-1"], ["--initial-mics", "channel -1"]),
     (["--initial-mics", "a"], ["--initial-mics", "'a'"]),
     (["--initial-mics", "1,1"], ["--initial-mics", "twice"]),
+    (["--initial-mics", "0,1"], ["--initial-mics only applies with eversion events"]),
     (["--extent", "100", "--resolution", "0.01"], ["100,000,000 points", "coarser resolution"]),
     (
         ["--extent", "100", "--resolution", "0.01", "--search", "coarse-to-fine"],
@@ -355,6 +356,16 @@ def test_events_out_of_range_and_garbage(near_copy, tmp_path, capsys):
     ev.write_text("mic,time_s\n1,0.01\nhello world\n")
     rc, _, err = _run(["evaluate", str(near_copy), "--events", str(ev)], capsys)
     _one_line_error(rc, err, "--events", "expected 'mic,time_s'")
+    for text, needles in [
+        ("1,0.01\n2,0.02\n1,0.03\n", ["events.csv:3", "mic 1", "second eversion event"]),
+        ("1,-0.5\n", ["events.csv:1", "-0.5"]),
+        ("1,99\n", ["events.csv:1", "past the recording's end"]),
+        ("1,nan\n", ["events.csv:1"]),
+        ("1.5,0.1\n", ["events.csv:1"]),
+    ]:
+        ev.write_text(text)
+        rc, _, err = _run(["evaluate", str(near_copy), "--events", str(ev)], capsys)
+        _one_line_error(rc, err, "--events", *needles)
     ev.write_text("# nothing\n")
     rc, _, err = _run(["evaluate", str(near_copy), "--events", str(ev)], capsys)
     _one_line_error(rc, err, "--events", "mic,time_s")
@@ -412,7 +423,7 @@ def test_near_recording_scored_as_far_field_warns(recs, tmp_path, capsys):
 def test_near_field_stages_and_strict_json(recs, tmp_path, capsys):
     """Stages from events (a duplicate ignored with a warning), strict JSON for skipped ones."""
     ev = tmp_path / "events.csv"
-    ev.write_text("mic,time_s\n2,0.0\n3,0.0929\n3,0.1\n")  # 4096 / 44100 s; 3 again
+    ev.write_text("mic,time_s\n2,0.0\n4,0.05\n3,0.0929\n")  # 4096 / 44100 s; 4 is out
     out = tmp_path / "nr"
     rc, so, err = _run(
         ["evaluate", str(recs["near"]), "--out", str(out), "--events", str(ev)]
@@ -420,7 +431,7 @@ def test_near_field_stages_and_strict_json(recs, tmp_path, capsys):
         capsys,
     )
     assert rc == 0, err
-    assert "eversion event for mic 3" in err and "ignored" in err
+    assert "eversion event for mic 4" in err and "ignored" in err and "--initial-mics" in err
     text = (out / "evaluation.json").read_text()
     assert "NaN" not in text
     st = json.loads(text)["stages"]

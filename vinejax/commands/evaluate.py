@@ -499,31 +499,43 @@ def _parse_initial(text: str, n_channels: int) -> list[int]:
     return out
 
 
-def _add_events(args, meta: dict, n_channels: int, n_samples: int, fs: float) -> None:
-    """Append ``--events`` to the sidecar's, placed by WAV sample; warn about odd ones."""
+def _add_events(args, meta: dict, n_channels: int, fs: float) -> None:
+    """Append ``--events`` to the sidecar's, placed by WAV sample.
+
+    Refused as ``vinejax record --add-events`` refuses them: a channel the recording lacks,
+    a time past its end, a microphone with two events (it clears the tail once).
+    """
     from vinejax.cli import CommandError
-    from vinejax.hw.recorder import parse_eversion_file, time_to_wav_sample
+    from vinejax.hw.recorder import read_eversion_file, time_to_wav_sample
 
     try:
-        evs = parse_eversion_file(args.events)
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        evs = read_eversion_file(args.events)
+    except (OSError, ValueError) as exc:
         raise CommandError(f"--events: {exc}") from None
     if not evs:
         raise CommandError(f"--events {args.events} holds no 'mic,time_s' line")
-    end_s = n_samples / fs
-    for mic, t in evs:
+    end_s = max(s["time_s"] + s["n"] / fs for s in meta["segments"])
+    seen = {e["mic"]: f"the sidecar's event at {e['wav_sample'] / fs:.3g} s"
+            for e in meta["eversion_events"]}  # fmt: skip
+    where = f"--events {args.events}"
+    for line, mic, t in evs:
         if not 0 <= mic < n_channels:
             raise CommandError(
-                f"--events {args.events}: mic {mic} is not a channel of the recording"
-                f" (0..{n_channels - 1})"
+                f"{where}:{line}: mic {mic} is not a channel of the recording (0..{n_channels - 1})"
             )
-        if not math.isfinite(t):
-            raise CommandError(f"--events {args.events}: mic {mic} has time {t}: give seconds")
-        if t < 0 or t > end_s:
-            _warn(
-                f"--events: mic {mic} at {t:g} s is outside the recording (0 to {end_s:.3g} s);"
-                f" placed at its {'start' if t < 0 else 'end'}"
+        if not (math.isfinite(t) and t >= 0):
+            raise CommandError(f"{where}:{line}: time {t} is not seconds >= 0")
+        if t > end_s + 1e-6:
+            raise CommandError(
+                f"{where}:{line}: mic {mic} at {t:g} s is past the recording's end"
+                f" ({end_s:.3f} s); times are seconds since the recording started"
             )
+        if mic in seen:
+            raise CommandError(
+                f"{where}:{line}: mic {mic} has a second eversion event ({seen[mic]});"
+                " a microphone clears the tail once"
+            )
+        seen[mic] = f"line {line}"
         meta["eversion_events"].append(
             {"mic": mic, "time_s": t, "wav_sample": time_to_wav_sample(meta, t)}
         )
@@ -599,7 +611,13 @@ def plan(args, rec) -> dict:
         )
     initial = _parse_initial(args.initial_mics, M)
     if args.events:
-        _add_events(args, meta, M, T, fs)
+        _add_events(args, meta, M, fs)
+    if initial and not meta["eversion_events"]:
+        raise CommandError(
+            "--initial-mics only applies with eversion events, and the recording has none:"
+            " give --events FILE (mic,time_s lines), or drop --initial-mics to score every"
+            " channel in one stage"
+        )
     _dedupe_events(meta, initial, fs)
     mics, src, origin = _ground_truth(args, meta, M)
     dims = args.dims
