@@ -3,45 +3,156 @@
 Reads TMAP packets (``--port`` or a Teensy found by USB id; ``--emulate`` runs
 a built-in emulator), localizes every ``--hop`` samples with the streaming
 localizer (``vinejax.stream``) and shows the SRP map with the estimate in a
-live matplotlib window, or prints one line per frame with ``--text`` (also
-the fallback without a display). Counters: frames localized, frames dropped
-(device samples that never made a frame because of losses), packets lost,
-device drops, queue overflows, and the latency from the arrival of a frame's
-last byte to its estimate.
+live matplotlib window, or prints one line per frame with ``--text``. Without a
+display, or when matplotlib's backend cannot open a window (``MPLBACKEND=Agg``,
+an unreachable X server), it says so on stderr and falls back to text.
+
+Every argument, the microphone array (``vinejax.arraycheck``) and the port are
+checked before anything is simulated, compiled or opened.
+
+Counters: frames localized, frames dropped (device samples that never made a
+frame: packets lost on the link, device drops, queue overflows, and packets
+discarded to catch up), packets lost, device drops, queue overflows, and the
+latency from the arrival of a frame's last byte to its estimate. When the loop
+falls behind the device (a slow window, a loaded machine), packets that waited
+longer than ``--max-lag`` seconds are discarded rather than localized late, and
+counted as dropped.
+
+Stopping: ``--seconds``, closing the window, Ctrl-C (SIGINT) or SIGTERM all end
+the loop cleanly and print the summary on stderr. Exit status: 0 after
+``--seconds`` or a closed window, 130 after SIGINT, 143 after SIGTERM (the
+shell's 128 + signal number), 2 for bad input. A second signal of the same kind
+acts at once (SIGINT: ``vinejax live: interrupted``; SIGTERM: the default kill).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from vinejax.commands.argtypes import finite_float, positive_float, positive_int
 from vinejax.commands.emulate import add_emulator_arguments, add_geometry_arguments
+
+#: speed of sound the streaming localizer uses (m/s), for the shortest usable frame
+_C = 343.0
+
+_EPILOG = (
+    "Exit status: 0 done (--seconds or window closed), 2 bad input, 130 after Ctrl-C"
+    " (SIGINT), 143 after SIGTERM; the summary is printed in every case. Anything else,"
+    " or a Python traceback, is a bug to report."
+)
+
+
+def _smoothing(text: str) -> float:
+    """argparse type: a number in [0, 1)."""
+    value = finite_float(text)
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(
+            "must be a number in [0, 1) (0: no smoothing; 1 would never update the"
+            f" estimate), got {text}"
+        )
+    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = _EPILOG
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--port", default=None, help="device path, pty path or socket:// URL")
-    src.add_argument("--emulate", action="store_true", help="use a built-in device emulator")
+    src.add_argument(
+        "--port",
+        default=None,
+        help="device path, pty path or socket:// URL (default: the first Teensy found by USB id)",
+    )
+    src.add_argument(
+        "--emulate",
+        action="store_true",
+        help="stream from a built-in device emulator instead of a device (default: off)",
+    )
     add_geometry_arguments(p)
-    p.add_argument("--field", choices=["near", "far"], default="near")
-    p.add_argument("--frame", type=int, default=2048, help="samples per frame (2048)")
-    p.add_argument("--hop", type=int, default=None, help="samples between frames (frame)")
-    p.add_argument("--smoothing", type=float, default=0.0, help="tracker smoothing in [0, 1)")
-    p.add_argument("--gate", type=float, default=None, help="tracker gate (m or rad)")
-    p.add_argument("--text", action="store_true", help="text output (no window)")
-    p.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
-    p.add_argument("--every", type=int, default=1, help="text mode: print every k-th frame")
+    p.add_argument(
+        "--field",
+        choices=["near", "far"],
+        default="near",
+        help="near: locate the source's position on a 3 m x 3 m grid at 5 cm (2-D arrays; a 3 m"
+        " cube at 10 cm in 3-D) centred on the array; far: its direction (1-degree azimuths;"
+        " 2000 directions in 3-D) (default: near)",
+    )
+    p.add_argument(
+        "--fs",
+        type=positive_float,
+        default=44100.0,
+        help="sample rate the localizer is built for, Hz; must match the device's (default: 44100)",
+    )
+    p.add_argument(
+        "--frame",
+        type=positive_int,
+        default=2048,
+        help="samples per frame, at least twice the array's largest delay (default: 2048)",
+    )
+    p.add_argument(
+        "--hop",
+        type=positive_int,
+        default=None,
+        help="samples between frame starts, in [1, --frame] (default: --frame)",
+    )
+    p.add_argument(
+        "--smoothing",
+        type=_smoothing,
+        default=0.0,
+        help="tracker: weight of the previous estimate, in [0, 1) (default: 0, no smoothing)",
+    )
+    p.add_argument(
+        "--gate",
+        type=positive_float,
+        default=None,
+        help="tracker: largest jump of the tracked estimate, m (near field) or rad (far field);"
+        " farther estimates are outliers (default: no gate)",
+    )
+    p.add_argument(
+        "--text",
+        action="store_true",
+        help="print one line per frame instead of the live window (default: the window when a"
+        " display and an interactive matplotlib backend exist, else text with a note)",
+    )
+    p.add_argument(
+        "--seconds",
+        type=positive_float,
+        default=None,
+        help="stop after S seconds of streaming (default: until Ctrl-C or SIGTERM)",
+    )
+    p.add_argument(
+        "--every",
+        type=positive_int,
+        default=1,
+        help="text mode: print every k-th frame (default: 1, every frame)",
+    )
+    p.add_argument(
+        "--max-lag",
+        type=positive_float,
+        default=1.0,
+        metavar="S",
+        help="when the loop falls behind, discard packets that waited longer than S seconds to"
+        " catch up; they count as dropped (default: 1)",
+    )
     add_emulator_arguments(p)
 
 
 @dataclass
 class LiveStats:
-    """Counters of a live session."""
+    """Counters of a live session.
+
+    ``discarded_packets`` / ``discarded_samples``: audio packets the loop skipped to catch
+    up with the device (they waited longer than ``max_lag``); their samples count in
+    ``expected_frames``, so the frames they would have made count as dropped.
+    ``max_lag_s``: the longest a packet waited between its arrival and its processing.
+    """
 
     frames: int = 0
     invalid: int = 0
@@ -49,6 +160,9 @@ class LiveStats:
     last_end: int = 0
     latencies: list[float] = field(default_factory=list)
     computes: list[float] = field(default_factory=list)
+    discarded_packets: int = 0
+    discarded_samples: int = 0
+    max_lag_s: float = 0.0
 
     def expected_frames(self, frame: int, hop: int) -> int:
         """Frames the device samples seen so far would give without any loss."""
@@ -56,6 +170,10 @@ class LiveStats:
             return 0
         span = self.last_end - self.first_index
         return 0 if span < frame else (span - frame) // hop + 1
+
+    def dropped_frames(self, frame: int, hop: int) -> int:
+        """Frames lost to link losses, device drops, overflows and catch-up discards."""
+        return max(0, self.expected_frames(frame, hop) - self.frames)
 
     def summary(self, frame: int, hop: int) -> dict:
         lat = np.asarray([x for x in self.latencies if np.isfinite(x)]) * 1e3
@@ -68,7 +186,10 @@ class LiveStats:
             "frames": self.frames,
             "invalid": self.invalid,
             "expected_frames": self.expected_frames(frame, hop),
-            "dropped_frames": max(0, self.expected_frames(frame, hop) - self.frames),
+            "dropped_frames": self.dropped_frames(frame, hop),
+            "discarded_packets": self.discarded_packets,
+            "discarded_samples": self.discarded_samples,
+            "max_lag_s": self.max_lag_s,
             "latency_ms_p50": q(lat, 50),
             "latency_ms_p90": q(lat, 90),
             "latency_ms_p99": q(lat, 99),
@@ -78,14 +199,41 @@ class LiveStats:
         }
 
 
-def live_loop(reader, stream, *, seconds=None, on_estimate=None, stop=None) -> LiveStats:
+def live_loop(
+    reader,
+    stream,
+    *,
+    seconds=None,
+    on_estimate=None,
+    stop=None,
+    max_lag=None,
+    on_discard=None,
+    stats: LiveStats | None = None,
+) -> LiveStats:
     """Feed packets from a started reader to a StreamingLocalizer until ``seconds``.
 
-    ``on_estimate(est, stats)`` is called for every frame. Returns the counters.
+    Args:
+      reader: a started ``SerialReader`` (anything with ``get(timeout)``).
+      stream: a ``StreamingLocalizer`` (``n_channels``, ``fs``, ``push_packet``).
+      seconds: stop after this long (None: until ``stop()``).
+      on_estimate: ``on_estimate(est, stats)`` is called for every frame.
+      stop: ``stop() -> bool`` is polled between packets; True ends the loop.
+      max_lag: packets that arrived more than this many seconds ago are discarded
+        (counted in ``stats``) instead of localized late; None keeps every packet.
+      on_discard: ``on_discard(lag_s, stats)`` is called for every discarded packet.
+      stats: counters to fill (a new :class:`LiveStats` if None), so a caller keeps
+        them when the loop ends with an exception.
+
+    Returns:
+      The counters.
+
+    Raises:
+      ValueError: the device's channel count or sample rate does not match the stream.
     """
     from vinejax.hw.protocol import Packet
 
-    stats = LiveStats()
+    stats = LiveStats() if stats is None else stats
+    fs = getattr(stream, "fs", None)
     t_end = None if seconds is None else time.monotonic() + seconds
     while (t_end is None or time.monotonic() < t_end) and not (stop and stop()):
         item = reader.get(timeout=0.05)
@@ -96,9 +244,23 @@ def live_loop(reader, stream, *, seconds=None, on_estimate=None, stop=None) -> L
                 f"the stream has {item.n_channels} channels but the geometry "
                 f"{stream.n_channels} microphones; pass a matching --mics/--preset"
             )
+        if fs and item.sample_rate and abs(item.sample_rate - fs) > 0.5:
+            raise ValueError(
+                f"the device streams at {item.sample_rate} Hz but the localizer was built for"
+                f" {fs:g} Hz; pass --fs {item.sample_rate}"
+            )
         if stats.first_index is None or item.sample_index < stats.last_end - item.n_samples:
             stats.first_index = item.sample_index  # (re)start, e.g. a device reboot
         stats.last_end = item.end_index
+        if item.host_time:
+            lag = time.monotonic() - item.host_time
+            stats.max_lag_s = max(stats.max_lag_s, lag)
+            if max_lag is not None and lag > max_lag:
+                stats.discarded_packets += 1
+                stats.discarded_samples += item.n_samples
+                if on_discard is not None:
+                    on_discard(lag, stats)
+                continue  # the stream sees the jump in sample index and starts afresh
         for est in stream.push_packet(item):
             stats.frames += 1
             stats.invalid += not est.valid
@@ -121,6 +283,40 @@ def _has_display() -> bool:
     return True
 
 
+def _non_interactive_backends() -> set[str]:
+    try:  # matplotlib >= 3.9
+        from matplotlib.backends import BackendFilter, backend_registry
+
+        return set(backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE))
+    except ImportError:  # pragma: no cover - matplotlib 3.8
+        from matplotlib import rcsetup
+
+        return {b.lower() for b in rcsetup.non_interactive_bk}
+
+
+def _window_problem() -> str | None:
+    """Why no live window can be shown (None if one can be tried)."""
+    if not _has_display():
+        return "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
+    try:
+        import matplotlib
+
+        backend = matplotlib.get_backend()
+    except Exception as exc:  # ImportError, or a backend named in MPLBACKEND that fails
+        return f"matplotlib cannot select a backend ({type(exc).__name__}: {exc})"
+    if backend.lower() in _non_interactive_backends():
+        return (
+            f"matplotlib's backend {backend!r} cannot open a window (chosen by MPLBACKEND or"
+            " matplotlibrc, or no GUI toolkit works here); set an interactive one, e.g."
+            " MPLBACKEND=TkAgg, for the live view"
+        )
+    return None
+
+
+class _NoWindow(Exception):
+    """The view could not open a window (the message says why)."""
+
+
 class _View:
     """A live matplotlib view: SRP map, microphones, raw and tracked estimates."""
 
@@ -131,6 +327,14 @@ class _View:
         self.field = field
         plt.ion()
         self.fig, self.ax = plt.subplots(figsize=(6.5, 6))
+        if getattr(self.fig.canvas, "required_interactive_framework", None) is None:
+            plt.close(self.fig)
+            shown = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or "?"
+            raise _NoWindow(
+                f"matplotlib fell back to its {plt.get_backend()!r} backend, which cannot open a"
+                f" window (is the display {shown} reachable, is a GUI toolkit such as Tk"
+                " installed?)"
+            )
         if field == "near":
             self.sc = self.ax.scatter(
                 grid[:, 0], grid[:, 1], c=np.zeros(len(grid)), marker="s", s=12, cmap="magma"
@@ -151,7 +355,17 @@ class _View:
         if field == "near":
             self.ax.plot(mics[:, 0], mics[:, 1], "ws", mec="k", label="mics")
             self.ax.legend(loc="upper right", fontsize=8)
+        self.ax.set_title("compiling the localizer ...", fontsize=8)
+        self.plt.pause(0.001)
         self.last = 0.0
+
+    @property
+    def closed(self) -> bool:
+        """The user closed the window."""
+        return not self.plt.fignum_exists(self.fig.number)
+
+    def close(self) -> None:
+        self.plt.close(self.fig)
 
     def update(self, est, text):
         now = time.monotonic()
@@ -175,95 +389,284 @@ class _View:
         self.plt.pause(0.001)
 
 
+def _check_port(port: str | None) -> None:
+    """Fail before any work if the device is plainly not there."""
+    from vinejax.cli import CommandError
+    from vinejax.hw.serial_reader import PortNotFoundError, find_teensy_port
+
+    if port is None:
+        try:
+            find_teensy_port()
+        except PortNotFoundError as exc:
+            raise CommandError(f"{exc}; or use --emulate") from None
+    elif "://" not in port and not os.path.exists(port):
+        raise CommandError(
+            f"--port {port}: no such device or pty; plug the device in, or give the path or"
+            " socket:// URL that `vinejax emulate` prints (or use --emulate)"
+        )
+
+
+class _Signals:
+    """SIGINT / SIGTERM end the loop (first one) instead of killing it mid-frame."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._old: dict[int, object] = {}
+
+    def _handle(self, signum, _frame) -> None:
+        if self.received is None:
+            self.received = signum
+        # a second signal acts at once: SIGINT raises KeyboardInterrupt, SIGTERM kills
+        default = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL
+        signal.signal(signum, default)
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+
+    def __call__(self) -> bool:
+        return self.received is not None
+
+
 def run(args: argparse.Namespace) -> int:
+    # SIGINT/SIGTERM end the session cleanly from here on (checked between the start-up
+    # stages and between packets); the summary is printed whenever one arrives
+    with _Signals() as signals:
+        session = _prepare(args)
+        try:
+            return session.run(signals)
+        finally:
+            session.close()
+
+
+def _prepare(args: argparse.Namespace) -> _Session:
+    """Check every argument, the array and the port before any work."""
+    from vinejax.arraycheck import check_mics
     from vinejax.cli import CommandError
     from vinejax.commands.emulate import mics_from_args
-    from vinejax.hw.serial_reader import PortNotFoundError, SerialReader
-    from vinejax.stream import StreamingLocalizer
 
-    emu = None
-    if args.emulate:
-        from vinejax.commands.emulate import build_emulator
+    # -- every argument before any work ------------------------------------------------
+    frame = args.frame
+    hop = frame if args.hop is None else args.hop
+    if hop > frame:
+        raise CommandError(
+            f"--hop must be in [1, --frame={frame}] (a hop longer than the frame leaves"
+            f" samples out), got {hop}"
+        )
+    mics = mics_from_args(args)
+    name = f"--mics {args.mics}" if args.mics else f"--preset {args.preset or 'circle'}"
+    try:
+        mics = check_mics(mics, name=name)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    aperture = float(np.linalg.norm(mics[:, None] - mics[None], axis=-1).max())
+    longest = math.ceil(aperture / _C * args.fs)  # samples
+    if frame < 2 * longest + 1:
+        raise CommandError(
+            f"--frame {frame} is too short for this array: its {aperture:.3g} m aperture gives"
+            f" delays up to {longest} samples at {args.fs:g} Hz, so a frame needs at least"
+            f" {2 * longest + 1} samples; pass --frame {max(2048, 2 * longest + 1)}"
+        )
+    if not args.emulate:
+        _check_port(args.port)
+    note = None if args.text else _window_problem()
+    if note is not None:
+        print(f"vinejax live: note: {note}: printing text (--text silences this)", file=sys.stderr)
+    return _Session(args, mics, name, hop, want_window=note is None and not args.text)
 
-        emu, mics, src = build_emulator(args)
-        port = emu.start()
-        print(f"emulator on {port}, source {src.round(3).tolist()}", file=sys.stderr)
-    else:
-        mics = mics_from_args(args)
+
+class _Session:
+    """One live session: grid, window, emulator, localizer, reader, loop, summary."""
+
+    def __init__(self, args, mics, name, hop, *, want_window):
+        self.args = args
+        self.mics = mics
+        self.name = name
+        self.hop = hop
+        self.want_window = want_window
+        self.view = None
+        self.emu = None
+        self.reader = None
+        self.stats = LiveStats()
+
+    def stop_device(self) -> None:
+        """Stop the reader and the emulator (idempotent)."""
+        if self.reader is not None:
+            self.reader.stop()
+        if self.emu is not None:
+            self.emu.stop()
+            self.emu = None
+
+    def close(self) -> None:
+        self.stop_device()
+        if self.view is not None:
+            self.view.close()
+            self.view = None
+
+    def run(self, signals: _Signals) -> int:
+        from vinejax.arraycheck import check_array
+        from vinejax.cli import CommandError
+        from vinejax.hw.serial_reader import PortNotFoundError, SerialReader
+        from vinejax.pipeline import default_grid
+        from vinejax.stream import StreamingLocalizer
+
+        args, mics = self.args, self.mics
+        if signals():
+            return self.finish(signals)
+        try:
+            grid = np.asarray(default_grid(mics, args.field), dtype=np.float32)
+            # the same key as make_localizer's own check, so each warning is given once
+            check_array(mics.astype(np.float32), grid, args.field, name=self.name)
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+        if self.want_window:
+            self.view = self._open_window(grid)
+        if signals():
+            return self.finish(signals)
+        src = None
+        if args.emulate:
+            from vinejax.commands.emulate import build_emulator
+
+            _say(f"simulating the emulator's {args.loop_seconds:g} s source loop ...")
+            try:
+                self.emu, _, src = build_emulator(args)
+            except ValueError as exc:
+                raise CommandError(f"emulator: {exc}") from None
+            if signals():
+                return self.finish(signals)
+        try:
+            stream = StreamingLocalizer(
+                mics,
+                args.fs,
+                grid=grid,
+                field=args.field,
+                frame_len=args.frame,
+                hop=self.hop,
+                smoothing=args.smoothing,
+                gate=args.gate,
+                return_map=self.view is not None,
+            )
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+        _say(
+            f"compiling the localizer ({grid.shape[0]} grid points, {mics.shape[0]} mics,"
+            f" {args.frame}-sample frames) ..."
+        )
+        _say(f"compiled in {stream.warmup():.1f} s")
+        if signals():
+            return self.finish(signals)
+
         port = args.port
-    text = args.text or not _has_display()
-    if not args.text and text:
-        print("no display: text mode (use --text to silence this)", file=sys.stderr)
-    try:
-        stream = StreamingLocalizer(
-            mics,
-            44100,
-            field=args.field,
-            frame_len=args.frame,
-            hop=args.hop,
-            smoothing=args.smoothing,
-            gate=args.gate,
-            return_map=not text,
-        )
-    except ValueError as exc:
-        if emu:
-            emu.stop()
-        raise CommandError(str(exc)) from None
-    print(f"compiling ({stream.grid.shape[0]} grid points) ...", file=sys.stderr)
-    stream.warmup()
-    try:
-        reader = SerialReader(port).start()
-    except PortNotFoundError as exc:
-        if emu:
-            emu.stop()
-        raise CommandError(str(exc)) from None
-    except Exception as exc:  # serial.SerialException
-        if emu:
-            emu.stop()
-        raise CommandError(f"cannot open {port}: {exc}") from None
+        if self.emu is not None:
+            port = self.emu.start()
+            _say(f"emulator on {port}, source {src.round(3).tolist()}")
+        try:
+            self.reader = reader = SerialReader(port).start()
+        except PortNotFoundError as exc:
+            raise CommandError(str(exc)) from None
+        except Exception as exc:  # serial.SerialException, OSError
+            raise CommandError(f"cannot open {port or 'the Teensy'}: {exc}") from None
+        view, frame, hop = self.view, args.frame, self.hop
 
-    hop = stream.hop
-    view = None if text else _View(mics, stream.grid, args.field)
+        def status(stats):
+            st = reader.parser.stats
+            lat = [x for x in stats.latencies[-50:] if np.isfinite(x)]
+            med = 1e3 * np.median(lat) if lat else 0.0
+            return (
+                f"frames {stats.frames} dropped {stats.dropped_frames(frame, hop)}"
+                f" | pkts lost {st.packets_lost} dev drops {st.device_drops} crc {st.bad_crc}"
+                f" ovf {reader.stats.queue_overflows} | latency {med:.1f} ms"
+            )
 
-    def status(stats):
-        st = reader.parser.stats
-        lat = [x for x in stats.latencies[-50:] if np.isfinite(x)]
-        dropped = max(0, stats.expected_frames(args.frame, hop) - stats.frames)
-        med = 1e3 * np.median(lat) if lat else 0.0
-        return (
-            f"frames {stats.frames} dropped {dropped}"
-            f" | pkts lost {st.packets_lost} dev drops {st.device_drops} crc {st.bad_crc}"
-            f" ovf {reader.stats.queue_overflows} | latency {med:.1f} ms"
-        )
+        def on_estimate(est, stats):
+            line = (
+                f"t={est.time_s:9.3f} s  {_fmt_est(est.estimate, args.field)}  "
+                f"tracked {_fmt_est(est.smoothed, args.field)}  P={est.power:5.2f}"
+                + ("" if est.valid else "  (invalid)")
+            )
+            if view is not None:
+                view.update(est, line + "\n" + status(stats))
+            elif stats.frames % args.every == 0:
+                print(line + "  | " + status(stats), flush=True)
 
-    def on_estimate(est, stats):
-        line = (
-            f"t={est.time_s:9.3f} s  {_fmt_est(est.estimate, args.field)}  "
-            f"tracked {_fmt_est(est.smoothed, args.field)}  P={est.power:5.2f}"
-            + ("" if est.valid else "  (invalid)")
-        )
-        if view is not None:
-            view.update(est, line + "\n" + status(stats))
-        elif stats.frames % max(1, args.every) == 0:
-            print(line + "  | " + status(stats), flush=True)
+        def on_discard(lag, stats):
+            if stats.discarded_packets == 1:
+                _say(
+                    f"warning: {lag:.2f} s behind the device: discarding packets that waited"
+                    f" more than --max-lag {args.max_lag:g} s to catch up (counted as dropped)"
+                )
 
-    stats = None
-    try:
-        stats = live_loop(reader, stream, seconds=args.seconds, on_estimate=on_estimate)
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
-    except KeyboardInterrupt:
-        pass
-    finally:
-        reader.stop()
-        if emu:
-            emu.stop()
-    if stats is not None:
-        s = stats.summary(args.frame, hop)
-        print(
-            f"{s['frames']} frames ({s['invalid']} invalid), {s['dropped_frames']} dropped; "
-            f"latency p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms; "
-            f"compute p50 {s['compute_ms_p50']:.2f} ms",
-            file=sys.stderr,
+        _say(
+            f"localizing {args.fs / hop:.1f} frames/s from {port or reader.port_name}"
+            + (" in the window" if view is not None else "")
+            + "; Ctrl-C or SIGTERM stops and prints the summary"
         )
-    return 0
+        try:
+            live_loop(
+                reader,
+                stream,
+                seconds=args.seconds,
+                on_estimate=on_estimate,
+                stop=lambda: signals() or (view is not None and view.closed),
+                max_lag=args.max_lag,
+                on_discard=on_discard,
+                stats=self.stats,
+            )
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+        except KeyboardInterrupt:  # a second Ctrl-C
+            return self.finish(signals, interrupted=True)
+        return self.finish(signals)
+
+    def _open_window(self, grid):
+        note = None
+        try:
+            return _View(self.mics, grid, self.args.field)
+        except _NoWindow as exc:
+            note = str(exc)
+        except Exception as exc:  # a GUI toolkit that cannot reach the display (TclError, ...)
+            note = f"cannot open a window ({type(exc).__name__}: {exc})"
+        _say(f"note: {note}: printing text (--text silences this)")
+        return None
+
+    def finish(self, signals: _Signals, *, interrupted: bool = False) -> int:
+        """Stop the device side, print the summary; the exit status."""
+        self.stop_device()
+        code, why = 0, ""
+        if signals.received is not None:
+            code = 128 + int(signals.received)
+            why = f"stopped by {signal.Signals(signals.received).name}: "
+            if self.reader is None:
+                why += "before streaming started: "
+        elif interrupted:
+            code, why = 130, "interrupted: "
+        s = self.stats.summary(self.args.frame, self.hop)
+        catch_up = (
+            f" ({s['discarded_packets']} packets discarded to catch up, up to"
+            f" {s['max_lag_s']:.2f} s behind)"
+            if s["discarded_packets"]
+            else ""
+        )
+        timing = (
+            f"; latency p50 {s['latency_ms_p50']:.2f} ms, p99 {s['latency_ms_p99']:.2f} ms,"
+            f" max {s['latency_ms_max']:.2f} ms; compute p50 {s['compute_ms_p50']:.2f} ms"
+            if s["frames"]
+            else ""
+        )
+        _say(
+            f"{why}{s['frames']} frames ({s['invalid']} invalid), {s['dropped_frames']}"
+            f" dropped{catch_up}{timing}"
+        )
+        return code
+
+
+def _say(text: str) -> None:
+    print(f"vinejax live: {text}", file=sys.stderr, flush=True)
