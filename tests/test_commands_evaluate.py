@@ -571,3 +571,52 @@ def test_fuzz_arguments_never_give_a_traceback(recs, tmp_path_factory, monkeypat
     outcomes: dict[int, int] = {}
     check()
     assert outcomes.get(0, 0) > 0 and outcomes.get(2, 0) > 0, outcomes  # both paths were driven
+
+
+# -- motion capture ---------------------------------------------------------------------------
+
+
+def _mocap_rows(positions, jitter=None):
+    rows = ["frame,marker,x,y,z"]
+    for f in range(3):
+        for name, p in positions:
+            d = 0.0 if jitter is None or name != jitter else 300.0 * f  # mm
+            rows.append(f"{f},{name},{1000 * p[0] + d:.3f},{1000 * p[1]:.3f},100")
+    return "\n".join(rows) + "\n"
+
+
+MOCAP_MARKERS = ["--mic-markers", ",".join(f"mic{i}" for i in range(5)), "--source-marker", "spk"]
+MOCAP_POSITIONS = [*((f"mic{i}", m) for i, m in enumerate(MICS)), ("spk", SRC)]
+
+
+def test_mocap_moving_marker_warns_and_bad_files_are_errors(recs, tmp_path, capsys):
+    cap = tmp_path / "cap.csv"
+    cap.write_text(_mocap_rows(MOCAP_POSITIONS, jitter="spk"))
+    # --frame 64 stops it after the ground truth is read, before any localization
+    rc, _, err = _run(
+        ["evaluate", str(recs["near"]), "--mocap", str(cap), *MOCAP_MARKERS, "--frame", "64"],
+        capsys,
+    )
+    _one_line_error(rc, err, "--frame 64")
+    warn = [ln for ln in err.splitlines() if "warning" in ln]
+    assert len(warn) == 1 and "marker 'spk' moved" in warn[0], err
+    assert warn[0].startswith("vinejax evaluate: warning:")
+    cases = [
+        (b"\xff\xfe\x00garbage", ["not a text (CSV) file"]),
+        (b"frame,marker,x,y\n0,a,1,2\n", ["position columns", "header"]),
+        (b"", ["empty motion-capture file"]),
+        (b"frame,marker,x,y,z\n", ["no marker has a valid"]),
+        (b"a;b;c\n1;2;3\n", ["wide layout"]),
+    ]
+    for data, needles in cases:
+        cap.write_bytes(data)
+        rc, _, err = _run(["evaluate", str(recs["near"]), "--mocap", str(cap), *MOCAP_MARKERS],
+                          capsys)  # fmt: skip
+        _one_line_error(rc, err, "--mocap", *needles)
+        assert "xyz_columns" not in err  # a Python argument, not a flag
+    cap.write_text(_mocap_rows(MOCAP_POSITIONS))
+    rc, _, err = _run(
+        ["evaluate", str(recs["near"]), "--mocap", str(cap), *MOCAP_MARKERS, "--cond-column", "q"],
+        capsys,
+    )
+    _one_line_error(rc, err, "--mocap", "confidence column 'q'")

@@ -9,9 +9,10 @@ Two layouts are read:
 
 Rows where a marker was not tracked (NaN, all-zero position as PhaseSpace
 writes for lost LEDs, or confidence <= ``min_cond``) are ignored; the
-remaining rows of each marker are averaged (static markers). Units are
-converted to metres and axes permuted/flipped with a spec such as ``"x,-z,y"``
-(output x, y, z taken from input x, -z, y: Y-up -> Z-up).
+remaining rows of each marker are averaged (static markers; one that moved more
+than :data:`MOVING_TOLERANCE` gets a :class:`MocapWarning`). Units are converted
+to metres and axes permuted/flipped with a spec such as ``"x,-z,y"`` (output
+x, y, z taken from input x, -z, y: Y-up -> Z-up).
 """
 
 from __future__ import annotations
@@ -19,11 +20,20 @@ from __future__ import annotations
 import csv
 import os
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+
+#: a marker whose tracked rows spread further than this (m, 95th percentile of the distance
+#: from its median position) moved during the capture: its mean is not a static position
+MOVING_TOLERANCE = 0.01
+
+
+class MocapWarning(UserWarning):
+    """The motion-capture data were read, but a marker is not what the import assumes."""
 
 
 def parse_axes(spec: str) -> tuple[np.ndarray, np.ndarray]:
@@ -77,7 +87,10 @@ def load_mocap_csv(
     if units not in UNITS:
         raise ValueError(f"units must be one of {sorted(UNITS)}, got {units!r}")
     ax_idx, ax_sign = parse_axes(axes)
-    text = Path(path).read_text(encoding="utf-8-sig")
+    try:
+        text = Path(path).read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text (CSV) file") from None
     lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise ValueError(f"{path}: empty motion-capture file")
@@ -95,14 +108,16 @@ def load_mocap_csv(
             ci = [low.index(c.lower()) for c in xyz_columns]
         except ValueError:
             raise ValueError(
-                f"{path}: columns {list(xyz_columns)} not all found in header {header}; "
-                "pass xyz_columns"
+                f"{path}: the long layout (a {id_column!r} column) needs the position columns"
+                f" {list(xyz_columns)}, not all found in header {header}"
             ) from None
         ii = low.index(id_column.lower())
         qi = None
         if cond_column is not None:
             if cond_column.lower() not in low:
-                raise ValueError(f"{path}: cond_column {cond_column!r} not in header {header}")
+                raise ValueError(
+                    f"{path}: the confidence column {cond_column!r} is not in header {header}"
+                )
             qi = low.index(cond_column.lower())
         for r in rows[1:]:
             if len(r) <= max(ci + [ii] + ([qi] if qi is not None else [])):
@@ -137,7 +152,18 @@ def load_mocap_csv(
         a = np.asarray(pts, dtype=np.float64)
         good = np.all(np.isfinite(a), axis=1) & np.any(a != 0.0, axis=1)
         if good.any():
-            p = a[good].mean(axis=0) * UNITS[units]
+            pts_m = a[good] * UNITS[units]
+            spread = np.percentile(np.linalg.norm(pts_m - np.median(pts_m, axis=0), axis=1), 95)
+            if spread > MOVING_TOLERANCE:
+                warnings.warn(
+                    f"{path}: marker {mid!r} moved during the capture (its {len(pts_m)}"
+                    f" tracked rows lie up to {spread * 100:.3g} cm from their median, 95th"
+                    f" percentile; tolerance {MOVING_TOLERANCE * 100:g} cm): its position is"
+                    " their mean, as for a static marker; trim the capture to the static part",
+                    MocapWarning,
+                    stacklevel=2,
+                )
+            p = pts_m.mean(axis=0)
             out[mid] = p[ax_idx] * ax_sign
     if not out:
         raise ValueError(f"{path}: no marker has a valid (tracked) position")
