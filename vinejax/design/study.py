@@ -26,6 +26,8 @@ import json
 import math
 import time
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +56,8 @@ from .scenarios import ScenarioSpec, draw_scenarios
 __all__ = [
     "Study",
     "load_study",
+    "find_study",
+    "builtin_studies",
     "study_from_dict",
     "run_study",
     "reevaluate_study",
@@ -91,8 +95,107 @@ class Study:
     select_far_reference: str | None = None
 
 
+#: The keys of ``[evaluation]`` that are not :class:`EvalConfig` fields, with their types.
+_EVAL_EXTRA = {
+    "n_near": int,
+    "n_far": int,
+    "seed": int,
+    "n_val_near": int,
+    "n_val_far": int,
+    "presets": tuple[str, ...],
+    "select_far_reference": str,
+}
+_TOP = {"name": str, "description": str, "seed": int}
+
+
+def _type_name(hint: Any) -> str:
+    """A reader's name for a type annotation (TOML words: integer, number, string, list)."""
+    origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):
+        names = [_type_name(a) for a in typing.get_args(hint) if a is not type(None)]
+        return " or ".join(names)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_type_name(args[0]).removeprefix('a ').removeprefix('an ')}s"
+        inner = ", ".join(_type_name(a).removeprefix("a ").removeprefix("an ") for a in args)
+        return f"a list of {len(args)} ({inner})"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false"}.get(
+        hint, getattr(hint, "__name__", str(hint))
+    )
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    """Whether a TOML value has the type of a field annotation (ints pass as floats)."""
+    if hint is Any:
+        return True
+    if hint is type(None):
+        return value is None
+    origin = typing.get_origin(hint)
+    if origin in (types.UnionType, typing.Union):
+        return any(_matches(value, a) for a in typing.get_args(hint))
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            return False
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_matches(v, args[0]) for v in value)
+        return len(value) == len(args) and all(
+            _matches(v, a) for v, a in zip(value, args, strict=True)
+        )
+    if hint is bool:
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if hint is int:
+        return isinstance(value, int)
+    if hint is float:
+        return isinstance(value, int | float)
+    if hint is str:
+        return isinstance(value, str)
+    return True
+
+
+def _check_types(table: str, d: Any, hints: dict[str, Any]) -> dict[str, Any]:
+    """Check that ``d`` is a table whose known keys have the annotated types.
+
+    Unknown keys are left to the section's ``from_dict`` (which lists the allowed ones).
+
+    Raises:
+      ValueError: naming the table, the key, the expected type and the value given.
+    """
+    where = f"[{table}]" if table else "top level"
+    if not isinstance(d, dict):
+        raise ValueError(f"{where} must be a table ([{table}] with key = value lines); got {d!r}")
+    for key, value in d.items():
+        if key in hints and not _matches(value, hints[key]):
+            raise ValueError(
+                f"{where} {key} must be {_type_name(hints[key])}; got {value!r}"
+                + (f" ({type(value).__name__})" if not isinstance(value, str) else "")
+            )
+    return d
+
+
 def study_from_dict(d: dict[str, Any]) -> Study:
-    """Parse a study table (as loaded from TOML); bad keys or values raise ValueError."""
+    """Parse a study table (as loaded from TOML); bad keys or values raise ValueError.
+
+    Every value of a known key is type-checked first (the error names the table and the
+    key, e.g. ``[path] n_mics must be an integer; got 'five'``).
+    """
+    _check_types("", d, _TOP)
+    sections = {
+        "path": PathSpec,
+        "scenarios": ScenarioSpec,
+        "objective": ObjectiveConfig,
+        "optimizer": OptimizerConfig,
+    }
+    for table, cls in sections.items():
+        if table in d:
+            _check_types(table, d[table], typing.get_type_hints(cls))
+    if "evaluation" in d:
+        _check_types(
+            "evaluation", d["evaluation"], {**typing.get_type_hints(EvalConfig), **_EVAL_EXTRA}
+        )
     allowed = {
         "name",
         "description",
@@ -172,16 +275,65 @@ def study_from_dict(d: dict[str, Any]) -> Study:
 
 
 def load_study(path: str | Path) -> Study:
-    """Read and parse a study TOML file."""
+    """Read and parse a study TOML file.
+
+    Raises:
+      ValueError: the file is missing or unreadable, not TOML, or a key or value is bad;
+        the message starts with the file name.
+    """
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"study file {str(p)!r} does not exist")
-    with p.open("rb") as fh:
-        try:
+    try:
+        with p.open("rb") as fh:
             d = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"study file {str(p)!r} is not valid TOML: {exc}") from None
-    return study_from_dict(d)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"study file {str(p)!r} is not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read study file {str(p)!r}: {exc}") from None
+    try:
+        return study_from_dict(d)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"study file {str(p)!r}: {exc}") from None
+
+
+#: Built-in study files (copies of the repository's ``design/*.toml``, shipped with the
+#: package so ``vinejax design`` works after a plain install, from any folder), and
+#: ``smoke``, a tiny study for a quick end-to-end check (``--config smoke --steps 2``).
+def builtin_studies() -> dict[str, Any]:
+    """Name -> path (an ``importlib.resources`` Traversable) of the packaged study files."""
+    from importlib.resources import files
+
+    folder = files("vinejax.design") / "studies"
+    return {
+        f.name.removesuffix(".toml"): f
+        for f in sorted(folder.iterdir(), key=lambda f: f.name)
+        if f.name.endswith(".toml")
+    }
+
+
+def find_study(config: str | Path) -> Path:
+    """The study file a ``--config`` names: an existing file, else a built-in study.
+
+    ``config`` may be a path (``my.toml``), a built-in name (``study1_5mic_near_13db``,
+    ``smoke``) or the repository path of a built-in (``design/study1_....toml``), which
+    then works outside the checkout too.
+
+    Raises:
+      ValueError: no such file and no built-in study of that name (listing them).
+    """
+    p = Path(config)
+    if p.is_file():
+        return p
+    studies = builtin_studies()
+    name = p.name.removesuffix(".toml")
+    if name in studies and (p.parent in (Path("."), Path("design")) or str(p) == name):
+        with_path = studies[name]
+        return Path(str(with_path))
+    raise ValueError(
+        f"study file {str(config)!r} does not exist; give a TOML file or a built-in study: "
+        + ", ".join(studies)
+    )
 
 
 def _feasible(p: DesignParams, ps: PathSpec) -> bool:
@@ -283,10 +435,21 @@ def run_study(
         far_ref_mics = _preset_positions(study.select_far_reference, ps)
     obj = make_objective(train, spec, study.objective, far_reference=far_ref_mics)
     log(
-        f"[{study.name}] {len(inits)} starts, {spec.n_near} near + {spec.n_far} far scenarios/step"
+        f"[{study.name}] optimising {len(inits)} starts x {opt_cfg.steps} steps, "
+        f"{spec.n_near} near + {spec.n_far} far scenarios/step"
         + (f" (fresh every {opt_cfg.resample_every} steps)" if opt_cfg.resample_every else "")
         + f", {obj.config.bins().size} bins, stages {[int(x) for x in obj.masks.sum(1)]}"
+        + " (the first step compiles)"
     )
+    every = max(1, opt_cfg.steps // 10)
+
+    def _lines(i: int, rec: dict) -> None:  # without a progress bar: a line every 10 %
+        if (i + 1) % every == 0 or i + 1 == opt_cfg.steps:
+            log(
+                f"[{study.name}] step {i + 1}/{opt_cfg.steps}, best loss "
+                f"{min(rec['loss']):.4f}, {rec['time_s']:.0f} s"
+            )
+
     res = optimize(
         obj,
         ps,
@@ -294,6 +457,7 @@ def run_study(
         labels,
         opt_cfg,
         progress=progress,
+        callback=None if progress else _lines,
         scenario_fn=lambda e: draw_scenarios(spec, m, study.seed, epoch=e),
     )
     t_opt = time.perf_counter() - t_start
@@ -320,6 +484,10 @@ def run_study(
             "raise clearance_weight/workspace_weight, loosen the constraints or add starts"
         )
     names = list(cand)
+    log(
+        f"[{study.name}] optimisation done ({t_opt:.0f} s, {res.steps_run} steps); validating "
+        f"{len(names)} candidates on {val_spec.n_near} near + {val_spec.n_far} far scenarios"
+    )
     val_geos = {n: np.asarray(params_to_mics(cand[n], ps)) for n in names}
     far_ref = study.select_far_reference
     if far_ref is not None:
@@ -392,7 +560,14 @@ def run_study(
         f"[{study.name}] picked {pick} (validation metric {masked.min():.4f}); "
         f"optimisation {t_opt:.1f} s, {res.steps_run} steps"
     )
+    if out_dir is not None:  # the optimised path is kept even if the evaluation fails
+        _write_path(Path(out_dir), study, array, res, pick)
+        log(f"[{study.name}] wrote {Path(out_dir) / 'best_path.json'} and history.json")
     # --- held-out evaluation against the presets
+    log(
+        f"[{study.name}] held-out evaluation: optimized + {len(study.presets)} presets on "
+        f"{study.n_eval_near} near + {study.n_eval_far} far scenarios"
+    )
     saved = _saved_positions(_geo.array_to_dict(array))
     ev, held, ev_spec, skipped, t_eval = _held_out(study, saved, log)
     w_ev = _stage_weights(study, ev.stages)
@@ -648,19 +823,24 @@ def evaluation_markdown(ev, summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_outputs(out, study, array, res, ev, summary, held, ev_spec) -> None:
+def _write_path(out: Path, study, array, res, pick: str) -> None:
+    """``best_path.json`` and ``history.json`` (the optimisation's result)."""
     out.mkdir(parents=True, exist_ok=True)
     d = _geo.array_to_dict(
         array,
         study=study.name,
         kappa_max=study.path.kappa_max,
-        picked_start=summary["picked_start"],
+        picked_start=pick,
         note="microphone centroid at the origin, +x = growth direction of the paper presets",
     )
     (out / "best_path.json").write_text(json.dumps(d, indent=2))
     hist = dict(res.history)
     hist["labels"] = res.labels
     (out / "history.json").write_text(json.dumps(_jsonable(hist)))
+
+
+def _write_outputs(out, study, array, res, ev, summary, held, ev_spec) -> None:
+    _write_path(out, study, array, res, summary["picked_start"])
     _write_evaluation(out, study, ev, summary)
     try:
         _figure(out / "design.png", study, array, res, held, ev_spec)
