@@ -1,0 +1,351 @@
+"""``vinejax live``: bad input is refused in one line before any work, degenerate arrays
+are refused and limited ones warned once, a window that cannot open falls back to text
+with a note, a loop that falls behind counts what it discards, and SIGINT/SIGTERM end
+the session with its summary (exit 130/143), never a traceback."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vinejax.cli import main
+from vinejax.commands import live
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="pty/POSIX signals only")
+
+
+def _mics(tmp_path, positions, name="mics.json"):
+    f = tmp_path / name
+    f.write_text(json.dumps({"mics": positions}))
+    return str(f)
+
+
+def _one_line_error(err: str, start: str) -> None:
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines, "nothing on stderr"
+    assert lines[-1].startswith(start), lines[-1]
+    assert sum("error:" in ln for ln in lines) == 1
+
+
+# -- argparse refuses each bad value (exit 2, one line naming the option) ------------------
+BAD_VALUES = [
+    ("--every", "0"),
+    ("--every", "-1"),
+    ("--every", "x"),
+    ("--seconds", "-1"),
+    ("--seconds", "0"),
+    ("--seconds", "nan"),
+    ("--frame", "0"),
+    ("--frame", "-5"),
+    ("--frame", "1.5"),
+    ("--hop", "0"),
+    ("--hop", "-1"),
+    ("--smoothing", "1"),
+    ("--smoothing", "-0.1"),
+    ("--smoothing", "nan"),
+    ("--gate", "0"),
+    ("--gate", "-1"),
+    ("--gate", "inf"),
+    ("--max-lag", "0"),
+    ("--fs", "0"),
+    ("--fs", "-44100"),
+    # shared with `emulate` (validated there)
+    ("--loop-seconds", "0"),
+    ("--loop-seconds", "-1"),
+    ("--source", "nan"),
+    ("--preset", "nosuch"),
+]
+
+
+@pytest.mark.parametrize("flag,value", BAD_VALUES)
+def test_bad_value_is_one_line_error(capsys, flag, value):
+    with pytest.raises(SystemExit) as exc:
+        main(["live", "--emulate", "--text", flag, value])
+    assert exc.value.code == 2
+    _one_line_error(capsys.readouterr().err, f"vinejax live: error: argument {flag}")
+
+
+def test_frame_is_checked_on_its_own():
+    """--frame 0 names --frame (it used to complain about the hop)."""
+    p = argparse.ArgumentParser()
+    live.add_arguments(p)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--frame", "0"])
+    assert p.parse_args(["--frame", "512"]).hop is None
+
+
+# -- checks that need more than one value, before any simulation or compile ----------------
+def _refused(capsys, argv, start):
+    t = time.monotonic()
+    rc = main(["live", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2
+    _one_line_error(err, start)
+    assert "compiling" not in err and "simulating" not in err  # refused before any work
+    assert time.monotonic() - t < 30
+
+
+CROSS = [
+    (["--emulate", "--frame", "512", "--hop", "1024"], "vinejax live: error: --hop must be in"),
+    (["--emulate", "--frame", "64"], "vinejax live: error: --frame 64 is too short"),
+    (["--port", "/nonexistent/ttyACM9"], "vinejax live: error: --port /nonexistent/ttyACM9"),
+]
+
+
+@pytest.mark.parametrize("argv,start", CROSS, ids=["hop>frame", "frame<delays", "port"])
+def test_inconsistent_arguments_refused_early(capsys, argv, start):
+    _refused(capsys, argv + ["--text"], start)
+
+
+def test_no_teensy_and_no_port_refused_early(capsys, monkeypatch):
+    from vinejax.hw import serial_reader
+
+    monkeypatch.setattr(serial_reader, "find_teensy_ports", lambda serial_number=None: [])
+    _refused(capsys, ["--text"], "vinejax live: error: no Teensy")
+
+
+DEGENERATE = {
+    "one point": ([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]], "at one point"),
+    "duplicate": ([[0.0, 0.0], [0.1, 0.0], [0.1, 0.0002], [0.0, 0.2]], "microphones 2 and 3"),
+    "one mic": ([[0.0, 0.0]], "vinejax live: error: --mics"),
+    "nan": ([[0.0, 0.0], [float("nan"), 0.1]], "vinejax live: error: --mics"),
+}
+
+
+@pytest.mark.parametrize("case", DEGENERATE, ids=list(DEGENERATE))
+def test_degenerate_array_refused_before_any_work(capsys, tmp_path, case):
+    positions, what = DEGENERATE[case]
+    f = _mics(tmp_path, positions)
+    rc = main(["live", "--emulate", "--text", "--mics", f])
+    err = capsys.readouterr().err
+    assert rc == 2
+    _one_line_error(err, "vinejax live: error: --mics")
+    assert what in err
+    assert "compiling" not in err and "simulating" not in err
+
+
+# -- the window ---------------------------------------------------------------------------
+def test_non_interactive_backend_means_text(monkeypatch):
+    import matplotlib
+
+    monkeypatch.setattr(live.sys, "platform", "linux")
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    assert "no display" in live._window_problem()
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setattr(matplotlib, "get_backend", lambda *a, **k: "agg")
+    assert "cannot open a window" in live._window_problem()
+    monkeypatch.setattr(matplotlib, "get_backend", lambda *a, **k: "TkAgg")
+    assert live._window_problem() is None
+
+
+def test_display_with_agg_falls_back_to_text_and_collinear_warns_once(
+    capsys, tmp_path, monkeypatch
+):
+    """DISPLAY set, MPLBACKEND=Agg: a note and text lines (it used to print nothing); a
+    collinear array in near field gets one mirror-ambiguity warning, not one per frame."""
+    import warnings
+
+    monkeypatch.setenv("DISPLAY", ":99")
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    f = _mics(tmp_path, [[0.0, 0.0], [0.11, 0.0], [0.23, 0.0], [0.37, 0.0]], "line.json")
+    with warnings.catch_warnings():  # main() shows vinejax warnings as one stderr line
+        warnings.simplefilter("always")  # so a repeat would show: only arraycheck dedupes
+        rc = main(
+            ["live", "--emulate", "--mics", f, "--seconds", "0.6"]
+            + ["--loop-seconds", "0.5", "--noise", "white", "--source", "0.2", "0.4"]
+        )
+    cap = capsys.readouterr()
+    assert rc == 0
+    assert "Traceback" not in cap.err
+    notes = [ln for ln in cap.err.splitlines() if "note:" in ln]
+    assert len(notes) == 1 and "cannot open a window" in notes[0] and "text" in notes[0]
+    assert sum(ln.startswith("t=") for ln in cap.out.splitlines()) >= 3
+    warned = [ln for ln in cap.err.splitlines() if ln.startswith("vinejax live: warning:")]
+    assert len(warned) == 1 and "lie on one line" in warned[0] and "mirror" in warned[0]
+    assert "compiling the localizer" in cap.err  # says what it is doing at start-up
+    summary = cap.err.strip().splitlines()[-1]
+    assert summary.startswith("vinejax live: ") and " frames (" in summary and "dropped" in summary
+
+
+# -- falling behind is counted --------------------------------------------------------------
+class _FakeReader:
+    def __init__(self, packets):
+        self.packets = list(packets)
+
+    def get(self, timeout=None):
+        return self.packets.pop(0) if self.packets else None
+
+
+class _FakeStream:
+    """One frame per packet (frame = hop = packet length)."""
+
+    n_channels = 2
+    fs = 44100.0
+
+    def __init__(self):
+        self.pushed = []
+
+    def push_packet(self, pkt):
+        from vinejax.stream import StreamEstimate
+
+        self.pushed.append(pkt.sample_index)
+        z = np.zeros(2)
+        return [StreamEstimate(pkt.sample_index, 0.0, z, z, 1.0, True, False, 1e-4, 1e-3, None)]
+
+
+def _packets(n, *, lag_of, sample_rate=44100):
+    from vinejax.hw import protocol as P
+
+    now = time.monotonic()
+    out = []
+    for k in range(n):
+        raw = P.encode_audio(
+            np.zeros((128, 2), np.float32), seq=k, sample_index=128 * k, sample_rate=sample_rate
+        )
+        out += P.PacketParser().feed(raw, host_time=now - lag_of(k))
+    return out
+
+
+def test_loop_that_falls_behind_discards_and_counts():
+    pk = _packets(20, lag_of=lambda k: 5.0 if 5 <= k < 12 else 0.0)  # 7 packets 5 s late
+    reader, stream = _FakeReader(pk), _FakeStream()
+    seen = []
+    stop = lambda: not reader.packets  # noqa: E731
+    stats = live.live_loop(
+        reader, stream, stop=stop, max_lag=1.0, on_discard=lambda lag, st: seen.append(lag)
+    )
+    assert stats.discarded_packets == 7 and stats.discarded_samples == 7 * 128
+    assert len(seen) == 7 and min(seen) > 4.0
+    assert stats.frames == 13
+    assert stats.dropped_frames(128, 128) == 7  # not "0 dropped"
+    assert stats.summary(128, 128)["max_lag_s"] > 4.0
+    assert 5 * 128 not in stream.pushed
+
+
+def test_loop_without_max_lag_keeps_everything_but_reports_the_lag():
+    pk = _packets(6, lag_of=lambda k: 3.0)
+    reader = _FakeReader(pk)
+    stats = live.live_loop(reader, _FakeStream(), stop=lambda: not reader.packets)
+    assert stats.frames == 6 and stats.discarded_packets == 0
+    assert stats.max_lag_s > 2.5
+
+
+def test_device_sample_rate_mismatch_names_the_fix():
+    pk = _packets(2, lag_of=lambda k: 0.0, sample_rate=48000)
+    with pytest.raises(ValueError, match="--fs 48000"):
+        live.live_loop(_FakeReader(pk), _FakeStream(), stop=lambda: False, seconds=2)
+
+
+# -- signals ---------------------------------------------------------------------------------
+def test_signal_handler_records_and_restores():
+    before = signal.getsignal(signal.SIGTERM)
+    with live._Signals() as s:
+        assert not s()
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(100):
+            if s():
+                break
+            time.sleep(0.01)
+        assert s.received == signal.SIGTERM
+        assert signal.getsignal(signal.SIGTERM) == signal.SIG_DFL  # a second one kills
+    assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_sigterm_during_start_up_prints_summary(capsys, monkeypatch):
+    """A signal while the emulator is simulated stops before the compile, with a summary."""
+    from vinejax.commands import emulate
+
+    real = emulate.build_emulator
+
+    def build_and_signal(args, **kw):
+        assert signal.getsignal(signal.SIGTERM) not in (signal.SIG_DFL, None)  # live's handler
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(args, **kw)
+
+    monkeypatch.setattr(emulate, "build_emulator", build_and_signal)
+    rc = main(["live", "--emulate", "--text", "--loop-seconds", "0.1", "--noise", "white"])
+    err = capsys.readouterr().err
+    assert rc == 143
+    assert "Traceback" not in err and "compiling" not in err
+    assert "stopped by SIGTERM: before streaming started: 0 frames" in err.splitlines()[-1]
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_ends_loop_with_summary(sig, code):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vinejax.cli", "live", "--emulate", "--text"]
+        + ["--loop-seconds", "0.5", "--noise", "white"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    watchdog = threading.Timer(90, proc.kill)
+    watchdog.start()
+    try:
+        frames = 0
+        for line in proc.stdout:  # wait for the loop to run
+            frames += line.startswith("t=")
+            if frames >= 3:
+                break
+        assert frames >= 3, proc.stderr.read()
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        watchdog.cancel()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == code, err
+    assert "Traceback" not in err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"vinejax live: stopped by {signal.Signals(sig).name}: ")
+    assert " frames (" in last and "dropped" in last and "latency p50" in last
+
+
+# -- help ------------------------------------------------------------------------------------
+LIVE_OPTIONS = [
+    "--port",
+    "--emulate",
+    "--field",
+    "--fs",
+    "--frame",
+    "--hop",
+    "--smoothing",
+    "--gate",
+    "--text",
+    "--seconds",
+    "--every",
+    "--max-lag",
+]
+
+
+def test_every_option_has_help_and_default():
+    p = argparse.ArgumentParser()
+    live.add_arguments(p)
+    by_flag = {s: a for a in p._actions for s in a.option_strings}
+    for flag in LIVE_OPTIONS:
+        assert "default" in (by_flag[flag].help or ""), flag
+    for a in p._actions:
+        assert a.help, a.option_strings
+    assert "130" in p.epilog and "143" in p.epilog
+    text = p.format_help()
+    assert "--field" in text and "far:" in text
