@@ -620,3 +620,22 @@ def test_mocap_moving_marker_warns_and_bad_files_are_errors(recs, tmp_path, caps
         capsys,
     )
     _one_line_error(rc, err, "--mocap", "confidence column 'q'")
+
+
+def test_frames_never_cross_a_gap_and_silent_frames_are_flagged(near_copy, capsys):
+    # two segments (a gap at WAV sample 4000): 3 + 4 frames of 1024, not 8
+    _edit_sidecar(
+        near_copy,
+        _set("segments", [{"wav_start": 0, "sample_index": 0, "n": 4000, "time_s": 0.0},
+                          {"wav_start": 4000, "sample_index": 5000, "n": N - 4000,
+                           "time_s": 5000 / FS}]),
+    )  # fmt: skip
+    wav = near_copy / "audio.wav"
+    data = bytearray(wav.read_bytes())
+    data[44 : 44 + 1024 * 5 * 2] = bytes(1024 * 5 * 2)  # the first frame is silent
+    wav.write_bytes(bytes(data))
+    rc, so, err = _run(["evaluate", str(near_copy), "--resolution", "0.1", *FAST], capsys)
+    assert rc == 0, err
+    (st,) = json.loads((near_copy / "evaluation.json").read_text())["stages"]
+    assert st["frames"] == 7 and st["n"] == 6 and st["n_invalid"] == 1
+    assert "1 of 7 frames could not be localized" in err

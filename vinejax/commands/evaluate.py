@@ -810,6 +810,12 @@ def evaluate(
             err, scale, unit = angle_between(est, u[None, :]), 180.0 / math.pi, "deg"
         rec.update(summarize(np.asarray(err), scale=scale, valid=ok), unit=unit, skipped=False)
         rec["estimates"] = est[ok].tolist()
+        if rec["n_invalid"]:
+            _warn(
+                f"stage {len(out)} (mics {','.join(map(str, sub))}): {rec['n_invalid']} of"
+                f" {starts.size} frames could not be localized (silent or non-finite samples)"
+                " and are not in its statistics"
+            )
         out.append(rec)
         if on_stage:
             on_stage(rec)
@@ -928,7 +934,10 @@ def run(args: argparse.Namespace) -> int:
         f"evaluating {sum(s['run'] for s in p['stages'])} stage(s), {n_frames} frames,"
         f" {p['field']} field, {p['grid_points']:,} grid points ({p['origin']} ground truth)"
     )
-    print(f"{'stage':>5} {'mics':>12} {'t0 (s)':>8} {'n':>6} {'mean':>8} {'std':>8}  ({unit})")
+    print(
+        f"{'stage':>5} {'mics':>12} {'t0 (s)':>8} {'n':>6} {'invalid':>7} {'mean':>8}"
+        f" {'std':>8}  ({unit})"
+    )
     count = [0]
 
     def show(s: dict) -> None:
@@ -936,11 +945,11 @@ def run(args: argparse.Namespace) -> int:
         count[0] += 1
         label = ",".join(map(str, s["mics"]))
         if s["skipped"]:
-            why = "no full frame" if s["frames"] == 0 else f"< {args.min_mics} mics"
-            print(f"{i:>5} {label:>12} {s['start_s']:>8.2f} {'-':>6}  skipped ({why})")
+            why = f"< {args.min_mics} mics" if s["n_mics"] < args.min_mics else "no full frame"
+            print(f"{i:>5} {label:>12} {s['start_s']:>8.2f} {'-':>6} {'-':>7}  skipped ({why})")
         else:
             print(
-                f"{i:>5} {label:>12} {s['start_s']:>8.2f} {s['n']:>6} "
+                f"{i:>5} {label:>12} {s['start_s']:>8.2f} {s['n']:>6} {s['n_invalid']:>7} "
                 f"{s['mean']:>8.3f} {s['std']:>8.3f}",
                 flush=True,
             )
