@@ -110,6 +110,14 @@ def test_inconsistent_arguments_refused_early(capsys, argv, start):
     _refused(capsys, argv + ["--text"], start)
 
 
+def test_unreadable_port_refused_early(capsys, monkeypatch, tmp_path):
+    dev = tmp_path / "ttyACM0"
+    dev.write_text("")
+    monkeypatch.setattr(live.os, "access", lambda path, mode: False)
+    start = f"vinejax live: error: --port {dev}: permission denied"
+    _refused(capsys, ["--port", str(dev), "--text"], start)
+
+
 def test_no_teensy_and_no_port_refused_early(capsys, monkeypatch):
     from vinejax.hw import serial_reader
 
@@ -179,6 +187,33 @@ def test_display_with_agg_falls_back_to_text_and_collinear_warns_once(
     assert "compiling the localizer" in cap.err  # says what it is doing at start-up
     summary = cap.err.strip().splitlines()[-1]
     assert summary.startswith("vinejax live: ") and " frames (" in summary and "dropped" in summary
+
+
+@pytest.mark.parametrize("field", ["near", "far"])
+def test_view_refuses_agg_and_draws_with_an_interactive_canvas(monkeypatch, field):
+    """The window code itself, without a display: Agg is refused; with the canvas
+    claiming a GUI framework, the view builds, updates and reports being closed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from vinejax.pipeline import default_grid
+    from vinejax.stream import StreamEstimate
+
+    mics = 0.33 * np.stack([np.cos(np.arange(5) * 1.2566), np.sin(np.arange(5) * 1.2566)], 1)
+    grid = np.asarray(default_grid(mics, field), np.float32)
+    with pytest.raises(live._NoWindow, match="cannot open a"):
+        live._View(mics, grid, field)
+    monkeypatch.setattr(FigureCanvasAgg, "required_interactive_framework", "tk", raising=False)
+    monkeypatch.setattr(live.time, "monotonic", lambda: 1e6)  # past the 10 fps throttle
+    view = live._View(mics, grid, field)
+    e = np.array([0.2, 0.4]) if field == "near" else np.array([0.6, 0.8])
+    est = StreamEstimate(0, 0.0, e, e, 3.0, True, False, 1e-3, 2e-3, np.arange(len(grid)) * 1.0)
+    view.update(est, "t=0")
+    assert view.ax.get_title() == "t=0" and not view.closed
+    view.close()
+    assert view.closed
 
 
 # -- falling behind is counted --------------------------------------------------------------
@@ -349,3 +384,36 @@ def test_every_option_has_help_and_default():
     assert "130" in p.epilog and "143" in p.epilog
     text = p.format_help()
     assert "--field" in text and "far:" in text
+
+
+# -- fuzz: random values for every live option never give a traceback ------------------------
+def test_fuzz_live_arguments(monkeypatch):
+    """Random values (numbers, garbage, extremes) for random subsets of live's options:
+    every run ends in argparse's exit 2 or a one-line CommandError (no device is plugged
+    in, so a fully valid command line stops at the port check), never another exception."""
+    hypothesis = pytest.importorskip("hypothesis")
+    st = hypothesis.strategies
+    from vinejax.hw import serial_reader
+
+    monkeypatch.setattr(serial_reader, "find_teensy_ports", lambda serial_number=None: [])
+    value = st.one_of(
+        st.integers(-(2**40), 2**40).map(str),
+        st.floats(allow_nan=True, allow_infinity=True).map(repr),
+        st.sampled_from(["", "x", "1e309", "-0", "0x10", "nan", "inf", "1,2", "--text"]),
+    )
+    flags = LIVE_OPTIONS[2:] + ["--loop-seconds", "--snr", "--seed", "--azimuth"]
+    flags = [f for f in flags if f not in ("--text", "--emulate")]
+
+    @hypothesis.settings(max_examples=60, deadline=None, database=None)
+    @hypothesis.given(st.dictionaries(st.sampled_from(flags), value, max_size=4))
+    def check(opts):
+        argv = ["live", "--text"]
+        for flag, v in opts.items():
+            argv += [f"{flag}={v}"]
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = exc.code
+        assert rc == 2, argv
+
+    check()

@@ -399,11 +399,17 @@ def _check_port(port: str | None) -> None:
             find_teensy_port()
         except PortNotFoundError as exc:
             raise CommandError(f"{exc}; or use --emulate") from None
-    elif "://" not in port and not os.path.exists(port):
-        raise CommandError(
-            f"--port {port}: no such device or pty; plug the device in, or give the path or"
-            " socket:// URL that `vinejax emulate` prints (or use --emulate)"
-        )
+    elif "://" not in port:
+        if not os.path.exists(port):
+            raise CommandError(
+                f"--port {port}: no such device or pty; plug the device in, or give the path"
+                " or socket:// URL that `vinejax emulate` prints (or use --emulate)"
+            )
+        if not os.access(port, os.R_OK | os.W_OK):
+            raise CommandError(
+                f"--port {port}: permission denied; add yourself to the group that owns it"
+                " (e.g. dialout) or install the udev rule of hw/README.md"
+            )
 
 
 class _Signals:
