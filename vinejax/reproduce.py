@@ -72,6 +72,7 @@ __all__ = [
     "quick_settings",
     "build_conditions",
     "run_experiments",
+    "unfit_conditions",
     "write_report",
     "check_findings",
 ]
@@ -226,9 +227,18 @@ class Settings:
         if any(d <= 0 for d in self.distances):
             raise ValueError(f"distances must be > 0 m; got {self.distances!r}")
         if self.room is not None:
-            from vinejax.room import _check_room
+            from vinejax.room import DEFAULT_HEIGHT, check_room
 
-            _check_room(self.room, self.rt60, 1.0)
+            try:
+                lz = float(tuple(self.room)[2])
+            except (TypeError, ValueError, IndexError):
+                lz = math.nan
+            if math.isfinite(lz) and 0 < lz <= DEFAULT_HEIGHT:
+                raise ValueError(
+                    f"room height {lz:g} m: the array plane sits {DEFAULT_HEIGHT:g} m above the "
+                    f"floor, so the room must be higher than {DEFAULT_HEIGHT:g} m"
+                )
+            check_room(self.room, self.rt60, height=DEFAULT_HEIGHT, max_order=self.room_max_order)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -653,11 +663,41 @@ def _scene_for(name: str, conds: list[Condition], ctx: _Context):
 # ----------------------------------------------------------------------------- runner
 
 
+def unfit_conditions(names: Sequence[str] | None, settings: Settings) -> tuple[int, int]:
+    """``(skipped, total)``: conditions whose source and array cannot fit in the room.
+
+    The runner skips such a condition (``"skipped"`` in its entry); this counts them
+    before any simulation (a few milliseconds of geometry, no JAX compilation), so a
+    caller can refuse a room that is too small for anything, or say how many are lost.
+    ``(0, total)`` for an anechoic run.
+    """
+    from vinejax.room import fit_scene
+
+    s = settings.validate()
+    names = list(EXPERIMENTS) if names is None else list(names)
+    conds = [c for nm in names for c in build_conditions(nm, s)]
+    if s.room is None:
+        return 0, len(conds)
+    arrays: dict = {}
+    fits: dict = {}
+    skipped = 0
+    for c in conds:
+        k = (c.array_key, c.source)
+        if k not in fits:
+            if c.array_key not in arrays:
+                arrays[c.array_key] = np.asarray(_array_for(c.array_key).positions(), np.float64)
+            pts = np.vstack([np.asarray(c.source, np.float64)[None], arrays[c.array_key]])
+            fits[k] = fit_scene(pts, s.room, s.rt60) is not None
+        skipped += not fits[k]
+    return skipped, len(conds)
+
+
 def run_experiments(
     names: Sequence[str] | None = None,
     settings: Settings | None = None,
     *,
     progress: bool | Callable[[int, int, str], None] = True,
+    on_experiment: Callable[[str, dict[str, Any]], None] | None = None,
 ) -> dict[str, Any]:
     """Run experiments and return JSON-able results.
 
@@ -666,6 +706,10 @@ def run_experiments(
       settings: run parameters (default :class:`Settings`).
       progress: True for a tqdm progress bar, False for none, or a callback
         ``(done, total, label)``.
+      on_experiment: called as ``on_experiment(name, results_so_far)`` when each
+        experiment finishes; ``results_so_far`` has the shape of the return value
+        (with ``runtime_s`` and ``findings`` of the experiments done), so a caller can
+        write it out and an interrupted or failed run keeps what is done.
 
     Returns:
       ``{"settings": ..., "experiments": {name: {"conditions": [...], "groups": {...},
@@ -761,6 +805,10 @@ def run_experiments(
             "room_pose_deg": None if scene is None else math.degrees(scene.rotation),
             "runtime_s": time.perf_counter() - t_exp,
         }
+        if on_experiment is not None:
+            results["runtime_s"] = time.perf_counter() - t0
+            results["findings"] = check_findings(results)
+            on_experiment(nm, results)
     if bar is not None:
         bar.close()
     results["runtime_s"] = time.perf_counter() - t0
@@ -1173,6 +1221,7 @@ def write_report(
     room_results: dict[str, Any] | None = None,
     figures: bool = True,
     notes: str | None = None,
+    status: str | None = None,
 ) -> str:
     """Write ``REPORT.md``, ``results.json`` and (optionally) the figures into ``out_dir``.
 
@@ -1182,6 +1231,8 @@ def write_report(
       room_results: optional second run (reverberant) shown in an extra column.
       figures: write ``fig5_placement_ff.png`` ... ``fig10_demo.png``.
       notes: optional markdown appended at the end (e.g. a discussion).
+      status: optional line shown under the title (e.g. that the run is partial); it is
+        also stored as ``status`` in ``results.json``.
 
     Returns:
       Path of the report.
@@ -1189,9 +1240,11 @@ def write_report(
     import os
 
     os.makedirs(out_dir, exist_ok=True)
-    payload = {"anechoic": results}
+    payload: dict[str, Any] = {"anechoic": results}
     if room_results is not None:
         payload["room"] = room_results
+    if status:
+        payload["status"] = status
     with open(os.path.join(out_dir, "results.json"), "w") as fh:
         json.dump(_jsonable(payload), fh, indent=1)
     figs = {}
@@ -1206,6 +1259,10 @@ def write_report(
         "azimuth error (degrees) in the far field, mean Euclidean position error (m) in the "
         "near field, with the standard deviation over all frames of the group in brackets.",
         "",
+    ]
+    if status:
+        lines += [f"**{status}**", ""]
+    lines += [
         "**Settings (anechoic run).** " + _describe_settings(results["settings"]),
         "",
     ]

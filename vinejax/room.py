@@ -32,6 +32,8 @@ __all__ = [
     "DEFAULT_HEIGHT",
     "RoomScene",
     "require_pyroomacoustics",
+    "pyroomacoustics_available",
+    "check_room",
     "fit_scene",
     "room_parameters",
     "room_impulse_responses",
@@ -44,6 +46,22 @@ DEFAULT_ROOM = (6.0, 5.0, 3.0)
 DEFAULT_RT60 = 0.3
 #: Default height of the array plane above the floor (m).
 DEFAULT_HEIGHT = 1.0
+#: Highest image-source order :func:`check_room` admits. The image count grows as the
+#: cube of the order: order 40 (6 x 5 x 3 m, RT60 0.3 s) renders 6 microphones in 0.4 s,
+#: order 80 in 3.2 s, order 133 (RT60 1 s) in 12 s, and a reproduction renders once per
+#: condition (hundreds), so a long RT60 in a small room would run for hours.
+MAX_IMAGE_ORDER = 120
+#: Speed of sound of pyroomacoustics' Sabine formula (m/s).
+_PRA_C = 343.0
+#: What to install for the reverberant room (the ``room`` extra of the package).
+INSTALL_HINT = 'pip install "vinejax[room]"'
+
+
+def pyroomacoustics_available() -> bool:
+    """Whether pyroomacoustics can be imported (checked without importing it)."""
+    import importlib.util
+
+    return importlib.util.find_spec("pyroomacoustics") is not None
 
 
 def require_pyroomacoustics():
@@ -56,7 +74,7 @@ def require_pyroomacoustics():
         import pyroomacoustics as pra
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError(
-            "reverberant rendering needs pyroomacoustics: pip install 'vinejax[bench]' "
+            f"reverberant rendering needs pyroomacoustics: {INSTALL_HINT} "
             "(or pip install pyroomacoustics)"
         ) from exc
     return pra
@@ -76,6 +94,76 @@ def _check_room(room_dim, rt60, height) -> tuple[tuple[float, float, float], flo
     if not 0 < height < dims[2]:
         raise ValueError(f"height must lie inside the room (0, {dims[2]}) m; got {height!r}")
     return dims, rt60, height
+
+
+def check_room(
+    room_dim,
+    rt60: float,
+    *,
+    height: float | None = None,
+    max_order: int | None = None,
+) -> tuple[float, int]:
+    """Check that a room and RT60 can be rendered, without importing pyroomacoustics.
+
+    Sabine's inverse formula (as ``pyroomacoustics.inverse_sabine``) gives the wall
+    absorption, which must not exceed 1 (the RT60 is too short for the room), and the
+    image-source order, which must not exceed :data:`MAX_IMAGE_ORDER` (the RT60 is too
+    long for the room: the rendering would take hours).
+
+    Args:
+      room_dim: ``(Lx, Ly, Lz)`` metres, each finite and > 0.
+      rt60: reverberation time (s), finite and > 0.
+      height: height of the array plane (default half the room height), inside the room.
+      max_order: image-source order override (None: Sabine's).
+
+    Returns:
+      ``(energy_absorption, max_order)``.
+
+    Raises:
+      ValueError: naming the bad value and the range that works.
+    """
+    dims, rt60, _ = _check_room(
+        room_dim, rt60, 0.5 * _first_three(room_dim)[2] if height is None else height
+    )
+    vol = dims[0] * dims[1] * dims[2]
+    surf = 2.0 * (dims[0] * dims[1] + dims[0] * dims[2] + dims[1] * dims[2])
+    k = 24.0 * math.log(10.0) * vol / (_PRA_C * surf)  # absorption * rt60
+    absorption = k / rt60
+    if absorption > 1.0:
+        raise ValueError(
+            f"rt60 = {rt60:g} s is too short for a {_dims(dims)} m room (Sabine needs wall "
+            f"absorption {absorption:.2f} > 1): choose rt60 >= {k:.3g} s or a smaller room"
+        )
+    pairs = ((dims[0], dims[1]), (dims[0], dims[2]), (dims[1], dims[2]))
+    r_min = min(a * b / math.hypot(a, b) for a, b in pairs)
+    order = int(math.ceil(_PRA_C * rt60 / r_min - 1.0))
+    if max_order is not None:
+        if isinstance(max_order, bool) or int(max_order) != max_order or max_order < 0:
+            raise ValueError(f"max_order must be an integer >= 0; got {max_order!r}")
+        order = int(max_order)
+    if order > MAX_IMAGE_ORDER:
+        longest = (MAX_IMAGE_ORDER + 1) * r_min / _PRA_C
+        secs = 0.4 * (order / 40.0) ** 3
+        raise ValueError(
+            f"rt60 = {rt60:g} s in a {_dims(dims)} m room needs image-source order {order} "
+            f"(about {secs:.0f} s per rendered condition, hundreds of conditions; at most "
+            f"{MAX_IMAGE_ORDER} is accepted): choose rt60 <= {longest:.2f} s or a larger room"
+        )
+    return float(absorption), order
+
+
+def _first_three(room_dim) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in room_dim)
+    except (TypeError, ValueError):
+        raise ValueError(f"room_dim must be three lengths (m); got {room_dim!r}") from None
+    if len(vals) != 3:
+        raise ValueError(f"room_dim must be three positive lengths (m); got {room_dim!r}")
+    return vals
+
+
+def _dims(dims) -> str:
+    return " x ".join(f"{v:g}" for v in dims)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,8 +248,13 @@ def fit_scene(
     return None
 
 
-def room_parameters(room_dim=DEFAULT_ROOM, rt60: float = DEFAULT_RT60) -> tuple[float, int]:
+def room_parameters(
+    room_dim=DEFAULT_ROOM, rt60: float = DEFAULT_RT60, *, max_order: int | None = None
+) -> tuple[float, int]:
     """Sabine energy absorption and image-source order for a room and RT60.
+
+    ``max_order`` is the order that will be rendered (None: Sabine's); it is what
+    :func:`check_room` limits.
 
     Returns:
       ``(energy_absorption, max_order)`` from ``pyroomacoustics.inverse_sabine``.
@@ -169,7 +262,9 @@ def room_parameters(room_dim=DEFAULT_ROOM, rt60: float = DEFAULT_RT60) -> tuple[
     Raises:
       ValueError: if the RT60 is unreachable for that room (absorption > 1).
     """
-    dims, rt60, _ = _check_room(room_dim, rt60, 0.5 * float(np.asarray(room_dim)[2]))
+    dims, rt60, _ = _check_room(room_dim, rt60, 0.5 * _first_three(room_dim)[2])
+    # before pyroomacoustics: a clear message, and no hour-long render
+    check_room(dims, rt60, max_order=max_order)
     pra = require_pyroomacoustics()
     try:
         absorption, order = pra.inverse_sabine(rt60, list(dims))
@@ -219,10 +314,8 @@ def room_impulse_responses(
             f"points {bad} (mics first, then the source) lie outside the {scene.room_dim} m "
             "room for this pose: use fit_scene or a larger room"
         )
-    absorption, order = room_parameters(scene.room_dim, scene.rt60)
+    absorption, order = room_parameters(scene.room_dim, scene.rt60, max_order=max_order)
     if max_order is not None:
-        if int(max_order) != max_order or max_order < 0:
-            raise ValueError(f"max_order must be an integer >= 0; got {max_order!r}")
         order = int(max_order)
     room = pra.ShoeBox(
         list(scene.room_dim),
