@@ -110,6 +110,15 @@ def test_inconsistent_arguments_refused_early(capsys, argv, start):
     _refused(capsys, argv + ["--text"], start)
 
 
+def test_emulator_options_without_emulate_refused(capsys):
+    _refused(capsys, ["--text", "--snr", "20"], "vinejax live: error: --snr only applies")
+    _refused(
+        capsys,
+        ["--text", "--source", "1", "2", "--seed", "3"],
+        "vinejax live: error: --source, --seed",
+    )
+
+
 def test_unreadable_port_refused_early(capsys, monkeypatch, tmp_path):
     dev = tmp_path / "ttyACM0"
     dev.write_text("")

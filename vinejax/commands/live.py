@@ -141,7 +141,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="when the loop falls behind, discard packets that waited longer than S seconds to"
         " catch up; they count as dropped (default: 1)",
     )
+    first = len(p._actions)
     add_emulator_arguments(p)
+    # the emulator's options do nothing with --port: remember them to refuse them there
+    p.set_defaults(
+        _emulator_options={a.dest: (a.option_strings[0], a.default) for a in p._actions[first:]}
+    )
 
 
 @dataclass
@@ -482,6 +487,17 @@ def _prepare(args: argparse.Namespace) -> _Session:
             f" {2 * longest + 1} samples; pass --frame {max(2048, 2 * longest + 1)}"
         )
     if not args.emulate:
+        given = [
+            flag
+            for dest, (flag, default) in getattr(args, "_emulator_options", {}).items()
+            if getattr(args, dest, default) != default
+        ]
+        if given:
+            raise CommandError(
+                f"{', '.join(given)} only appl{'ies' if len(given) == 1 else 'y'} to the"
+                f" emulator: add --emulate, or drop {'it' if len(given) == 1 else 'them'} to"
+                " read a device"
+            )
         _check_port(args.port)
     note = None if args.text else _window_problem()
     if note is not None:
