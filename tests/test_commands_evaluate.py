@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shutil
 import struct
 from pathlib import Path
@@ -112,6 +113,8 @@ ARG_ERRORS = [
     (["--extent", "0"], "argument --extent"),
     (["--extent", "-1"], "argument --extent"),
     (["--extent", "inf"], "argument --extent"),
+    (["--extent", "1e308"], "argument --extent"),
+    (["--resolution", "1e308"], "argument --resolution"),
     (["--resolution", "0"], "argument --resolution"),
     (["--resolution", "nan"], "argument --resolution"),
     (["--source", "nan", "0"], "argument --source"),
@@ -552,7 +555,13 @@ def test_fuzz_arguments_never_give_a_traceback(recs, tmp_path_factory, monkeypat
         lambda flags: hs.tuples(*(value(f).map(lambda v, f=f: _tokens(f, v)) for f in flags))
     )
 
-    @settings(max_examples=200, deadline=None, suppress_health_check=list(HealthCheck))
+    @settings(
+        max_examples=int(os.environ.get("VINEJAX_FUZZ_EXAMPLES", "200")),
+        deadline=None,
+        derandomize=True,  # the same examples on every run (CI); raise the count to explore
+        database=None,
+        suppress_health_check=list(HealthCheck),
+    )
     @given(argv_strategy, hs.sampled_from(["near", "far"]))
     def check(parts, which):
         argv = ["evaluate", str(recs[which]), "--no-plot", "--out", str(out)]

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vinejax.commands.argtypes import finite_float, int_range, positive_float, positive_int
+from vinejax.commands.argtypes import finite_float, float_range, int_range, positive_int
 
 #: mocap units (the keys of ``vinejax.hw.mocap.UNITS``; listed here so ``--help`` needs no numpy
 #: module of its own; tests/test_commands_evaluate.py checks they agree)
@@ -40,6 +40,8 @@ MOCAP_UNITS = ("m", "cm", "mm", "in")
 _SPEED_OF_SOUND = 343.0
 #: the shortest frame the command accepts (samples); longer ones are checked against the array
 MIN_FRAME = 16
+#: the largest near-field grid side the command takes, metres (sound travels 3 s across it)
+MAX_EXTENT = 1000.0
 #: sample rates below this are not audio (a WAV header written wrong), Hz
 MIN_SAMPLE_RATE = 1000.0
 
@@ -136,13 +138,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     s.add_argument(
         "--extent",
-        type=positive_float,
+        type=float_range(0.0, MAX_EXTENT, lo_open=True),
         default=None,
-        help="near field: grid side, metres, centred on the array (default 3)",
+        help=f"near field: grid side, metres, up to {MAX_EXTENT:g}, centred on the array"
+        " (default 3)",
     )
     s.add_argument(
         "--resolution",
-        type=positive_float,
+        type=float_range(0.0, MAX_EXTENT, lo_open=True),
         default=None,
         help="near field: grid cell, metres (default 0.05)",
     )
