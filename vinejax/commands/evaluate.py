@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import warnings
 from pathlib import Path
 
@@ -752,7 +753,8 @@ def evaluate(
         signals: (M, T) float samples.
         p: the checked plan from :func:`plan` (stages with their frame starts, the grid,
             the ground truth, the field).
-        on_stage: called with each stage's record when it is done (progress).
+        on_stage: called with each stage's record when it is done (progress); within a
+            stage a progress bar runs on a terminal (stderr).
 
     Returns:
         ``{"stages": [...], ...}``; each stage has ``mics``, ``start_s``, ``end_s``,
@@ -760,6 +762,8 @@ def evaluate(
         the estimated and the true direction, in the far field), and ``estimates``
         (n, dims): positions, or unit directions in the far field.
     """
+    from tqdm import tqdm
+
     from vinejax.arraycheck import ArrayGeometryWarning
     from vinejax.metrics import angle_between, position_error, summarize
     from vinejax.srp import make_localizer
@@ -797,6 +801,14 @@ def evaluate(
             )  # fmt: skip
         b = min(batch, 1 << int(np.ceil(np.log2(starts.size))))  # few distinct shapes
         ests, valid = [], []
+        bar = tqdm(
+            total=int(starts.size),
+            desc=f"stage {len(out)}",
+            unit="frame",
+            leave=False,
+            disable=None,
+            file=sys.stderr,
+        )  # fmt: skip  (shown on a terminal only)
         for i in range(0, starts.size, b):
             s = starts[i : i + b]
             x = np.zeros((b, len(sub), frame), np.float32)  # fixed shape: one compile
@@ -805,6 +817,8 @@ def evaluate(
             e = loc(x)
             ests.append(np.asarray(e.estimate)[: s.size])
             valid.append(np.asarray(e.valid)[: s.size])
+            bar.update(int(s.size))
+        bar.close()
         est, ok = np.concatenate(ests).astype(np.float64), np.concatenate(valid)
         if field == "near":
             err, scale, unit = position_error(est, source[None, :]), 1.0, "m"
