@@ -280,6 +280,15 @@ def test_loop_that_falls_behind_discards_and_counts():
     assert 5 * 128 not in stream.pushed
 
 
+def test_catching_up_goes_below_a_quarter_of_max_lag():
+    lags = [0.0, 0.0, 3.0, 1.5, 1.0, 0.2, 0.0, 1.5]  # the last one is below max_lag again
+    pk = _packets(len(lags), lag_of=lambda k: lags[k])
+    reader = _FakeReader(pk)
+    stats = live.live_loop(reader, _FakeStream(), stop=lambda: not reader.packets, max_lag=2.0)
+    assert stats.discarded_packets == 3  # 3.0 starts it; 1.5 and 1.0 are still > 2 / 4
+    assert stats.frames == 5
+
+
 def test_loop_without_max_lag_keeps_everything_but_reports_the_lag():
     pk = _packets(6, lag_of=lambda k: 3.0)
     reader = _FakeReader(pk)

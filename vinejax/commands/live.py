@@ -136,10 +136,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--max-lag",
         type=positive_float,
-        default=1.0,
+        default=2.0,
         metavar="S",
         help="when the loop falls behind, discard packets that waited longer than S seconds to"
-        " catch up; they count as dropped (default: 1)",
+        " catch up; they count as dropped (default: 2)",
     )
     first = len(p._actions)
     add_emulator_arguments(p)
@@ -223,8 +223,9 @@ def live_loop(
       seconds: stop after this long (None: until ``stop()``).
       on_estimate: ``on_estimate(est, stats)`` is called for every frame.
       stop: ``stop() -> bool`` is polled between packets; True ends the loop.
-      max_lag: packets that arrived more than this many seconds ago are discarded
-        (counted in ``stats``) instead of localized late; None keeps every packet.
+      max_lag: once a packet arrived more than this many seconds ago, packets are
+        discarded (counted in ``stats``) instead of localized late, until one is less than
+        ``max_lag / 4`` old or the reader has nothing queued; None keeps every packet.
       on_discard: ``on_discard(lag_s, stats)`` is called for every discarded packet.
       stats: counters to fill (a new :class:`LiveStats` if None), so a caller keeps
         them when the loop ends with an exception.
@@ -240,8 +241,11 @@ def live_loop(
     stats = LiveStats() if stats is None else stats
     fs = getattr(stream, "fs", None)
     t_end = None if seconds is None else time.monotonic() + seconds
+    catching_up = False
     while (t_end is None or time.monotonic() < t_end) and not (stop and stop()):
         item = reader.get(timeout=0.05)
+        if item is None:
+            catching_up = False  # nothing queued: the loop is level with the device
         if not isinstance(item, Packet) or not item.is_audio:
             continue
         if item.n_channels != stream.n_channels:
@@ -260,12 +264,14 @@ def live_loop(
         if item.host_time:
             lag = time.monotonic() - item.host_time
             stats.max_lag_s = max(stats.max_lag_s, lag)
-            if max_lag is not None and lag > max_lag:
+            if max_lag is not None and (lag > max_lag or catching_up and lag > max_lag / 4):
+                catching_up = True
                 stats.discarded_packets += 1
                 stats.discarded_samples += item.n_samples
                 if on_discard is not None:
                     on_discard(lag, stats)
                 continue  # the stream sees the jump in sample index and starts afresh
+            catching_up = False
         for est in stream.push_packet(item):
             stats.frames += 1
             stats.invalid += not est.valid
