@@ -247,3 +247,42 @@ def test_smoke_study_runs_from_anywhere_and_quiet_still_says_what_happens(
     assert "wrote" in err and "best_path.json" in err
     assert "held-out evaluation" in out and "optimisation" in out
     assert "[smoke]" not in out
+
+
+# --- ScenarioSpec: every bad value is a ValueError naming the field (library callers)
+
+
+@pytest.mark.parametrize(
+    "kw,name",
+    [
+        ({"n_near": "five"}, "n_near"),
+        ({"n_near": float("nan")}, "n_near"),
+        ({"n_far": True}, "n_far"),
+        ({"mic_sigma": "x"}, "mic_sigma"),
+        ({"noise_source_fraction": None}, "noise_source_fraction"),
+        ({"diffuse_dim": "3"}, "diffuse_dim"),
+        ({"noise_sources": [["a", "b"]]}, "noise_sources"),
+        ({"sensor_noise_db": "x"}, "sensor_noise_db"),
+        ({"sensor_noise_db": float("nan")}, "sensor_noise_db"),
+    ],
+)
+def test_scenario_spec_names_the_bad_field(kw, name):
+    from vinejax.design.scenarios import ScenarioSpec
+
+    with pytest.raises(ValueError, match=name):
+        ScenarioSpec(**kw)
+
+
+@pytest.mark.parametrize(
+    "d,name",
+    [
+        ({"snr_db": 13}, "snr_db"),
+        ({"noise_sources": [1, 2]}, "noise_sources"),
+        ([1], "table"),
+    ],
+)
+def test_scenario_from_dict_names_the_bad_key(d, name):
+    from vinejax.design.scenarios import ScenarioSpec
+
+    with pytest.raises(ValueError, match=name):
+        ScenarioSpec.from_dict(d)

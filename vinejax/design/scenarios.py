@@ -31,6 +31,16 @@ __all__ = ["NOISE_KINDS", "ScenarioSpec", "ScenarioSet", "draw_scenarios"]
 NOISE_KINDS = ("diffuse", "white", "none")
 
 
+def _is_int(v: Any) -> bool:
+    """An integer (numpy integers too), not a bool and not a float."""
+    return isinstance(v, int | np.integer) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    """A real number (int or float, numpy scalars too), not a bool."""
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool)
+
+
 def _pair(name: str, value: Any, *, lo: float | None = None) -> tuple[float, float]:
     try:
         a, b = (float(v) for v in value)
@@ -82,9 +92,19 @@ class ScenarioSpec:
     def __post_init__(self) -> None:
         for name in ("n_near", "n_far"):
             v = getattr(self, name)
-            if isinstance(v, bool) or int(v) != v or v < 0:
+            if not _is_number(v) or not math.isfinite(v) or int(v) != v or v < 0:
                 raise ValueError(f"{name} must be an integer >= 0; got {v!r}")
             object.__setattr__(self, name, int(v))
+        for name in ("noise_source_fraction", "mic_sigma"):
+            if not _is_number(getattr(self, name)):
+                raise ValueError(f"{name} must be a number; got {getattr(self, name)!r}")
+        if self.sensor_noise_db is not None and not (
+            _is_number(self.sensor_noise_db) and math.isfinite(self.sensor_noise_db)
+        ):
+            raise ValueError(
+                f"sensor_noise_db must be a finite number of dB or None; got "
+                f"{self.sensor_noise_db!r}"
+            )
         if self.n_near + self.n_far == 0:
             raise ValueError(
                 "the scenario set is empty (n_near = n_far = 0): ask for at least one "
@@ -101,13 +121,18 @@ class ScenarioSpec:
         object.__setattr__(self, "snr_db", _pair("snr_db", self.snr_db))
         if self.noise not in NOISE_KINDS:
             raise ValueError(f"noise must be one of {NOISE_KINDS}; got {self.noise!r}")
-        if self.diffuse_dim not in (2, 3):
+        if not _is_int(self.diffuse_dim) or self.diffuse_dim not in (2, 3):
             raise ValueError(f"diffuse_dim must be 2 or 3; got {self.diffuse_dim!r}")
-        ns = (
-            np.asarray(self.noise_sources, dtype=np.float64).reshape(-1, 2)
-            if len(self.noise_sources)
-            else np.zeros((0, 2))
-        )
+        try:
+            ns = (
+                np.asarray(self.noise_sources, dtype=np.float64).reshape(-1, 2)
+                if len(self.noise_sources)
+                else np.zeros((0, 2))
+            )
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"noise_sources must be (x, y) pairs (m); got {self.noise_sources!r}"
+            ) from None
         if not np.all(np.isfinite(ns)):
             raise ValueError(
                 f"noise_sources must be finite (x, y) pairs; got {self.noise_sources!r}"
@@ -124,6 +149,8 @@ class ScenarioSpec:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ScenarioSpec:
         """Build from a TOML/JSON table; unknown keys raise ValueError naming them."""
+        if not isinstance(d, dict):
+            raise ValueError(f"the scenarios must be a table of key = value; got {d!r}")
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - fields)
         if unknown:
@@ -131,9 +158,14 @@ class ScenarioSpec:
         kw = dict(d)
         for k in ("near_distance", "near_azimuth_deg", "far_azimuth_deg", "snr_db"):
             if k in kw:
+                if not isinstance(kw[k], list | tuple):
+                    raise ValueError(f"{k} must be a pair [low, high]; got {kw[k]!r}")
                 kw[k] = tuple(kw[k])
         if "noise_sources" in kw:
-            kw["noise_sources"] = tuple(tuple(p) for p in kw["noise_sources"])
+            ns = kw["noise_sources"]
+            if not isinstance(ns, list | tuple) or not all(isinstance(p, list | tuple) for p in ns):
+                raise ValueError(f"noise_sources must be a list of [x, y] pairs (m); got {ns!r}")
+            kw["noise_sources"] = tuple(tuple(p) for p in ns)
         return cls(**kw)
 
     def to_dict(self) -> dict[str, Any]:
