@@ -26,7 +26,10 @@ import signal
 import sys
 import time
 import traceback
+import warnings
+import wave
 
+import numpy as np
 import pytest
 
 pytest.importorskip("hypothesis")
@@ -34,12 +37,16 @@ from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from vinejax.cli import build_parser, main  # noqa: E402
+from vinejax.hw import protocol as P  # noqa: E402
+from vinejax.hw.recorder import Recorder  # noqa: E402
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="SIGALRM budget is POSIX only")
 
 #: seconds an example may take before it counts as a hang (it should be refused in well
 #: under a second; a JAX import on a loaded machine takes a few)
 BUDGET_S = 15.0
+#: a refusal slower than this is reported as a warning (timing alone is no failure here)
+SLOW_S = 5.0
 EXAMPLES_PER_COMMAND = 30
 VERBOSE = os.environ.get("VINEJAX_FUZZ_VERBOSE", "") not in ("", "0")
 
@@ -69,6 +76,25 @@ class Paths:
         (base / "coincident.json").write_text(json.dumps([[0, 0], [0.3, 0], [0.3, 0]]))
         (base / "one_point.json").write_text(json.dumps({"mics": [[0, 0]] * 5}))
         (base / "bad.wav").write_bytes(b"RIFF\x24\x00\x00\x00WAVEfmt garbage")
+        # valid inputs, so that an example gets past the first checks to the later ones
+        az = np.deg2rad(72.0 * np.arange(5))
+        mics = 0.33 * np.stack([np.cos(az), np.sin(az)], axis=1)  # the paper's circle
+        self.good_mics = str(base / "mics.json")
+        (base / "mics.json").write_text(json.dumps({"mics": mics.tolist()}))
+        noise = np.random.default_rng(0).uniform(-0.3, 0.3, (4 * 2048, 5))
+        self.good_wav = str(base / "good.wav")
+        with wave.open(self.good_wav, "wb") as w:
+            w.setnchannels(5)
+            w.setsampwidth(2)
+            w.setframerate(44100)
+            w.writeframes((noise * 32767).astype("<i2").tobytes())
+        self.recording = str(base / "rec")
+        rec = Recorder(self.recording)
+        for k in range(len(noise) // 128):
+            blk = noise[128 * k : 128 * (k + 1)]
+            pkt = P.encode_audio(blk, seq=k, sample_index=128 * k)
+            rec.write_packet(P.PacketParser().feed(pkt)[0])
+        rec.close()
 
     def any(self):
         return [self.missing, self.adir, self.afile, self.coincident, self.one_point,
@@ -97,6 +123,8 @@ FIXED_BAD = {
     "recording": ["missing", "adir", "afile", "bad_wav"],  # localize: a readable WAV
     "dir": ["missing", "afile", "adir"],  # evaluate: a recording folder
 }
+#: options and positionals drawn mostly valid (Paths attribute names)
+GOOD = {"--mics": "good_mics", "recording": "good_wav", "dir": "recording"}
 #: options with their own argparse type: values it refuses
 PARSED_BAD = {
     "--faults": ["zz=abc", "drop=2", "drop=-1", "garbage"],
@@ -146,8 +174,10 @@ def _values(command: str, action, paths: Paths, draw) -> list[str]:
         pool = [str(c) for c in action.choices] * 3 + ["bogus"]
     elif _is_numeric(action):
         pool = PLAUSIBLE_NUMBERS * 2 + NUMBERS
-    elif action.option_strings and action.option_strings[0] == "--out":
+    elif _name(action) == "--out":
         pool = [f"out-{draw(st.integers(0, 3))}"] * 4 + paths.any()
+    elif _name(action) in GOOD:
+        pool = [getattr(paths, GOOD[_name(action)])] * 6 + paths.any()
     else:
         pool = paths.any() + ["3,0.05", "90", "radius=0.3", "drop=0.5", "0,1"]
     return [draw(st.sampled_from(pool)) for _ in range(n)]
@@ -284,8 +314,11 @@ KNOWN = {
     ],
 )
 def test_bad_command_lines_are_refused_in_one_line(command, paths):
+    slowest = [0.0, ""]
+
     @settings(
-        max_examples=EXAMPLES_PER_COMMAND,
+        # a known late refusal runs the work each time: a few examples show it
+        max_examples=3 if command in KNOWN else EXAMPLES_PER_COMMAND,
         derandomize=True,
         database=None,
         deadline=None,  # the SIGALRM budget bounds each example instead
@@ -305,5 +338,9 @@ def test_bad_command_lines_are_refused_in_one_line(command, paths):
             f"`vinejax {shown}` (an invalid value) gave {rc!r} in {took:.1f} s, not exit 2:\n{err}"
         )
         assert _ERROR_LINE.search(err), f"`vinejax {shown}`: no one-line error:\n{err}"
+        if took > slowest[0]:
+            slowest[:] = [took, shown]
 
     check()
+    if slowest[0] > SLOW_S:  # a refusal after this long did work first (or the machine is busy)
+        warnings.warn(f"`vinejax {slowest[1]}` took {slowest[0]:.1f} s to refuse", stacklevel=1)
