@@ -286,3 +286,44 @@ def test_scenario_from_dict_names_the_bad_key(d, name):
 
     with pytest.raises(ValueError, match=name):
         ScenarioSpec.from_dict(d)
+
+
+# --- checks that used to fail only after the optimisation
+
+
+@pytest.mark.parametrize(
+    "table,line,needle",
+    [
+        ("objective", "near_resolution = 0.001", "[objective] near_extent"),
+        ("evaluation", "near_resolution = 0.001", "[evaluation] near_extent"),
+    ],
+)
+def test_grids_that_cannot_fit_are_refused_at_load(tmp_path, capsys, table, line, needle):
+    cfg = tmp_path / "big.toml"
+    cfg.write_text(_edit(_SMOKE, table, line))
+    rc, _, err = _run(capsys, ["--config", str(cfg), "--out", str(tmp_path / "o")])
+    _one_line_error(rc, err, needle, "coarser near_resolution", "big.toml")
+
+
+def test_a_paper_preset_that_cannot_be_built_fails_before_the_optimisation(
+    tmp_path, capsys, monkeypatch
+):
+    from vinejax.design import study as study_mod
+
+    def no_optimize(*a, **k):
+        raise AssertionError("the optimisation started")
+
+    monkeypatch.setattr(study_mod, "optimize", no_optimize)
+    real = study_mod._preset_positions
+
+    def fake_preset(name, ps):
+        if name == "sinusoid":
+            raise ValueError("does not fit")
+        return real(name, ps)
+
+    monkeypatch.setattr(study_mod, "_preset_positions", fake_preset)
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(_SMOKE)
+    rc, _, err = _run(capsys, ["--config", str(cfg), "--out", str(tmp_path / "o")])
+    assert rc == 2 and "evaluation preset 'sinusoid' cannot be built" in err
+    assert "Traceback" not in err

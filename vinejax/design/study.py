@@ -254,6 +254,19 @@ def study_from_dict(d: dict[str, Any]) -> Study:
     )
     if n_eval_near + n_eval_far == 0:
         raise ValueError("the held-out evaluation set is empty: set evaluation.n_near or n_far")
+    if scen.n_near:  # grids that cannot fit are refused now, not after the optimisation
+        from vinejax import grids as _grids
+
+        for table, cfg in (("objective", obj), ("evaluation", evaluation)):
+            n_points = _grids.cartesian_count(cfg.near_extent, cfg.near_resolution, 2)
+            try:
+                _grids.check_grid_size(n_points, path.n_mics, search="exhaustive")
+            except ValueError as exc:
+                raise ValueError(
+                    f"[{table}] near_extent = {cfg.near_extent!r}, near_resolution = "
+                    f"{cfg.near_resolution!r}: {str(exc).split('; use')[0]}; use a coarser "
+                    "near_resolution or a smaller near_extent"
+                ) from None
     return Study(
         name=str(d["name"]),
         description=str(d.get("description", "")),
@@ -409,6 +422,18 @@ def run_study(
         study.optimizer if steps is None else dataclasses.replace(study.optimizer, steps=steps)
     )
     m = ps.n_mics
+    # --- the held-out comparison's paper presets must exist for this design space: a
+    # preset that cannot be built would otherwise fail after the whole optimisation
+    for name in study.presets:
+        if name not in PAPER_PRESETS:
+            continue  # extra presets that do not fit are skipped (and said) at the end
+        try:
+            _preset_positions(name, ps)
+        except ValueError as exc:
+            raise ValueError(
+                f"evaluation preset {name!r} cannot be built with {ps.n_mics} mics at "
+                f"{ps.spacing} m ({exc}); the held-out comparison needs every paper preset"
+            ) from None
     # --- starts (infeasible presets raise here, before any heavy work)
     inits, labels = [], []
     presets0 = {}
