@@ -110,12 +110,41 @@ def paths(tmp_path_factory):
 INPUT_FILES = {
     "--mics", "--config", "--notes", "--report-only", "--events", "--mocap", "--add-events",
 }  # fmt: skip
-#: options (per command) with a value that is always invalid, checked by the command itself
+#: options (per command) with values that are always invalid, checked by the command itself
+#: or by its argparse type: mostly the cases of issue 16 (a value is one argument, a tuple
+#: the arguments of a multi-value option)
 SEMANTIC_BAD = {
-    ("geometry", "--param"): ["garbage", "radius=abc", "=", "nosuchkey=1"],
+    ("geometry", "--param"): ["garbage", "radius=abc", "=", "nosuchkey=1", "wavelength=0"],
     ("geometry", "--plot"): ["x.txt", "/proc/vinejax-fuzz/x.png"],
+    ("geometry", "--n-mics"): ["0", "1", "100000"],
     ("localize", "--grid"): ["abc", "3,0", "-1,0.05", "3,0.05,1", ""],
-    ("evaluate", "--initial-mics"): ["x,y", "-1", "99"],
+    ("localize", "--frame"): ["0", "1", "-5"],
+    ("localize", "--hop"): ["0", "-1"],
+    ("evaluate", "--initial-mics"): ["x,y", "-1", "9", "99"],
+    ("evaluate", "--source"): [("1",), ("nan", "0"), ("1", "2", "3", "4")],
+    ("evaluate", "--frame"): ["0", "1", "-5"],
+    ("evaluate", "--hop"): ["0", "-1"],
+    ("evaluate", "--min-mics"): ["0", "1", "-1"],
+    ("evaluate", "--extent"): ["0", "-1"],
+    ("evaluate", "--resolution"): ["0", "-1"],
+    ("emulate", "--loop-seconds"): ["0", "-1"],
+    ("emulate", "--speed"): ["0", "-1"],
+    ("emulate", "--tcp"): ["99999", "-1"],
+    ("emulate", "--seconds"): ["-1"],
+    ("emulate", "--source"): [("1",), ("nan", "0"), ("1", "2", "3", "4")],
+    ("record", "--seconds"): ["0", "-1"],
+    ("record", "--loop-seconds"): ["0", "-1"],
+    ("record", "--source"): [("1",), ("nan", "0"), ("1", "2", "3", "4")],
+    ("live", "--every"): ["0", "-1"],
+    ("live", "--seconds"): ["-1"],
+    ("live", "--frame"): ["0", "1"],
+    ("live", "--loop-seconds"): ["0", "-1"],
+    ("live", "--source"): [("1",), ("nan", "0"), ("1", "2", "3", "4")],
+    ("reproduce", "--room"): [("6", "5", "-3"), ("0", "5", "3"), ("nan", "5", "3")],
+    ("reproduce", "--frames"): ["0", "-1"],
+    ("evaluate-geometries", "--n-mics"): ["0", "1"],
+    ("design", "--steps"): ["0", "-1"],
+    ("demo", "--frames"): ["0", "-1"],
 }
 #: options whose value must be an existing thing of the right kind (Paths attribute names)
 FIXED_BAD = {
@@ -206,7 +235,8 @@ def _invalid(command: str, action, paths: Paths, draw) -> list[str]:
     name = _name(action)
     n = max(_n_values(action, draw), 1)
     if (command, name) in SEMANTIC_BAD:
-        return [draw(st.sampled_from(SEMANTIC_BAD[(command, name)]))] * n
+        bad = draw(st.sampled_from(SEMANTIC_BAD[(command, name)]))
+        return list(bad) if isinstance(bad, tuple) else [bad] * n
     if name in INPUT_FILES:
         bad = [paths.missing, paths.adir, paths.afile]
         if name == "--mics":  # degenerate arrays: refused by every command that reads them
