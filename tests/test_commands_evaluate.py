@@ -158,6 +158,7 @@ REC_ERRORS = [
     (["--frame", "64"], ["--frame 64 is too short", "--frame 256"]),
     (["--frame", "100000"], ["shorter than one frame"]),
     (["--field", "far", "--extent", "2"], ["--extent", "near-field grid"]),
+    (["--field", "far", "--source", "0", "0"], ["direction", "non-zero"]),
     (["--mic-markers", "a,b"], ["--mic-markers only apply with --mocap"]),
     (["--units", "m", "--axes", "x,y,z"], ["--units, --axes only apply with --mocap"]),
     (["--mocap", "x.csv"], ["--mocap needs --mic-markers"]),
@@ -648,3 +649,15 @@ def test_frames_never_cross_a_gap_and_silent_frames_are_flagged(near_copy, capsy
     (st,) = json.loads((near_copy / "evaluation.json").read_text())["stages"]
     assert st["frames"] == 7 and st["n"] == 6 and st["n_invalid"] == 1
     assert "1 of 7 frames could not be localized" in err
+
+
+def test_a_localizer_the_library_refuses_stops_before_any_frame(recs, monkeypatch, capsys):
+    import vinejax.srp
+
+    def refuse(*args, **kwargs):
+        raise ValueError("no such geometry")
+
+    monkeypatch.setattr(vinejax.srp, "make_localizer", refuse)
+    rc, out, err = _run(["evaluate", str(recs["near"]), "--no-plot"], capsys)
+    _one_line_error(rc, err, "stage 0 (mics [0, 1, 2, 3, 4]): no such geometry")
+    assert "0,1,2,3,4" not in out  # no stage row was printed

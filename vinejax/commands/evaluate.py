@@ -47,6 +47,10 @@ MAX_EXTENT = 1000.0
 MIN_SAMPLE_RATE = 1000.0
 
 
+class StageError(ValueError):
+    """A stage's localizer cannot be built (raised before any frame is localized)."""
+
+
 class EvaluationWarning(UserWarning):
     """The evaluation runs, but part of it is not what was asked for (see the message)."""
 
@@ -756,6 +760,9 @@ def evaluate(
         on_stage: called with each stage's record when it is done (progress); within a
             stage a progress bar runs on a terminal (stderr).
 
+    Raises:
+        StageError: a stage's localizer cannot be built (before any frame is localized).
+
     Returns:
         ``{"stages": [...], ...}``; each stage has ``mics``, ``start_s``, ``end_s``,
         the ``summarize`` statistics (metres in the near field; degrees, the angle between
@@ -777,6 +784,20 @@ def evaluate(
             from vinejax.hierarchical import lattice
 
         grid = lattice(*grid[1:], p["dims"])
+    # every stage's localizer first, so a geometry the library refuses stops the run before
+    # any frame is localized (compilation happens at each one's first call)
+    localizers = {}
+    with warnings.catch_warnings():  # reported once for all stages by plan()
+        warnings.simplefilter("ignore", ArrayGeometryWarning)
+        for i, st in enumerate(p["stages"]):
+            if st["run"]:
+                try:
+                    localizers[i] = make_localizer(
+                        mics[st["mics"]], grid, fs, frame_len=frame, field=field,
+                        method=method, search=search,
+                    )  # fmt: skip
+                except ValueError as exc:
+                    raise StageError(f"stage {i} (mics {st['mics']}): {exc}") from None
     out = []
     for st in p["stages"]:
         sub, starts = st["mics"], st["starts"]
@@ -793,12 +814,7 @@ def evaluate(
             if on_stage:
                 on_stage(rec)
             continue
-        with warnings.catch_warnings():  # reported once for all stages by plan()
-            warnings.simplefilter("ignore", ArrayGeometryWarning)
-            loc = make_localizer(
-                mics[sub], grid, fs, frame_len=frame, field=field, method=method,
-                search=search,
-            )  # fmt: skip
+        loc = localizers[len(out)]
         b = min(batch, 1 << int(np.ceil(np.log2(starts.size))))  # few distinct shapes
         ests, valid = [], []
         bar = tqdm(
@@ -808,7 +824,7 @@ def evaluate(
             leave=False,
             disable=None,
             file=sys.stderr,
-        )  # fmt: skip  (shown on a terminal only)
+        )  # disable=None: shown on a terminal only
         for i in range(0, starts.size, b):
             s = starts[i : i + b]
             x = np.zeros((b, len(sub), frame), np.float32)  # fixed shape: one compile
@@ -971,7 +987,10 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-    result = evaluate(rec.signals, p, method=args.method, search=args.search, on_stage=show)
+    try:
+        result = evaluate(rec.signals, p, method=args.method, search=args.search, on_stage=show)
+    except StageError as exc:  # raised before any frame is localized (see evaluate)
+        raise CommandError(str(exc)) from None
     result["ground_truth"] = p["origin"]
     result["recording"] = str(rec.path)
     out.mkdir(parents=True, exist_ok=True)
