@@ -661,3 +661,21 @@ def test_a_localizer_the_library_refuses_stops_before_any_frame(recs, monkeypatc
     rc, out, err = _run(["evaluate", str(recs["near"]), "--no-plot"], capsys)
     _one_line_error(rc, err, "stage 0 (mics [0, 1, 2, 3, 4]): no such geometry")
     assert "0,1,2,3,4" not in out  # no stage row was printed
+
+
+def test_issue_repro_record_far_field_then_evaluate(tmp_path, capsys):
+    """The issue's command pair, through the real recorder and emulator sidecar."""
+    rec = tmp_path / "recfar"
+    rc, _, err = _run(
+        ["record", "--emulate", "--field", "far", "--azimuth", "60", "--out", str(rec)]
+        + ["--seconds", "0.5", "--loop-seconds", "0.5", "--no-mark"],
+        capsys,
+    )
+    assert rc == 0, err
+    rc, _, err = _run(["evaluate", str(rec), *FAST], capsys)
+    assert rc == 0, err
+    res = json.loads((rec / "evaluation.json").read_text())
+    (st,) = res["stages"]
+    assert res["field"] == "far" and st["unit"] == "deg" and st["n"] > 0 and st["mean"] < 3.0
+    rc, _, err = _run(["evaluate", str(rec), "--field", "near", "--no-plot"], capsys)
+    _one_line_error(rc, err, "far field")
