@@ -490,11 +490,11 @@ def test_every_option_has_help_with_its_default():
         assert "default" in text or "required" in text, (action.option_strings, text)
 
 
-def test_mocap_units_match_the_mocap_module():
-    from vinejax.commands.evaluate import MOCAP_UNITS
+def test_mocap_units_are_the_mocap_modules():
     from vinejax.hw.mocap import UNITS
 
-    assert sorted(MOCAP_UNITS) == sorted(UNITS)
+    (units,) = [a for a in _evaluate_parser()._actions if a.dest == "units"]
+    assert sorted(units.choices) == sorted(UNITS)
 
 
 def test_coarse_to_fine_search_on_an_implicit_lattice(recs, tmp_path, capsys):

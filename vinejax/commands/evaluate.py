@@ -33,10 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from vinejax.commands.argtypes import finite_float, float_range, int_range, positive_int
+from vinejax.hw.mocap import UNITS as MOCAP_UNITS  # numpy and the standard library only
 
-#: mocap units (the keys of ``vinejax.hw.mocap.UNITS``; listed here so ``--help`` needs no numpy
-#: module of its own; tests/test_commands_evaluate.py checks they agree)
-MOCAP_UNITS = ("m", "cm", "mm", "in")
 #: the speed of sound of ``vinejax.srp`` (importing it loads JAX), m/s
 _SPEED_OF_SOUND = 343.0
 #: the shortest frame the command accepts (samples); longer ones are checked against the array
@@ -70,7 +68,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--source-marker", metavar="ID", help="with --mocap: marker id of the source (required)"
     )
     g.add_argument(
-        "--units", choices=MOCAP_UNITS, default=None, help="with --mocap: its units (default mm)"
+        "--units",
+        choices=list(MOCAP_UNITS),
+        default=None,
+        help="with --mocap: its units (default mm)",
     )
     g.add_argument(
         "--axes",
