@@ -679,3 +679,13 @@ def test_issue_repro_record_far_field_then_evaluate(tmp_path, capsys):
     assert res["field"] == "far" and st["unit"] == "deg" and st["n"] > 0 and st["mean"] < 3.0
     rc, _, err = _run(["evaluate", str(rec), "--field", "near", "--no-plot"], capsys)
     _one_line_error(rc, err, "far field")
+
+
+def test_far_recording_scored_as_near_with_a_position_warns(recs, capsys):
+    # --frame 64 stops it right after the field is resolved, before any localization
+    rc, _, err = _run(
+        ["evaluate", str(recs["far"]), "--field", "near", "--source", "1", "2", "--frame", "64"],
+        capsys,
+    )
+    _one_line_error(rc, err, "--frame 64")
+    assert "warning: --field near overrides the sidecar's field (far)" in err

@@ -122,8 +122,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--field",
         choices=["near", "far"],
         default=None,
-        help="near: score positions (m); far: score directions (degrees)"
-        " (default: the sidecar's field, else near)",
+        help="near: score positions (m); far: score directions (degrees). One that differs"
+        " from the sidecar's is warned about, and near on a far-field recording needs a"
+        " source position (--source, --mocap) (default: the sidecar's field, else near)",
     )
     s.add_argument(
         "--dims",
