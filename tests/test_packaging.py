@@ -10,6 +10,7 @@ inside ``try: ... except ImportError`` (or ``ModuleNotFoundError``) is optional 
 from __future__ import annotations
 
 import ast
+import functools
 import re
 import sys
 import tomllib
@@ -91,10 +92,15 @@ def package_imports(package: Path = PACKAGE) -> dict[str, str]:
     return found
 
 
+@functools.cache
+def _distributions() -> dict[str, list[str]]:
+    return metadata.packages_distributions()  # scans every installed distribution: once
+
+
 def undeclared(imports: dict[str, str], dependencies: list[str]) -> list[str]:
     """The imports no listed requirement provides, as readable lines."""
     declared = {requirement_name(r) for r in dependencies}
-    dists = metadata.packages_distributions()
+    dists = _distributions()
     bad = []
     for top, where in sorted(imports.items()):
         providers = {norm(d) for d in dists.get(top, [ALIASES.get(top, top)])}
@@ -156,3 +162,16 @@ def test_readme_quick_start_and_exit_codes():
     )
     assert "## Exit codes" in readme
     assert re.search(r"traceback.*bug", readme, re.IGNORECASE | re.DOTALL)
+
+
+def test_ci_runs_the_readme_test_command_then_the_plain_install_smoke():
+    """CI runs the README's test command as written, then the no-extras smoke step."""
+    readme = (ROOT / "README.md").read_text()
+    test_cmd = 'python3 -m pip install ".[test]"'
+    line = next(ln for ln in readme.splitlines() if ln.startswith(test_cmd))
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert line in ci
+    assert ci.index(line) < ci.index("bash .ci/smoke")
+    smoke = (ROOT / ".ci" / "smoke").read_text()
+    assert 'pip install --no-cache-dir "$root"' in smoke  # no extras
+    assert "python3 -m venv" in smoke
