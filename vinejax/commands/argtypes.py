@@ -110,6 +110,8 @@ def check_writable(path: str, flag: str, *, directory: bool = False) -> None:
     """
     from vinejax.cli import CommandError
 
+    if "\x00" in path:
+        raise CommandError(f"{flag} {path!r}: a path cannot contain a NUL byte")
     if directory and os.path.exists(path) and not os.path.isdir(path):
         raise CommandError(f"{flag} {path} exists and is a file; give a folder (new or existing)")
     if not directory and os.path.isdir(path):
@@ -127,3 +129,5 @@ def check_writable(path: str, flag: str, *, directory: bool = False) -> None:
         os.unlink(probe)
     except OSError as exc:
         raise CommandError(f"{flag} {path}: cannot write under {parent} ({exc.strerror})") from None
+    except ValueError as exc:  # a path the OS cannot take
+        raise CommandError(f"{flag} {path!r}: not a usable path ({exc})") from None
