@@ -52,7 +52,7 @@ def bench_throughput(n_frames: int = 512) -> dict:
         evaluate,
         make_frame_localizer,
     )
-    from vinejax.design.evaluate import band_mask
+    from vinejax.design.batch import band_mask
 
     mics = jnp.asarray(geometry.preset("circle", n_mics=5).centered().positions())
     grid = jnp.asarray(grids.near_grid_2d(3.0, 0.05))

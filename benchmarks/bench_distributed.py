@@ -3,7 +3,7 @@
 Each configuration runs in its own subprocess (XLA's device count is fixed at
 JAX start-up) with ``XLA_FLAGS=--xla_force_host_platform_device_count=D``; the
 work is :func:`vinejax.design.evaluate` with ``mesh=`` a ``(D, 1)`` mesh
-(:func:`vinejax.distributed.evaluate_arrays` underneath): ``B`` perturbed paper
+(:func:`vinejax.design.sharded.evaluate_arrays` underneath): ``B`` perturbed paper
 geometries x ``S`` near-field scenarios (one 2048-sample frame each, simulated
 with diffuse noise and position error, then localized on the 3 m x 3 m grid at
 5 cm, full array), timed after a warm-up call (compilation excluded).

@@ -16,7 +16,7 @@ JAX, like ``taskset -c 1``; the load average is recorded at start and end):
   minimum) of ``--reps`` calls, then the median / p90 over ``--latency-frames``
   frames (the hill climbs make the cost depend on the frame);
 * the exhaustive search over all 3.375 M points, one frame, measured twice:
-  (a) the generic SRP path (``srp._gcc`` + ``srp._lag_table`` + ``srp._lookup``
+  (a) the generic SRP path (``lagwindow.gcc`` + ``lagwindow.lag_table`` + ``lagwindow.lookup``
   in a jitted chunked scan, lag tables on the fly: a precomputed table would
   need 3.375 M x 28 x 12 B = 1.1 GB), (b) the same scan with the coarse-to-fine
   search's own per-candidate evaluator (lag-window GCC, one value + slope read
@@ -95,19 +95,20 @@ def timeit(fn, x, reps: int):
 def make_exhaustive(mics, lat, band, *, evaluator: bool, chunk: int = 1 << 15):
     """Jitted exhaustive argmax over every lattice point, ``frames (B, M, N) -> (index, power)``.
 
-    ``evaluator=False``: the generic SRP path (full irfft GCC, ``srp._lag_table`` and
-    ``srp._lookup``, two flat gathers per pair); ``True``: the coarse-to-fine search's
+    ``evaluator=False``: the generic SRP path (full irfft GCC, ``lagwindow.lag_table`` and
+    ``lagwindow.lookup``, two flat gathers per pair); ``True``: the coarse-to-fine search's
     own fine-level evaluator (lag-window GCC, one value + slope read per pair).
     """
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from vinejax import hierarchical as H
     from vinejax import srp
+    from vinejax.srp import hierarchical as H
+    from vinejax.srp import lagwindow
 
-    level = H._make_level(mics, srp.SPEED_OF_SOUND, FS, N, band, 1, "fast", 0)
-    ev = H._Evaluator(mics, "near", srp.SPEED_OF_SOUND, "fast", N, FS, [level])
+    level = H.make_level(mics, srp.SPEED_OF_SOUND, FS, N, band, 1, "fast", 0)
+    ev = H.Evaluator(mics, "near", srp.SPEED_OF_SOUND, "fast", N, FS, [level])
     pairs = srp.pair_indices(mics.shape[0])
     pmat = np.zeros((mics.shape[0], len(pairs)), np.float32)
     pmat[pairs[:, 0], np.arange(len(pairs))] = 1.0
@@ -123,7 +124,7 @@ def make_exhaustive(mics, lat, band, *, evaluator: bool, chunk: int = 1 << 15):
         if evaluator:
             gcc = ev.gccs(spec, skip_first=False)[0]
         else:
-            gcc = srp._gcc(spec, pairs, bins, N, 1)  # (P, N)
+            gcc = lagwindow.gcc(spec, pairs, bins, N, 1)  # (P, N)
 
         def body(carry, c):
             best_v, best_i = carry
@@ -135,7 +136,7 @@ def make_exhaustive(mics, lat, band, *, evaluator: bool, chunk: int = 1 << 15):
             else:
                 tau = jnp.stack(ev.delays(pts), axis=-1)  # (chunk, M)
                 tdoa = jnp.dot(tau, pmat, precision="highest")
-                m = srp._lookup(gcc, *srp._lag_table(tdoa, FS, 1, N))
+                m = lagwindow.lookup(gcc, *lagwindow.lag_table(tdoa, FS, 1, N))
             m = jnp.where(idx < g, m, -jnp.inf)
             j = jnp.argmax(m)
             upd = m[j] > best_v
@@ -200,7 +201,7 @@ def far_field(mics, args) -> dict:
     import numpy as np
 
     from vinejax import grids, peaks, srp
-    from vinejax import hierarchical as H
+    from vinejax.srp import hierarchical as H
 
     grid = grids.sphere_grid(20000)
     ex = srp.make_localizer(mics, grid, FS, frame_len=N, field="far")
@@ -252,8 +253,8 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from vinejax import hierarchical as H
     from vinejax import srp
+    from vinejax.srp import hierarchical as H
 
     mics = helix()
     lat = H.lattice(EXTENT, RES, (0.0, 0.0, 0.0), 3)

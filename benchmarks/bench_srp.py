@@ -13,7 +13,7 @@ Contenders, each timed on the same frames:
   interpolation, argmax, quadratic sub-grid refinement; returns an ``Estimate``);
 * ``vinejax fast, previous path``: the same functional as it was computed before
   (full-length irfft per pair, two flat gathers of a (G, P) table), rebuilt here
-  from ``vinejax.srp._gcc`` / ``_np_lag_table`` / ``_lookup``;
+  from ``vinejax.lagwindow.gcc`` / ``_np_lag_table`` / ``_lookup``;
 * ``vinejax exact``: ``make_localizer(..., method="exact").jitted``;
 * ``numpy vectorized``: ``benchmarks/numpy_srp.py`` (rfft, PHAT, cross-spectra,
   irfft, precomputed lag table, gather + sum, argmax);
@@ -142,6 +142,7 @@ def _jax_contenders(mics, grid, frames, batches, include_previous: bool):
     import numpy as np
 
     from vinejax import peaks, srp
+    from vinejax.srp import core, lagwindow
 
     fast = srp.make_localizer(mics, grid, FS, frame_len=N)
     exact = srp.make_localizer(mics, grid, FS, frame_len=N, method="exact")
@@ -150,16 +151,16 @@ def _jax_contenders(mics, grid, frames, batches, include_previous: bool):
         band = srp.auto_band(grid, mics, "near", FS)
         bins = srp.band_bins(N, FS, band)
         pairs = srp.pair_indices(mics.shape[0])
-        table = srp._np_lag_table(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
+        table = lagwindow.lag_table_np(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
         rtable = peaks.refine_table(grid)
         gj = jnp.asarray(grid)
 
         @jax.jit
         def previous(f):  # make_localizer's fast branch before the lag-window rewrite
             status = srp.frame_status(f)
-            spec = srp.spectra(srp._sanitize(f).astype(jnp.float32))
-            m = srp._lookup(srp._gcc(spec, pairs, bins, N, 1), *table)
-            return srp._finish(m, gj, status, "near", rtable, False)
+            spec = srp.spectra(core.sanitize(f).astype(jnp.float32))
+            m = lagwindow.lookup(lagwindow.gcc(spec, pairs, bins, N, 1), *table)
+            return core.finish(m, gj, status, "near", rtable, False)
 
         fns["vinejax fast, previous path"] = previous
     rows = {}
@@ -189,22 +190,23 @@ def _breakdown(mics, grid, frames):
     import jax.numpy as jnp
 
     from vinejax import peaks, srp
+    from vinejax.srp import core, lagwindow
 
     band = srp.auto_band(grid, mics, "near", FS)
     bins = srp.band_bins(N, FS, band)
     pairs = srp.pair_indices(mics.shape[0])
-    tab = srp._np_window_table(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N, bins)
+    tab = lagwindow.window_table(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N, bins)
     rt = peaks.refine_table(grid)
     gj = jnp.asarray(grid)
 
     def spec(x):
-        return srp.spectra(srp._sanitize(x))
+        return srp.spectra(core.sanitize(x))
 
     def gcc(x):
-        return srp._gcc_window(spec(x), pairs, bins, N, 1, tab)
+        return lagwindow.table_gcc(spec(x), pairs, bins, N, 1, tab)
 
     def fmap(x):
-        return srp._lookup_window(gcc(x), tab.idx, tab.frac)
+        return lagwindow.lookup_window(gcc(x), tab.idx, tab.frac)
 
     stages = {
         "dispatch only (x + 1)": lambda x: x + 1,
@@ -213,7 +215,7 @@ def _breakdown(mics, grid, frames):
         "+ PHAT, cross-spectra, window DFT": gcc,
         "+ lag lookup (= map, 1 output)": fmap,
         "+ argmax (index only)": lambda x: jnp.argmax(fmap(x)),
-        "+ status, refine, Estimate (5 outputs)": lambda x: srp._fast_localize(
+        "+ status, refine, Estimate (5 outputs)": lambda x: lagwindow.fast_localize(
             x, gj, pairs, bins, N, 1, tab, "near", rt, False
         ),
     }
@@ -328,6 +330,7 @@ def _agreement(mics, grid, frames, base):
     import numpy as np
 
     from vinejax import srp
+    from vinejax.srp import lagwindow
 
     x = frames[:16]
     new = srp.make_localizer(mics, grid, FS, frame_len=N, return_map=True)(x)
@@ -335,8 +338,10 @@ def _agreement(mics, grid, frames, base):
     band = srp.auto_band(grid, mics, "near", FS)
     bins = srp.band_bins(N, FS, band)
     pairs = srp.pair_indices(mics.shape[0])
-    table = srp._np_lag_table(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
-    prev = np.asarray(srp._lookup(srp._gcc(srp.spectra(jnp.asarray(x)), pairs, bins, N, 1), *table))
+    table = lagwindow.lag_table_np(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
+    prev = np.asarray(
+        lagwindow.lookup(lagwindow.gcc(srp.spectra(jnp.asarray(x)), pairs, bins, N, 1), *table)
+    )
     nm = base.map(x)
     m = np.asarray(new.map)
     return {

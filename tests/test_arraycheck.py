@@ -98,7 +98,7 @@ def test_make_localizer_refuses_degenerate_and_warns_collinear():
 
 
 def test_design_inputs_refuse_coincident_geometry():
-    from vinejax.design.evaluate import as_mics_batch
+    from vinejax.design.batch import as_mics_batch
 
     with pytest.raises(ValueError, match="geometry 'bad': microphones 2 and 3 coincide"):
         as_mics_batch({"good": TRIANGLE, "bad": [[0, 0], [0.3, 0], [0.3, 0]]})

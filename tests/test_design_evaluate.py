@@ -166,7 +166,7 @@ def test_bad_input():
 
 
 def test_far_range_sets_the_far_band():
-    from vinejax.design.evaluate import band_mask
+    from vinejax.design.batch import band_mask
 
     mics = np.asarray(geometry.preset("circle", n_mics=5).positions())
     grid = EvalConfig().far_grid()

@@ -1,4 +1,5 @@
-"""Sharded evaluation (vinejax.distributed) on forced CPU devices == single-device run.
+"""Sharded evaluation (vinejax.design.sharded on vinejax.distributed's mesh utilities) on
+forced CPU devices == single-device run.
 
 XLA's device count is fixed when JAX starts, and this pytest process has JAX
 imported already, so the sharded runs happen in one subprocess started with
@@ -28,6 +29,7 @@ import numpy as np
 import pytest
 
 from vinejax import distributed as D
+from vinejax.design import sharded as S
 
 ROOT = Path(__file__).resolve().parents[1]
 NDEV = 4
@@ -40,7 +42,8 @@ CHILD = textwrap.dedent(
     from vinejax import distributed as D, geometry
     from vinejax.design import (EvalConfig, ScenarioSpec, as_mics_batch, draw_scenarios,
                                 evaluate, evaluate_arrays)
-    from vinejax.design.evaluate import field_inputs
+    from vinejax.design.batch import field_inputs
+    from vinejax.design.sharded import evaluate_arrays as sharded_evaluate_arrays
 
     # XLA's default compile options, as in production: with the fast-compile options the
     # other tests use (LLVM optimisation off), a device holding a single geometry (1-trip
@@ -67,7 +70,7 @@ CHILD = textwrap.dedent(
         ref = [np.asarray(a) for a in single(*inputs, **static)]
         for name, (g, s) in layouts[field].items():
             mesh = D.make_mesh(g, s, devices=devs[: g * s])
-            est, err = D.evaluate_arrays(mesh, *inputs, compiler_options=OPTS, **static)
+            est, err = sharded_evaluate_arrays(mesh, *inputs, compiler_options=OPTS, **static)
             out[f"{field}_{name}"] = [bool(np.array_equal(est, ref[0])),
                                       bool(np.array_equal(err, ref[1])),
                                       list(est.shape)]
@@ -215,7 +218,7 @@ def test_pad_and_mesh_helpers():
     with pytest.raises(ValueError, match="leading"):
         D.shard_leading({"a": np.ones(3), "b": np.ones(4)}, mesh)
     with pytest.raises(ValueError, match="mesh"):
-        D.evaluate_arrays("cpu", np.zeros((1, 2, 2)), np.zeros((1, 3)), *([None] * 8))
+        S.evaluate_arrays("cpu", np.zeros((1, 2, 2)), np.zeros((1, 3)), *([None] * 8))
     assert D.mesh_for_devices(None) is None
     assert D.mesh_for_devices(1).size == 1
     with pytest.raises(ValueError, match="XLA_FLAGS"):

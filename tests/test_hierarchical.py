@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vinejax import grids, srp
-from vinejax import hierarchical as H
+from vinejax import grids, peaks, srp
+from vinejax.srp import hierarchical as H
 
 FS = 44100.0
 N = 1024
@@ -154,7 +154,7 @@ def test_range_cells_cover_the_range_line():
     centers = rng.integers(20, 80, (5, 3)).astype(np.int32)
     toward = rng.uniform(40, 60, 3).astype(np.float32)
     half = 6
-    cells = np.asarray(H._range_cells(jnp.asarray(centers), jnp.asarray(toward), half))
+    cells = np.asarray(H.range_cells(jnp.asarray(centers), jnp.asarray(toward), half))
     assert cells.shape == (5, (2 * half + 1) * 9, 3)
     for k in range(5):
         u = centers[k] - toward
@@ -176,7 +176,7 @@ def test_range_cells_cover_the_range_line():
         t_got = rel_got @ u
         assert np.max(np.linalg.norm(rel_got - t_got[:, None] * u, axis=1)) <= 2.5
     # coarser levels: planes every `step` cells along the dominant axis
-    cells2 = np.asarray(H._range_cells(jnp.asarray(centers), jnp.asarray(toward), half, 2))
+    cells2 = np.asarray(H.range_cells(jnp.asarray(centers), jnp.asarray(toward), half, 2))
     dom = np.argmax(np.abs(centers - toward), axis=1)
     steps = np.take_along_axis(cells2 - centers[:, None], dom[:, None, None], axis=2)
     np.testing.assert_array_equal(np.unique(steps), 2 * np.arange(-half, half + 1))
@@ -193,7 +193,7 @@ def test_far_field_sphere_agrees():
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     fr = synth(rng, mics, u, 20.0, field="far")
     e, h = ex(fr), hl(fr)
-    nb = np.asarray(srp._peaks.refine_table(grid, directions=True).neighbors)
+    nb = np.asarray(peaks.refine_table(grid, directions=True).neighbors)
     ok = [hi in nb[ei] for ei, hi in zip(np.asarray(e.index), np.asarray(h.index), strict=True)]
     assert np.mean(ok) >= 0.975
     np.testing.assert_allclose(np.linalg.norm(np.asarray(h.estimate), axis=1), 1.0, atol=1e-5)

@@ -176,7 +176,7 @@ def lattice_axes(grid, *, rtol: float = 1e-4) -> list[np.ndarray] | None:
     x-major (``meshgrid(..., indexing="ij")``) order, as :func:`near_grid_2d` and
     :func:`near_grid_3d` build it, point for point within ``rtol`` of the spacing.
     Regular grids get exact neighbour structure by index arithmetic (no k-d
-    tree); :func:`vinejax.hierarchical.detect_lattice` builds on this.
+    tree); :func:`vinejax.srp.hierarchical.detect_lattice` builds on this.
 
     Args:
       grid: ``(G, D)`` positions.

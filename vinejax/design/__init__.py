@@ -9,8 +9,11 @@
   forms and autodiff Slepian-Bangs).
 * :mod:`~vinejax.design.optimize` -- path parameterisation, constraints, vmapped
   multi-start optax optimisation.
+* :mod:`~vinejax.design.batch` -- the arrays work of batch evaluation: inputs and
+  the per-frame evaluator of many geometries, built on :mod:`vinejax.srp`.
+* :mod:`~vinejax.design.sharded` -- the same evaluation sharded over a device mesh.
 * :mod:`~vinejax.design.evaluate` -- batch hard-argmax evaluation of many
-  geometries with the core localizer.
+  geometries with the core localizer: tables, paired statistics.
 * :mod:`~vinejax.design.study` -- TOML studies (``vinejax design``).
 """
 

@@ -1,0 +1,348 @@
+"""The user-facing SRP-PHAT calls: maps, per-frame localization, jitted localizers.
+
+:func:`make_localizer` is the one dispatch between the exhaustive search (fast
+lag-window path or exact steering) and the coarse-to-fine search
+(:mod:`vinejax.srp.hierarchical`); :func:`srp_map` and :func:`localize_frames`
+are one-call conveniences over the same kernels.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vinejax import arraycheck as _arraycheck
+from vinejax import peaks as _peaks
+from vinejax.srp.core import (
+    BATCHINGS,
+    METHODS,
+    SEARCHES,
+    SPEED_OF_SOUND,
+    Estimate,
+    band_bins,
+    check_frames,
+    check_fs,
+    check_geometry,
+    exact_map,
+    finish,
+    frame_status,
+    pair_indices,
+    resolve_band,
+    sanitize,
+    spectra,
+)
+from vinejax.srp.hierarchical import make_hierarchical_localizer
+from vinejax.srp.lagwindow import fast_localize, fast_map, window_table
+
+# --------------------------------------------------------------------------- public maps
+
+
+@functools.partial(
+    jax.jit, static_argnames=("fs", "field", "method", "band", "c", "interp", "chunk")
+)
+def _srp_map_jit(frames, mics, grid, *, fs, field, method, band, c, interp, chunk):
+    n = frames.shape[-1]
+    bins = band_bins(n, fs, band)
+    spec = spectra(sanitize(frames).astype(jnp.float32))
+    if method == "exact":
+        return exact_map(spec, mics, grid, fs, n, bins, field, c, chunk)
+    return fast_map(spec, mics, grid, fs, n, bins, field, c, interp)
+
+
+def _prep(frames, mics, grid, fs, field, method, band, interp, c):
+    frames = jnp.asarray(frames)
+    mics = jnp.asarray(mics, dtype=jnp.float32)
+    grid = jnp.asarray(grid, dtype=jnp.float32)
+    check_frames(frames)
+    check_fs(fs)
+    check_geometry(mics, grid, field, num_channels=frames.shape[-2])
+    if method not in METHODS:
+        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
+    if int(interp) != interp or interp < 1:
+        raise ValueError(f"interp must be a positive integer, got {interp!r}")
+    band = resolve_band(band, grid, mics, field, fs, c)
+    band_bins(frames.shape[-1], fs, band)  # validates the band early
+    return frames, mics, grid, float(fs), band, int(interp)
+
+
+def srp_map(
+    frames: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    fs: float,
+    *,
+    field: str = "near",
+    method: str = "fast",
+    band: tuple[float, float] | str | None = None,
+    c: float = SPEED_OF_SOUND,
+    interp: int = 1,
+    chunk: int | None = 1024,
+) -> jax.Array:
+    """SRP-PHAT map of each frame, eq. (3).
+
+    Args:
+      frames: ``(..., M, N)`` real samples (any scale); channel k is microphone k.
+      mics: ``(M, D)`` microphone positions in metres, ``D`` in {2, 3}.
+      grid: ``(G, D)`` candidate positions (near field, metres) or unit direction
+        vectors (far field).
+      fs: sample rate in Hz (static).
+      field: ``"near"`` (eq. 2 delays) or ``"far"`` (eq. 5 delays).
+      method: ``"fast"`` (GCC lookup) or ``"exact"`` (frequency-domain steering).
+      band: None (every bin between DC and Nyquist: the paper's functional),
+        ``(fmin, fmax)`` in Hz, or ``"auto"`` (:func:`auto_band`: the band the
+        grid can sample without aliasing).
+      c: speed of sound in m/s.
+      interp: lag oversampling of the fast method.
+      chunk: grid points per block of the exact method (bounds memory).
+
+    Returns:
+      ``(..., G)`` float32 map in pair units (``[-P, P]``). Non-finite samples are
+      treated as zeros here; use :func:`localize_frames` to get them flagged.
+    """
+    frames, mics, grid, fs, band, interp = _prep(
+        frames, mics, grid, fs, field, method, band, interp, c
+    )
+    return _srp_map_jit(
+        frames,
+        mics,
+        grid,
+        fs=fs,
+        field=field,
+        method=method,
+        band=band,
+        c=float(c),
+        interp=interp,
+        chunk=chunk,
+    )
+
+
+def srp_map_from_spectra(
+    spec: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    fs: float,
+    nfft: int,
+    *,
+    field: str = "near",
+    band: tuple[float, float] | None = None,
+    c: float = SPEED_OF_SOUND,
+    chunk: int | None = None,
+    mic_weights: jax.Array | None = None,
+) -> jax.Array:
+    """Exact-method SRP-PHAT map from rfft spectra (differentiable in everything).
+
+    Args:
+      spec: ``(..., M, nfft // 2 + 1)`` complex rfft spectra.
+      mics, grid, fs, field, band, c, chunk: as in :func:`srp_map`.
+      nfft: FFT length the spectra came from.
+      mic_weights: optional ``(M,)`` weights in [0, 1] multiplying each channel
+        (a 0/1 deployment mask drops microphones without recompiling).
+
+    Returns:
+      ``(..., G)`` map; with a 0/1 mask it equals the map of the kept microphones.
+
+    Not jitted itself: call it inside your own ``jax.jit`` (``fs``, ``nfft``,
+    ``field``, ``band`` must be static there).
+    """
+    if spec.shape[-1] != nfft // 2 + 1:
+        raise ValueError(f"spec has {spec.shape[-1]} bins but nfft={nfft} implies {nfft // 2 + 1}")
+    check_geometry(mics, grid, field, num_channels=spec.shape[-2])
+    bins = band_bins(nfft, fs, band)
+    if mic_weights is not None:
+        spec = spec * jnp.asarray(mic_weights)[:, None]
+    return exact_map(spec, mics, grid, fs, nfft, bins, field, c, chunk)
+
+
+def localize_frames(
+    frames: jax.Array,
+    mics: jax.Array,
+    grid: jax.Array,
+    fs: float,
+    *,
+    field: str = "near",
+    method: str = "fast",
+    band: tuple[float, float] | str | None = "auto",
+    c: float = SPEED_OF_SOUND,
+    interp: int = 1,
+    refine: bool = True,
+    return_map: bool = False,
+) -> Estimate:
+    """SRP map + peak for every frame (eq. 4), with invalid frames flagged.
+
+    Args: as :func:`srp_map` (but ``band`` defaults to ``"auto"``, so a coarse
+    grid does not alias), plus ``refine`` (quadratic fit around the grid
+    maximum, shift of at most one grid spacing) and ``return_map``.
+
+    Returns:
+      :class:`Estimate` with leading axes equal to the frames' batch axes.
+    """
+    mics_np = np.asarray(mics, dtype=np.float32)
+    grid_np = np.asarray(grid, dtype=np.float32)
+    band_key = band if band is None or isinstance(band, str) else tuple(float(b) for b in band)
+    key = (
+        mics_np.shape,
+        mics_np.tobytes(),
+        grid_np.shape,
+        hash(grid_np.tobytes()),
+        float(fs),
+        int(jnp.shape(frames)[-1]),
+        field,
+        method,
+        band_key,
+        float(c),
+        interp,
+        bool(refine),
+        bool(return_map),
+    )
+    loc = _LOCALIZER_CACHE.get(key)
+    if loc is None:
+        loc = make_localizer(
+            mics_np,
+            grid_np,
+            fs,
+            field=field,
+            method=method,
+            band=band,
+            c=c,
+            interp=interp,
+            refine=refine,
+            return_map=return_map,
+            frame_len=jnp.shape(frames)[-1],
+        )
+        if len(_LOCALIZER_CACHE) >= 8:
+            _LOCALIZER_CACHE.pop(next(iter(_LOCALIZER_CACHE)))
+        _LOCALIZER_CACHE[key] = loc
+    return loc(frames)
+
+
+#: localize_frames() reuses compiled localizers for repeated geometries (FIFO, 8 entries).
+_LOCALIZER_CACHE: dict = {}
+
+
+def make_localizer(
+    mics,
+    grid,
+    fs: float,
+    *,
+    frame_len: int = 2048,
+    field: str = "near",
+    method: str = "fast",
+    band: tuple[float, float] | str | None = "auto",
+    c: float = SPEED_OF_SOUND,
+    interp: int = 1,
+    refine: bool = True,
+    return_map: bool = False,
+    search: str = "exhaustive",
+    search_options: dict | None = None,
+    batching: str = "vmap",
+) -> Callable[[jax.Array], Estimate]:
+    """Build a jitted localizer for a fixed geometry (the real-time path).
+
+    The lag table (fast method) is computed once here, so each call does only
+    the FFTs, the cross-spectra, one gather and the peak search.
+
+    ``search="coarse-to-fine"`` hands the same arguments to
+    :func:`vinejax.srp.hierarchical.make_hierarchical_localizer` (band-limited coarse
+    level, finer levels around the best cells, sub-grid refinement) for large
+    3D grids and sphere grids; ``grid`` may then also be a
+    :class:`vinejax.srp.hierarchical.Lattice` (an implicit Cartesian grid that is
+    never materialized) and ``search_options`` holds its extra keywords
+    (``levels``, ``keep``, ...).
+
+    Args:
+      mics: ``(M, D)`` microphone positions (m).
+      grid: ``(G, D)`` candidates.
+      fs: sample rate (Hz).
+      frame_len: samples per frame ``N`` the localizer will be called with.
+      field, method, band, c, interp, refine, return_map: see :func:`localize_frames`.
+      batching: how a batch of frames runs (fast method): ``"vmap"`` vectorizes
+        over frames in chunks (highest throughput: ~85 us/frame on one core for
+        the paper's 5 mics and 3600 points) or ``"scan"`` loops over single frames
+        (~1.5x slower per frame but ~0.4 s faster to compile: the better choice
+        when compilation dominates, e.g. a recording of a few minutes).
+
+    Returns:
+      ``f(frames (..., M, N)) -> Estimate``. Frames with NaN/inf samples or
+      fewer than two active channels come back with ``valid=False``.
+    """
+    if search not in SEARCHES:
+        raise ValueError(f"search must be 'exhaustive' or 'coarse-to-fine', got {search!r}")
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching must be 'vmap' or 'scan', got {batching!r}")
+    if search == "coarse-to-fine":
+        return make_hierarchical_localizer(
+            mics,
+            grid,
+            fs,
+            frame_len=frame_len,
+            field=field,
+            method=method,
+            band=band,
+            c=c,
+            interp=interp,
+            refine=refine,
+            return_map=return_map,
+            **(search_options or {}),
+        )
+    if search_options:
+        raise ValueError("search_options only apply to search='coarse-to-fine'")
+    mics = jnp.asarray(mics, dtype=jnp.float32)
+    grid = jnp.asarray(grid, dtype=jnp.float32)
+    check_fs(fs)
+    check_geometry(mics, grid, field)
+    _arraycheck.check_array(np.asarray(mics), np.asarray(grid), field)  # warns once if limited
+    if method not in METHODS:
+        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
+    if int(frame_len) != frame_len or frame_len < 4:
+        raise ValueError(f"frame_len must be an integer >= 4, got {frame_len!r}")
+    if int(interp) != interp or interp < 1:
+        raise ValueError(f"interp must be a positive integer, got {interp!r}")
+    n = int(frame_len)
+    fs = float(fs)
+    c = float(c)
+    interp = int(interp)
+    band = resolve_band(band, grid, mics, field, fs, c)
+    bins = band_bins(n, fs, band)
+    pairs = pair_indices(mics.shape[0])
+    rtable = _peaks.refine_table(np.asarray(grid), directions=(field == "far")) if refine else None
+    m_count = mics.shape[0]
+    if method == "fast":
+        table = window_table(
+            np.asarray(mics), np.asarray(grid), field, c, pairs, fs, interp, n, bins
+        )
+
+    @jax.jit
+    def run(frames):
+        if method == "fast":
+            return fast_localize(
+                frames, grid, pairs, bins, n, interp, table, field, rtable, return_map, batching
+            )
+        status = frame_status(frames)
+        spec = spectra(sanitize(frames).astype(jnp.float32))
+        m = exact_map(spec, mics, grid, fs, n, bins, field, c, 1024)
+        return finish(m, grid, status, field, rtable, return_map)
+
+    def localizer(frames) -> Estimate:
+        # numpy input goes straight to the jitted call: jnp.asarray first costs ~75 us
+        # per frame on one core, jit's own transfer ~15 us
+        if not isinstance(frames, jax.Array):
+            frames = np.asarray(frames)
+        check_frames(frames)
+        if frames.shape[-2] != m_count:
+            raise ValueError(
+                f"frames have {frames.shape[-2]} channels but the localizer was built for"
+                f" {m_count} microphones"
+            )
+        if frames.shape[-1] != n:
+            raise ValueError(
+                f"frames have {frames.shape[-1]} samples but the localizer was built for"
+                f" frame_len={n}"
+            )
+        return run(frames)
+
+    localizer.jitted = run  # the raw jitted function, for benchmarks
+    return localizer
