@@ -410,3 +410,33 @@ def _recording_dir(tmp_path, name="a"):
         rec.write_packet(p)
     rec.close()
     return tmp_path / name
+
+
+_NUMERIC = {
+    "--loop-seconds": lambda v: 0.01 <= v <= 60,
+    "--speed": lambda v: 0 < v <= 100,
+    "--seconds": lambda v: v > 0,
+    "--snr": lambda v: -60 <= v <= 120,
+    "--azimuth": np.isfinite,
+    "--seed": lambda v: 0 <= v < 2**32,
+    "--tcp": lambda v: 0 <= v <= 65535,
+}
+_VALUES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(-(2**40), 2**40).map(str),
+    st.sampled_from(["", "x", "1e999", "-0", "0x10", "nan", " 1", "1_000"]),
+)
+
+
+@given(flag=st.sampled_from(sorted(_NUMERIC)), value=_VALUES)
+@settings(max_examples=300, deadline=None)
+def test_emulate_parser_fuzz(flag, value):
+    """Random values for each numeric flag: refused with exit 2, or parsed within range."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(["emulate", f"{flag}={value}"])
+    except SystemExit as exc:
+        assert exc.code == 2
+        return
+    got = getattr(args, flag[2:].replace("-", "_"))
+    assert _NUMERIC[flag](got), (flag, value, got)

@@ -253,11 +253,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON (on stderr)")
 
 
-def build_emulator(args: argparse.Namespace, *, transport: str = "pty", tcp_port: int = 0):
+def build_emulator(
+    args: argparse.Namespace,
+    *,
+    transport: str = "pty",
+    tcp_port: int = 0,
+    command: str | None = None,
+):
     """A :class:`DeviceEmulator` for the parsed emulator arguments (started by the caller).
 
     The microphones, the source and the faults are checked before the loop is simulated;
-    errors raise :class:`vinejax.cli.CommandError`.
+    errors raise :class:`vinejax.cli.CommandError`. With ``command``, one stderr line
+    (``vinejax COMMAND: simulating ...``) says what the next seconds are spent on.
     """
     from vinejax.cli import CommandError
     from vinejax.hw.emulator import DeviceEmulator, FaultSpec, simulated_source
@@ -272,6 +279,8 @@ def build_emulator(args: argparse.Namespace, *, transport: str = "pty", tcp_port
         )
     src = source_from_args(args, mics, field)
     faults = args.faults if isinstance(args.faults, FaultSpec) else _parse_faults(args.faults)
+    if command:
+        announce(args, command)
     try:
         sig = simulated_source(
             mics,
@@ -326,9 +335,20 @@ def start_emulator(emu) -> str:
         raise CommandError(f"cannot open {where}: {exc.strerror or exc}{hint}") from None
 
 
+def announce(args: argparse.Namespace, command: str) -> None:
+    """One stderr line before the loop is simulated (a few seconds of JAX work)."""
+    print(
+        f"vinejax {command}: simulating a {args.loop_seconds:g} s signal loop "
+        f"({getattr(args, 'field', 'near')} field, {args.noise} noise) ...",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     emu, mics, src = build_emulator(
         args,
+        command="emulate",
         transport="tcp" if args.tcp is not None else "pty",
         tcp_port=args.tcp or 0,
     )

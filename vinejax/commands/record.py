@@ -224,7 +224,7 @@ def run(args: argparse.Namespace) -> int:
     if args.emulate:
         from vinejax.commands.emulate import build_emulator, start_emulator
 
-        emu, mics, _ = build_emulator(args)
+        emu, mics, _ = build_emulator(args, command="record")
         port = start_emulator(emu)
     else:
         port = args.port
