@@ -440,3 +440,10 @@ def test_emulate_parser_fuzz(flag, value):
         return
     got = getattr(args, flag[2:].replace("-", "_"))
     assert _NUMERIC[flag](got), (flag, value, got)
+
+
+@pytest.mark.parametrize("port", ["socket://127.0.0.1:1", "/nonexistent/tty", "socket://bad"])
+def test_record_port_that_cannot_open(capsys, tmp_path, port):
+    last = _error(capsys, ["record", "--port", port, "--out", str(tmp_path / "r"), "--no-mark"])
+    assert f"--port {port}: cannot open it" in last
+    assert not (tmp_path / "r").exists()

@@ -234,14 +234,15 @@ def run(args: argparse.Namespace) -> int:
             mics = mics_from_args(args)
     try:
         reader = SerialReader(port).start()
-    except (PortNotFoundError, OSError, ValueError) as exc:
-        if emu:
-            emu.stop()
+    except PortNotFoundError as exc:
         raise CommandError(str(exc)) from None
-    except Exception as exc:  # serial.SerialException (busy, missing)
+    except Exception as exc:  # OSError, ValueError, serial.SerialException (busy, missing)
         if emu:
             emu.stop()
-        raise CommandError(f"cannot open {port or 'Teensy'}: {exc}") from None
+        raise CommandError(
+            f"--port {port}: cannot open it ({exc}); give a device path, a pty path or a "
+            "socket://HOST:PORT URL (`vinejax emulate` prints one)"
+        ) from None
     try:
         rec = Recorder(
             args.out,
