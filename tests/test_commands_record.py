@@ -447,3 +447,19 @@ def test_record_port_that_cannot_open(capsys, tmp_path, port):
     last = _error(capsys, ["record", "--port", port, "--out", str(tmp_path / "r"), "--no-mark"])
     assert f"--port {port}: cannot open it" in last
     assert not (tmp_path / "r").exists()
+
+
+def test_record_from_a_silent_device_says_so(capsys, tmp_path):
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    try:
+        port = f"socket://127.0.0.1:{srv.getsockname()[1]}"
+        out = tmp_path / "r"
+        assert main(["record", "--port", port, "--out", str(out), "--seconds", "0.2"]) == 0
+    finally:
+        srv.close()
+    meta = read_recording(out).meta
+    assert meta["frames"] == 0 and meta["end_loss"]["reason"] == "stalled"
+    warn = capsys.readouterr().err.strip().splitlines()[-1]
+    assert warn.startswith("vinejax record: warning: no audio arrived from the device")
