@@ -444,9 +444,9 @@ class DeviceEmulator:
             source = ArraySource(np.asarray(source))
         if transport not in ("pty", "tcp"):
             raise ValueError(f"transport must be 'pty' or 'tcp', got {transport!r}")
-        if fs <= 0 or block < 1 or ring_blocks < 1 or speed <= 0:
+        if not (fs > 0 and block >= 1 and ring_blocks >= 1 and 0 < speed < float("inf")):
             raise ValueError(
-                f"fs, block, ring_blocks and speed must be positive, got fs={fs}, "
+                f"fs, block, ring_blocks and speed must be positive (speed finite), got fs={fs}, "
                 f"block={block}, ring_blocks={ring_blocks}, speed={speed}"
             )
         P._check_format(sample_format)
