@@ -239,8 +239,9 @@ def run(args: argparse.Namespace) -> int:
     except Exception as exc:  # OSError, ValueError, serial.SerialException (busy, missing)
         if emu:
             emu.stop()
+        where = f"--port {port}" if port else "the Teensy found by USB id"
         raise CommandError(
-            f"--port {port}: cannot open it ({exc}); give a device path, a pty path or a "
+            f"{where}: cannot open it ({exc}); give a device path, a pty path or a "
             "socket://HOST:PORT URL (`vinejax emulate` prints one)"
         ) from None
     try:
