@@ -463,3 +463,10 @@ def test_record_from_a_silent_device_says_so(capsys, tmp_path):
     assert meta["frames"] == 0 and meta["end_loss"]["reason"] == "stalled"
     warn = capsys.readouterr().err.strip().splitlines()[-1]
     assert warn.startswith("vinejax record: warning: no audio arrived from the device")
+
+
+def test_duration_over_the_wav_limit_refused_at_the_first_packet(tmp_path):
+    rec = Recorder(tmp_path / "big", duration_s=10 * 3600)  # 10 h of 3 x 16-bit: 8.9 GiB
+    with pytest.raises(ValueError, match="8.9 GiB, over the WAV.* at most 16232 s"):
+        rec.write_packet(_packets(1)[0])
+    rec.close()

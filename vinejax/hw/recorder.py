@@ -433,7 +433,18 @@ class Recorder:
             wav_bits=bits,
         )
         if self.duration_s is not None:
-            self.target = max(1, int(round(self.duration_s * fs)))
+            target = max(1, int(round(self.duration_s * fs)))
+            block = self.wav.block_align
+            size = 36 + target * block
+            if size >= 2**32:
+                self.wav.close()
+                self.wav = None
+                raise ValueError(
+                    f"a {self.duration_s:g} s recording of {nch} channels at {fs} Hz needs "
+                    f"{size / 2**30:.1f} GiB, over the WAV format's 4 GiB; record at most "
+                    f"{(2**32 - 37) // block / fs:.0f} s per directory"
+                )
+            self.target = target
             m["requested_samples"] = self.target
         if m["channel_map"] is None:
             m["channel_map"] = [f"mic{i}" for i in range(nch)]
