@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 
 pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
+from hypothesis import HealthCheck, Phase, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from vinejax.cli import build_parser, main  # noqa: E402
@@ -47,7 +47,9 @@ pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="SIGALRM budget 
 BUDGET_S = 15.0
 #: a refusal slower than this is reported as a warning (timing alone is no failure here)
 SLOW_S = 5.0
-EXAMPLES_PER_COMMAND = 30
+#: a longer hunt: VINEJAX_FUZZ_EXAMPLES=500 VINEJAX_FUZZ_RANDOM=1 pytest tests/test_cli_fuzz.py
+EXAMPLES_PER_COMMAND = int(os.environ.get("VINEJAX_FUZZ_EXAMPLES", "30"))
+RANDOM = os.environ.get("VINEJAX_FUZZ_RANDOM", "") not in ("", "0")
 VERBOSE = os.environ.get("VINEJAX_FUZZ_VERBOSE", "") not in ("", "0")
 
 NUMBERS = [
@@ -238,7 +240,9 @@ def _invalid(command: str, action, paths: Paths, draw) -> list[str]:
         bad = draw(st.sampled_from(SEMANTIC_BAD[(command, name)]))
         return list(bad) if isinstance(bad, tuple) else [bad] * n
     if name in INPUT_FILES:
-        bad = [paths.missing, paths.adir, paths.afile]
+        bad = [paths.missing, paths.adir]
+        if name != "--notes":  # notes are any text: the others must parse
+            bad.append(paths.afile)
         if name == "--mics":  # degenerate arrays: refused by every command that reads them
             bad += [paths.coincident, paths.one_point]
         return [draw(st.sampled_from(bad))] * n
@@ -327,8 +331,17 @@ def run_main(argv: list[str], cwd) -> tuple[object, str, float]:
     return rc, err.getvalue(), time.perf_counter() - t0
 
 
-_ERROR_LINE = re.compile(r"^vinejax \S+: error: \S", re.MULTILINE)
+#: `vinejax CMD: error: ...`, or `vinejax: error: ...` when argparse gives the arguments it
+#: could not place (e.g. `--tcp -inf`: `-inf` is not taken for a value)
+_ERROR_LINE = re.compile(r"^vinejax( \S+)?: error: \S", re.MULTILINE)
 
+
+#: command lines that longer hunts found (VINEJAX_FUZZ_RANDOM=1), run first every time;
+#: {name} is a Paths attribute
+FOUND = [
+    "localize {bad_wav} --mics {good_mics}",  # scipy's struct.error on a cut fmt chunk
+    "emulate --seconds 3 --tcp -inf --mics {coincident}",  # `-inf` is no value for --tcp
+]
 
 #: commands with a known bad case this test finds, until their owner fixes it
 KNOWN = {
@@ -349,7 +362,7 @@ def test_bad_command_lines_are_refused_in_one_line(command, paths):
     @settings(
         # a known late refusal runs the work each time: a few examples show it
         max_examples=3 if command in KNOWN else EXAMPLES_PER_COMMAND,
-        derandomize=True,
+        derandomize=not RANDOM,  # the same examples every run, in CI
         database=None,
         deadline=None,  # the SIGALRM budget bounds each example instead
         phases=(Phase.explicit, Phase.generate),  # no shrinking: it would rerun hangs
@@ -371,6 +384,10 @@ def test_bad_command_lines_are_refused_in_one_line(command, paths):
         if took > slowest[0]:
             slowest[:] = [took, shown]
 
+    for line in FOUND:
+        if line.split()[0] == command:
+            argv = [w.format(**vars(paths)) for w in line.split()]
+            check = example(argv=argv)(check)
     check()
     if slowest[0] > SLOW_S:  # a refusal after this long did work first (or the machine is busy)
         warnings.warn(f"`vinejax {slowest[1]}` took {slowest[0]:.1f} s to refuse", stacklevel=1)
