@@ -11,7 +11,7 @@ search.
 Measured (the script pins itself to ``--core``, default 1, before importing
 JAX, like ``taskset -c 1``; the load average is recorded at start and end):
 
-* per-frame latency of :func:`vinejax.hierarchical.make_hierarchical_localizer`,
+* per-frame latency of :func:`vinejax.srp.hierarchical.make_hierarchical_localizer`,
   single-frame calls of the jitted function: per frame the median (and the
   minimum) of ``--reps`` calls, then the median / p90 over ``--latency-frames``
   frames (the hill climbs make the cost depend on the frame);

@@ -105,7 +105,7 @@ def test_design_inputs_refuse_coincident_geometry():
 
 
 def test_coarse_to_fine_refuses_degenerate():
-    from vinejax import hierarchical
+    from vinejax.srp import hierarchical
 
     lat = hierarchical.Lattice(counts=(8, 8, 8), resolution=0.1, origin=(-0.35, -0.35, -0.35))
     corners = lat.corners()
@@ -113,3 +113,16 @@ def test_coarse_to_fine_refuses_degenerate():
     assert np.allclose(corners.max(0), 0.35)
     with pytest.raises(ValueError, match="at one point"):
         hierarchical.make_hierarchical_localizer(np.zeros((3, 3)), lat, 16000.0, frame_len=256)
+
+
+def test_frame_must_hold_the_arrays_delays_both_ways():
+    from vinejax import pipeline
+
+    line = np.array([[0.0, 0.0], [0.6, 0.0], [0.0, 0.3]])  # aperture 0.671 m
+    # ceil(0.6708 * 16000 / 343) = 32 samples either way
+    assert arraycheck.min_frame(line, 16000.0) == 65
+    arraycheck.check_frame(line, 65, 16000.0)
+    with pytest.raises(ValueError, match=r"^--frame 64 is too short .* give --frame 128 or more"):
+        arraycheck.check_frame(line, 64, 16000.0, flag="--frame")
+    with pytest.raises(ValueError, match="frame 32 is too short"):  # before any JAX work
+        pipeline.localize(np.zeros((3, 1000), np.float32), line, 16000.0, frame=32, hop=32)

@@ -314,14 +314,14 @@ def test_a_paper_preset_that_cannot_be_built_fails_before_the_optimisation(
         raise AssertionError("the optimisation started")
 
     monkeypatch.setattr(study_mod, "optimize", no_optimize)
-    real = study_mod._preset_positions
+    real = study_mod.preset_positions
 
     def fake_preset(name, ps):
         if name == "sinusoid":
             raise ValueError("does not fit")
         return real(name, ps)
 
-    monkeypatch.setattr(study_mod, "_preset_positions", fake_preset)
+    monkeypatch.setattr(study_mod, "preset_positions", fake_preset)
     cfg = tmp_path / "s.toml"
     cfg.write_text(_SMOKE)
     rc, _, err = _run(capsys, ["--config", str(cfg), "--out", str(tmp_path / "o")])

@@ -71,6 +71,9 @@ def test_devices_one_equals_plain_call(plain, capsys):
     ],
 )
 def test_bad_input_is_one_line(capsys, argv, msg):
+    import jax
+
+    jax.devices()  # JAX started (as after any earlier test): 64 devices cannot be created now
     rc, out, err = _run(capsys, [*argv, *SMALL])
     assert rc == 2 and msg in err and "Traceback" not in err and len(err.splitlines()) == 1
 

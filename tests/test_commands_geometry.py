@@ -81,7 +81,7 @@ def test_coincident_microphones_refused(capsys):
 def test_param_table_matches_the_presets():
     from vinejax import geometry as geo
 
-    assert set(cmd.PARAMS) == set(geo.PRESETS) == set(cmd._PRESET_NAMES)
+    assert set(cmd.PARAMS) == set(geo.PRESETS) == set(cmd.PRESET_NAMES)
     for name, (builder, _) in geo.PRESETS.items():
         assert list(cmd.PARAMS[name]) == list(inspect.signature(builder).parameters)[4:], name
 

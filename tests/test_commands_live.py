@@ -161,12 +161,12 @@ def test_non_interactive_backend_means_text(monkeypatch):
     monkeypatch.setattr(live.sys, "platform", "linux")
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     monkeypatch.delenv("DISPLAY", raising=False)
-    assert "no display" in live._window_problem()
+    assert "no display" in live.window_problem()
     monkeypatch.setenv("DISPLAY", ":99")
     monkeypatch.setattr(matplotlib, "get_backend", lambda *a, **k: "agg")
-    assert "cannot open a window" in live._window_problem()
+    assert "cannot open a window" in live.window_problem()
     monkeypatch.setattr(matplotlib, "get_backend", lambda *a, **k: "TkAgg")
-    assert live._window_problem() is None
+    assert live.window_problem() is None
 
 
 def test_display_with_agg_falls_back_to_text_and_collinear_warns_once(
@@ -207,16 +207,16 @@ def test_view_refuses_agg_and_draws_with_an_interactive_canvas(monkeypatch, fiel
     matplotlib.use("Agg")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-    from vinejax.pipeline import default_grid
+    from vinejax.grids import default_grid
     from vinejax.stream import StreamEstimate
 
     mics = 0.33 * np.stack([np.cos(np.arange(5) * 1.2566), np.sin(np.arange(5) * 1.2566)], 1)
     grid = np.asarray(default_grid(mics, field), np.float32)
-    with pytest.raises(live._NoWindow, match="cannot open a"):
-        live._View(mics, grid, field)
+    with pytest.raises(live.NoWindow, match="cannot open a"):
+        live.View(mics, grid, field)
     monkeypatch.setattr(FigureCanvasAgg, "required_interactive_framework", "tk", raising=False)
     monkeypatch.setattr(live.time, "monotonic", lambda: 1e6)  # past the 10 fps throttle
-    view = live._View(mics, grid, field)
+    view = live.View(mics, grid, field)
     e = np.array([0.2, 0.4]) if field == "near" else np.array([0.6, 0.8])
     est = StreamEstimate(0, 0.0, e, e, 3.0, True, False, 1e-3, 2e-3, np.arange(len(grid)) * 1.0)
     view.update(est, "t=0")
@@ -306,7 +306,7 @@ def test_device_sample_rate_mismatch_names_the_fix():
 # -- signals ---------------------------------------------------------------------------------
 def test_signal_handler_records_and_restores():
     before = signal.getsignal(signal.SIGTERM)
-    with live._Signals() as s:
+    with live.Signals() as s:
         assert not s()
         os.kill(os.getpid(), signal.SIGTERM)
         for _ in range(100):

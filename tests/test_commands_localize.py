@@ -207,16 +207,16 @@ def test_large_grid_is_announced(capsys):
 
     from vinejax.commands import localize as cmd
 
-    plan = cmd._GridPlan(400_000, None, "a 20 m square at 0.05 m")
-    cmd._announce(plan, Namespace(search="coarse-to-fine", method="fast"), 5, 30)
+    plan = cmd.GridPlan(400_000, None, "a 20 m square at 0.05 m")
+    cmd.announce(plan, Namespace(search="coarse-to-fine", method="fast"), 5, 30)
     assert "coarse-to-fine search of a 20 m square" in capsys.readouterr().err
-    cmd._announce(
-        cmd._GridPlan(900_000, None, "x"), Namespace(search="exhaustive", method="fast"), 5, 30
+    cmd.announce(
+        cmd.GridPlan(900_000, None, "x"), Namespace(search="exhaustive", method="fast"), 5, 30
     )
     err = capsys.readouterr().err
     assert "900,000 points x 10 pairs" in err and " s on one core" in err
-    cmd._announce(
-        cmd._GridPlan(3600, None, "x"), Namespace(search="exhaustive", method="fast"), 5, 30
+    cmd.announce(
+        cmd.GridPlan(3600, None, "x"), Namespace(search="exhaustive", method="fast"), 5, 30
     )
     assert capsys.readouterr().err == ""  # the paper's grid: nothing to say
 
@@ -436,3 +436,12 @@ def test_long_frames_get_smaller_batches_with_the_same_estimates(rec, monkeypatc
     small = pipeline.localize(sig, _circle(), FS, **kw)
     np.testing.assert_allclose(small.estimates, full.estimates, atol=1e-6)
     assert small.valid.tolist() == full.valid.tolist() == [True] * 3
+
+
+def test_frame_shorter_than_the_arrays_delays_is_refused(rec, capsys):
+    # the 0.6 m circle delays sound by up to 28 samples at 16 kHz either way: a 32-sample
+    # frame would wrap the GCC lags (a silent wrong answer before)
+    d, _ = rec
+    argv = [d / "a.wav", "--mics", d / "mics.json", "--frame", "32", "--hop", "32"]
+    line = _one_line_error(argv, capsys, "--frame 32 is too short for this array")
+    assert "give --frame 64 or more" in line

@@ -100,7 +100,7 @@ def test_pcc_matches_reference(rand_path):
     seg, kappa, base, heading = rand_path
     path = geo.path2d(seg, kappa, base=base, heading=heading)
     s = np.linspace(0, seg.sum(), 37)
-    p, th = geo._pose_2d(path, jnp.asarray(s, jnp.float32))
+    p, th = geo.pose_2d(path, jnp.asarray(s, jnp.float32))
     rp, rth = ref_pose_2d(seg, kappa, base, heading, s)
     np.testing.assert_allclose(np.asarray(p), rp, atol=2e-6)
     np.testing.assert_allclose(np.asarray(th), rth, atol=5e-6)
@@ -551,7 +551,7 @@ def test_cli_geometry(tmp_path, capsys):
     from vinejax.cli import main
     from vinejax.commands import geometry as cmd
 
-    assert set(cmd._PRESET_NAMES) == set(geo.PRESETS)
+    assert set(cmd.PRESET_NAMES) == set(geo.PRESETS)
     out = tmp_path / "c.json"
     assert main(["geometry", "circle", "--json", "--out", str(out)]) == 0
     doc = json.loads(capsys.readouterr().out)

@@ -1,4 +1,4 @@
-"""Coarse-to-fine search (vinejax.hierarchical) against the exhaustive fine-grid search."""
+"""Coarse-to-fine search (vinejax.srp.hierarchical) against the exhaustive fine-grid search."""
 
 from __future__ import annotations
 

@@ -225,3 +225,25 @@ def test_unplug_mid_recording_gap_recorded_nothing_else_lost(tmp_path):
     np.testing.assert_array_equal(
         r.signals, _expected_from_segments(r.meta, emu.expected, r.signals.shape[1])
     )
+
+
+@pytest.mark.parametrize(
+    "sidecar, match",
+    [
+        ("[1, 2]", "JSON object"),
+        ("3", "JSON object"),
+        ("{not json", "not valid JSON"),
+        ('{"format": "%s", "wav": 5}', "'wav' must name a file"),
+        ('{"format": "%s", "wav": "../x.wav"}', "'wav' must name a file"),
+        ('{"format": "%s", "n_channels": -1}', "'n_channels'"),
+        ('{"format": "%s", "n_channels": 2, "frames": [1]}', "'frames'"),
+        ('{"format": "%s", "n_channels": 2, "frames": NaN}', "'frames'"),
+    ],
+)
+def test_read_recording_refuses_malformed_sidecars(tmp_path, sidecar, match):
+    from vinejax.hw.recorder import SIDECAR_FORMAT, SIDECAR_NAME
+
+    text = sidecar % SIDECAR_FORMAT if "%s" in sidecar else sidecar
+    (tmp_path / SIDECAR_NAME).write_text(text)
+    with pytest.raises(ValueError, match=match):
+        read_recording(tmp_path)

@@ -145,7 +145,7 @@ def test_closed_form_max_eigenvalue():
     for d in (1, 2, 3):
         h = rng.standard_normal((50, d, d))
         h = h + np.swapaxes(h, 1, 2)
-        got = np.asarray(peaks._max_eig_small(jnp.asarray(h, jnp.float32)))
+        got = np.asarray(peaks.max_eig_small(jnp.asarray(h, jnp.float32)))
         np.testing.assert_allclose(got, np.linalg.eigvalsh(h)[:, -1], atol=1e-4)
 
 

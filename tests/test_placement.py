@@ -26,8 +26,8 @@ def models():
 
 def test_bessel_recurrences_match_scipy():
     x = np.array([1e-3, 0.3, 1.0, 4.0, 12.0, 27.0])
-    j = placement._bessel_j(40, x)
-    y = placement._bessel_y(40, x)
+    j = placement.bessel_j(40, x)
+    y = placement.bessel_y(40, x)
     n = np.arange(41)[:, None]
     np.testing.assert_allclose(j, jv(n, x[None]), atol=1e-13)
     ref = yv(n, x[None])

@@ -61,7 +61,7 @@ def test_report_tables_figures_and_json(results, tmp_path):
         assert title in text and fig in text
     assert "45.90 (52.20)" in text and "only in figure" in text  # paper values tabulated
     assert "matches" in text
-    for f in reproduce._FIG_FILES.values():
+    for f in reproduce.FIG_FILES.values():
         assert (tmp_path / f).stat().st_size > 10_000
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["anechoic"]["settings"]["n_frames"] == 16

@@ -418,7 +418,7 @@ def test_reproducible_and_key_dependent():
 
 def test_j0_matches_scipy():
     x = np.linspace(0.0, 3000.0, 60001)
-    got = np.asarray(sim._j0(jnp.asarray(x, jnp.float32)), np.float64)
+    got = np.asarray(sim.j0(jnp.asarray(x, jnp.float32)), np.float64)
     assert np.max(np.abs(got - scipy.special.j0(x.astype(np.float32)))) < 2e-6
 
 

@@ -20,10 +20,13 @@ modules use this without JAX).
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import NamedTuple
 
 import numpy as np
+
+from vinejax.constants import SPEED_OF_SOUND
 
 __all__ = [
     "COINCIDENT_TOLERANCE",
@@ -31,6 +34,8 @@ __all__ = [
     "ArrayReport",
     "check_mics",
     "check_array",
+    "min_frame",
+    "check_frame",
 ]
 
 #: microphones closer than this (metres) count as one position: a MEMS package is
@@ -216,3 +221,37 @@ def check_array(
             if msg is not None:
                 _warn_once((kind, *key), msg, stacklevel=2)
     return ArrayReport(aperture=aperture, rank=rank, ambiguity=ambiguity, undersized=undersized)
+
+
+def min_frame(mics, fs: float, c: float = SPEED_OF_SOUND) -> int:
+    """Shortest frame (samples) whose circular GCC holds every delay of the array both ways.
+
+    A pair ``d`` metres apart delays sound by up to ``ceil(d fs / c)`` samples either
+    way; the GCC of an ``N``-sample frame holds lags ``-N/2..N/2``, so ``N`` must be at
+    least ``2 ceil(d_max fs / c) + 1`` or the longest delays wrap onto short ones.
+    """
+    m = np.asarray(mics, dtype=np.float64)
+    iu = np.triu_indices(m.shape[0], k=1)
+    aperture = float(np.linalg.norm(m[iu[0]] - m[iu[1]], axis=-1).max())
+    return 2 * math.ceil(aperture * float(fs) / c) + 1
+
+
+def check_frame(
+    mics, frame: int, fs: float, *, flag: str = "frame", c: float = SPEED_OF_SOUND
+) -> None:
+    """Refuse a frame too short for the array (:func:`min_frame`), naming the fix.
+
+    Raises:
+      ValueError: ``"{flag} {frame} is too short for this array ..."`` with the
+        aperture, the longest delay and a frame length (a power of two) that works.
+    """
+    need = min_frame(mics, fs, c)
+    if frame < need:
+        m = np.asarray(mics, dtype=np.float64)
+        aperture = float(np.linalg.norm(m[:, None] - m[None], axis=-1).max())
+        raise ValueError(
+            f"{flag} {frame} is too short for this array: its {aperture:.3g} m aperture"
+            f" delays sound by up to {(need - 1) // 2} samples at {float(fs):g} Hz either way,"
+            f" so a frame needs at least {need} samples; give {flag}"
+            f" {max(1 << (need - 1).bit_length(), 16)} or more"
+        )

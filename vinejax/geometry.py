@@ -405,7 +405,7 @@ def _locate(s0: jax.Array, s: jax.Array) -> jax.Array:
     return jnp.clip(idx, 0, s0.shape[0] - 1)
 
 
-def _pose_2d(path: Path2D, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+def pose_2d(path: Path2D, s: jax.Array) -> tuple[jax.Array, jax.Array]:
     s0, th0, p0 = _seg_table_2d(path)
     idx = _locate(s0, s)
     u = s - s0[idx]
@@ -588,7 +588,7 @@ def heading_at(path: Path2D | FourierPath2D, s: Any) -> jax.Array:
     if isinstance(path, FourierPath2D):
         return _fourier_heading(path, s)
     if isinstance(path, Path2D):
-        return _pose_2d(path, s)[1]
+        return pose_2d(path, s)[1]
     raise ValueError(f"heading_at needs a planar path; got {type(path).__name__}")
 
 
@@ -616,7 +616,7 @@ def _frame_impl(path: AnyPath, s: jax.Array, n_panels: int) -> tuple[jax.Array, 
     if isinstance(path, FourierPath2D):
         p, th = _pose_fourier(path, s, n_panels)
     else:
-        p, th = _pose_2d(path, s)
+        p, th = pose_2d(path, s)
     c, sn = jnp.cos(th), jnp.sin(th)
     frame = jnp.stack([jnp.stack([-sn, c], -1), jnp.stack([c, sn], -1)], -1)
     return p, frame

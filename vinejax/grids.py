@@ -27,7 +27,19 @@ __all__ = [
     "MAX_EXHAUSTIVE_POINTS",
     "cartesian_count",
     "check_grid_size",
+    "DEFAULT_NEAR",
+    "DEFAULT_AZIMUTH_STEP_DEG",
+    "DEFAULT_SPHERE_POINTS",
+    "default_grid_spec",
+    "default_grid",
 ]
+
+#: the paper's candidate grids, the one definition every entry point uses: near field
+#: ``(extent, resolution)`` in metres by dimension (3 m x 3 m at 5 cm, a 3 m cube at 10 cm),
+#: far field a 1-degree azimuth circle (2D) or 2000 sphere directions (3D)
+DEFAULT_NEAR = {2: (3.0, 0.05), 3: (3.0, 0.10)}
+DEFAULT_AZIMUTH_STEP_DEG = 1.0
+DEFAULT_SPHERE_POINTS = 2000
 
 #: largest grid any constructor here materializes (20 M points = 240 MB in 3D float32);
 #: beyond it the candidates alone outgrow a laptop, and no search finishes in minutes.
@@ -272,3 +284,40 @@ def check_grid_size(n_points: int, n_mics: int, *, search: str = "exhaustive") -
         f"the grid has {n_points:,} points (limit {limit:,} for the {search} search): about"
         f" {gb:.3g} GB and {ms:.3g} ms a frame on one core; {fix}"
     )
+
+
+def default_grid_spec(field: str, dim: int) -> tuple[float, ...]:
+    """The default grid's parameters without building it (for counting and messages).
+
+    Returns:
+      ``(extent, resolution)`` in metres (near field), ``(step_deg,)`` (far field, 2D)
+      or ``(n_directions,)`` (far field, 3D).
+    """
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim!r}")
+    if field == "near":
+        return DEFAULT_NEAR[dim]
+    if field == "far":
+        return (DEFAULT_AZIMUTH_STEP_DEG,) if dim == 2 else (DEFAULT_SPHERE_POINTS,)
+    raise ValueError(f"field must be 'near' or 'far', got {field!r}")
+
+
+def default_grid(mics, field: str = "near") -> np.ndarray:
+    """The paper's default candidates for an array (:func:`default_grid_spec`).
+
+    Near field: the Cartesian grid of :data:`DEFAULT_NEAR` centred on the array's
+    centroid; far field: :func:`azimuth_grid` (2D) or :func:`sphere_grid` (3D).
+
+    Args:
+      mics: ``(M, D)`` microphone positions (m).
+      field: "near" or "far".
+
+    Returns:
+      ``(G, D)`` float32 grid.
+    """
+    mics = np.asarray(mics, dtype=np.float64)
+    dim = mics.shape[1]
+    spec = default_grid_spec(field, dim)
+    if field == "near":
+        return _cartesian(spec[0], spec[1], mics.mean(axis=0), dim)
+    return azimuth_grid(spec[0]) if dim == 2 else sphere_grid(int(spec[0]))

@@ -296,7 +296,7 @@ def _solve_small(h, b):
     return x, (h[..., 0, 0] < 0) & (m2 > 0) & (det < 0)
 
 
-def _max_eig_small(h):
+def max_eig_small(h):
     """Largest eigenvalue of symmetric ``(..., d, d)``, d <= 3, in closed form."""
     d = h.shape[-1]
     if d == 1:
@@ -327,7 +327,7 @@ def _trust_step(h, b, radius: float, tries: int = 16):
     eye = jnp.eye(d, dtype=h.dtype)
     bnorm = jnp.sqrt(jnp.sum(b * b, axis=-1))
     scale = jnp.max(jnp.abs(h), axis=(-2, -1)) + bnorm + 1e-12
-    lo = jnp.maximum(_max_eig_small(h), 0.0) + 1e-4 * scale
+    lo = jnp.maximum(max_eig_small(h), 0.0) + 1e-4 * scale
     # ||s(lo + t)|| <= ||b|| / t, so the last candidate always fits
     hi = lo + bnorm / radius + 1e-12
     t = jnp.linspace(0.0, 1.0, tries, dtype=h.dtype)

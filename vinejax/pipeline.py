@@ -15,6 +15,7 @@ import numpy as np
 from vinejax import arraycheck as _arraycheck
 from vinejax import grids as _grids
 from vinejax import srp as _srp
+from vinejax.grids import default_grid  # re-exported: vinejax.pipeline.default_grid
 
 #: recordings of up to this many frames run frame by frame inside the jitted call
 #: (cheaper to compile); longer ones vectorized. On one core the loop costs ~50 us a
@@ -41,6 +42,7 @@ __all__ = [
     "resolve_band",
     "default_grid",
     "localize",
+    "run_localizer",
 ]
 
 
@@ -262,22 +264,6 @@ def resolve_band(
     return check_band(band, fs, frame, name=name)
 
 
-def default_grid(mics, field: str = "near") -> np.ndarray:
-    """The paper's default candidates: 3 m x 3 m at 5 cm centred on the array (near
-    field, 2D), a 3 m cube at 10 cm (near field, 3D), a 1-degree azimuth circle
-    (far field, 2D) or a 2000-direction sphere (far field, 3D)."""
-    mics = np.asarray(mics, dtype=np.float64)
-    dim = mics.shape[1]
-    if field == "near":
-        center = mics.mean(axis=0)
-        if dim == 2:
-            return _grids.near_grid_2d(3.0, 0.05, center)
-        return _grids.near_grid_3d(3.0, 0.10, center)
-    if field == "far":
-        return _grids.azimuth_grid(1.0) if dim == 2 else _grids.sphere_grid(2000)
-    raise ValueError(f"field must be 'near' or 'far', got {field!r}")
-
-
 def _grid_points(grid) -> int | None:
     """Number of candidates of an array, a ``hierarchical.Lattice`` or a lattice tuple."""
     if hasattr(grid, "size") and hasattr(grid, "counts"):
@@ -285,6 +271,55 @@ def _grid_points(grid) -> int | None:
     if isinstance(grid, tuple) and len(grid) == 3 and np.ndim(grid[1]) == 0:
         return None  # (extent, resolution, center): counted by the hierarchy itself
     return int(np.shape(grid)[0]) if np.ndim(grid) == 2 else None
+
+
+def run_localizer(
+    loc,
+    signals: np.ndarray,
+    starts,
+    frame: int,
+    *,
+    channels=None,
+    batch: int = 256,
+    on_batch=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Run a jitted localizer over the frames of a recording that start at ``starts``.
+
+    The one batched-localize loop of the package (``vinejax.localize`` and ``vinejax
+    evaluate`` use it): frames are cut from a strided view batch by batch (memory holds
+    one batch, never the framed recording), every batch has the same shape (the last one
+    padded with silent frames, whose results are dropped), so one compilation serves
+    all of them, and numpy goes straight to the jitted call.
+
+    Args:
+      loc: ``f(frames (B, M', N)) -> vinejax.srp.Estimate`` (:func:`vinejax.srp.make_localizer`).
+      signals: ``(M, T)`` float32 samples.
+      starts: ``(L,)`` first sample of each frame (each ``<= T - frame``).
+      frame: samples per frame ``N``.
+      channels: the rows of ``signals`` the localizer takes (default all), e.g. the
+        microphones deployed at an eversion stage.
+      batch: frames per call.
+      on_batch: called with the number of frames done after each call (progress).
+
+    Returns:
+      ``(estimates (L, D), power (L,), valid (L,), status (L,))`` numpy arrays.
+    """
+    starts = np.asarray(starts, dtype=np.int64)
+    view = np.lib.stride_tricks.sliding_window_view(signals, int(frame), axis=1)  # (M, T', N)
+    rows = np.arange(signals.shape[0]) if channels is None else np.asarray(channels)
+    batch = max(1, int(batch))
+    parts = []
+    for i in range(0, starts.size, batch):
+        s = starts[i : i + batch]
+        chunk = np.zeros((batch, rows.size, int(frame)), np.float32)  # one compiled shape
+        chunk[: s.size] = view[rows[:, None], s[None, :]].transpose(1, 0, 2)
+        est = loc(chunk)  # numpy straight to the jitted call (no jnp.asarray program)
+        parts.append(tuple(np.asarray(est[k])[: s.size] for k in (0, 2, 3, 4)))
+        if on_batch is not None:
+            on_batch(int(s.size))
+    if not parts:
+        raise ValueError("starts is empty: no frame to localize")
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
 
 
 def localize(
@@ -316,7 +351,7 @@ def localize(
       mics: ``(M, D)`` microphone positions in metres.
       fs: sample rate (Hz), at least :data:`MIN_SAMPLE_RATE`.
       field: "near" (positions) or "far" (directions).
-      grid: ``(G, D)`` candidates; default :func:`default_grid`.
+      grid: ``(G, D)`` candidates; default :func:`vinejax.grids.default_grid`.
       frame, hop: frame length and hop in samples (paper: 2048 and 2048).
       method, band, c, refine: see :func:`vinejax.srp.localize_frames`; an explicit
         band must lie below the Nyquist frequency (:func:`check_band`).
@@ -353,14 +388,15 @@ def localize(
         )
     _arraycheck.check_mics(mics)  # zero aperture / coincident microphones, before any work
     n = _frame_count(x.shape[1], frame, hop)
+    _arraycheck.check_frame(mics, int(frame), fs, c=c)  # delays must fit the frame both ways
     times, gap_samples = frame_times(n, frame, hop, fs, _check_gaps(gaps, x.shape[1]))
     if grid is None:
-        grid = default_grid(mics, field)
+        grid = _grids.default_grid(mics, field)
     points = _grid_points(grid)
     if points is not None:
         _grids.check_grid_size(points, mics.shape[0], search=search)
     resolve_band(band, grid, mics, field, fs, frame, c)
-    view = _frame_view(x.astype(np.float32, copy=False), frame, hop)  # (M, L, N), no copy
+    x32 = x.astype(np.float32, copy=False)
     loc = _srp.make_localizer(
         mics,
         grid,
@@ -376,15 +412,9 @@ def localize(
         batching="scan" if n <= SCAN_FRAMES else "vmap",
     )
     batch = max(1, min(int(batch), n, MAX_BATCH_SAMPLES // (mics.shape[0] * int(frame))))
-    parts = []
-    for start in range(0, n, batch):
-        chunk = np.ascontiguousarray(view[:, start : start + batch].transpose(1, 0, 2))
-        pad = batch - chunk.shape[0]
-        if pad:  # keep one compiled shape: pad with silent frames, drop them after
-            chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), chunk.dtype)])
-        est = loc(chunk)  # numpy straight to the jitted call (no jnp.asarray program)
-        parts.append(tuple(np.asarray(a)[: batch - pad] for a in est[:5]))
-    estimates, _, power, valid, status = (np.concatenate(p) for p in zip(*parts, strict=True))
+    estimates, power, valid, status = run_localizer(
+        loc, x32, np.arange(n) * int(hop), frame, batch=batch
+    )
     reasons = [_srp.STATUS_MESSAGES[int(s)] for s in status]
     if np.any(gap_samples):
         valid = valid & (gap_samples == 0)

@@ -92,6 +92,8 @@ from typing import Any
 
 import numpy as np
 
+from vinejax.constants import SPEED_OF_SOUND
+
 __all__ = [
     "PLACEMENT_MODELS",
     "AIR_DENSITY",
@@ -134,8 +136,6 @@ TAIL_GAP_HEIGHT = 5.0e-3
 #: 1 is the small unbaffled mouth limit (a baffled mouth at normal incidence gives 2).
 TAIL_GAP_COUPLING = 1.0
 
-_SPEED_OF_SOUND = 343.0
-
 
 # ----------------------------------------------------------------------------- physics
 
@@ -146,7 +146,7 @@ def mass_law_transmission(
     *,
     cos_incidence=1.0,
     rho: float = AIR_DENSITY,
-    c: float = _SPEED_OF_SOUND,
+    c: float = SPEED_OF_SOUND,
 ) -> np.ndarray:
     """Pressure transmission coefficient of a limp wall (engineering convention).
 
@@ -172,7 +172,7 @@ def duct_wavenumber(
     freqs,
     gap_height: float = TAIL_GAP_HEIGHT,
     *,
-    c: float = _SPEED_OF_SOUND,
+    c: float = SPEED_OF_SOUND,
     nu: float = AIR_VISCOSITY,
     gamma: float = AIR_GAMMA,
     prandtl: float = AIR_PRANDTL,
@@ -197,7 +197,7 @@ def _n_terms(x_max: float) -> int:
     return int(math.ceil(x_max + 4.0 * max(x_max, 1.0) ** (1.0 / 3.0) + 8.0))
 
 
-def _bessel_j(n_max: int, x: np.ndarray) -> np.ndarray:
+def bessel_j(n_max: int, x: np.ndarray) -> np.ndarray:
     """``J_0 .. J_{n_max}`` at ``x (S,)`` by Miller's downward recurrence: ``(n_max + 1, S)``.
 
     Normalised with ``1 = J_0 + 2 sum_k J_2k``; stable for every order (scipy's ``jv``
@@ -232,7 +232,7 @@ def _bessel_j(n_max: int, x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _bessel_y(n_max: int, x: np.ndarray) -> np.ndarray:
+def bessel_y(n_max: int, x: np.ndarray) -> np.ndarray:
     """``Y_0 .. Y_{n_max}`` at ``x (S,) > 0`` by upward recurrence (stable for Y)."""
     from scipy.special import y0, y1
 
@@ -257,8 +257,8 @@ def _series_coefficients(x: np.ndarray, mu: np.ndarray, r_ratio: float, inside: 
     n = np.arange(n_max)[:, None]
     need = n <= (x + 4.0 * np.maximum(x, 1.0) ** (1.0 / 3.0) + 8.0)[None, :]
     with np.errstate(all="ignore"):
-        j_all = _bessel_j(n_max, x)  # (N + 1, S)
-        y_all = _bessel_y(n_max, x)
+        j_all = bessel_j(n_max, x)  # (N + 1, S)
+        y_all = bessel_y(n_max, x)
 
         def deriv(z):  # Z_n' = (Z_{n-1} - Z_{n+1}) / 2, Z_{-1} = -Z_1
             prev = np.concatenate([-z[1:2], z[:-2]], axis=0)
@@ -270,7 +270,7 @@ def _series_coefficients(x: np.ndarray, mu: np.ndarray, r_ratio: float, inside: 
         wr = 2j / (np.pi * x)
         den = wr + mu * jp * hp
         if inside:
-            coef = (wr / den) * _bessel_j(n_max - 1, r_ratio * x)
+            coef = (wr / den) * bessel_j(n_max - 1, r_ratio * x)
         else:
             coef = jn - mu * jp * jp / den * hn
         coef = np.where(n == 0, 1.0, 2.0) * (1j**n) * coef
@@ -425,7 +425,7 @@ class PlacementModel:
     gap_height: float = TAIL_GAP_HEIGHT
     field: str = "near"
     rho: float = AIR_DENSITY
-    c: float = _SPEED_OF_SOUND
+    c: float = SPEED_OF_SOUND
 
     @property
     def n_mics(self) -> int:
@@ -611,7 +611,7 @@ def placement_model(
     gap_coupling: float = TAIL_GAP_COUPLING,
     gap_height: float = TAIL_GAP_HEIGHT,
     rho: float = AIR_DENSITY,
-    c: float = _SPEED_OF_SOUND,
+    c: float = SPEED_OF_SOUND,
 ) -> PlacementModel:
     """Build the acoustic model of an array's mounting from its vine geometry.
 

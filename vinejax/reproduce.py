@@ -1330,7 +1330,7 @@ _COLORS = {
     "circle": "tab:blue",
     "sinusoid": "tab:green",
 }
-_FIG_FILES = {
+FIG_FILES = {
     "placement-ff": "fig5_placement_ff.png",
     "placement-nf": "fig6_placement_nf.png",
     "config-ff": "fig7_config_ff.png",
@@ -1499,7 +1499,7 @@ def _write_figures(results, room_results, out_dir) -> dict[str, str]:
     out = {}
     for name, exp in results["experiments"].items():
         room = (room_results or {}).get("experiments", {}).get(name)
-        path = os.path.join(out_dir, _FIG_FILES[name])
+        path = os.path.join(out_dir, FIG_FILES[name])
         if name == "distance":
             _distance_figure(exp, room, path)
         elif name == "demo":

@@ -82,6 +82,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vinejax.constants import SPEED_OF_SOUND
 from vinejax.grids import direction
 
 __all__ = [
@@ -103,7 +104,6 @@ __all__ = [
     "cylinder_response",
 ]
 
-SPEED_OF_SOUND = 343.0
 FIELDS = ("near", "far")
 NOISE_KINDS = ("diffuse", "white", "none")
 
@@ -357,7 +357,7 @@ def propagation(
     raise ValueError(f"field must be one of {FIELDS}; got {field!r}")
 
 
-def _j0(x):
+def j0(x):
     """Bessel J0 for real ``x`` (float32-accurate to ~1e-6).
 
     Rational approximation for ``|x| < 8`` and Hankel asymptotic form beyond
@@ -407,7 +407,7 @@ def diffuse_coherence(mics, freqs, *, dim: int = 3, c: float = SPEED_OF_SOUND) -
     if dim == 3:
         return jnp.sinc(x / jnp.pi)
     if dim == 2:
-        return _j0(x)
+        return j0(x)
     raise ValueError(f"dim must be 2 or 3; got {dim!r}")
 
 

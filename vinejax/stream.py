@@ -19,6 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from vinejax.constants import SPEED_OF_SOUND
+
 
 class StreamEstimate(NamedTuple):
     """One frame's result.
@@ -55,7 +57,7 @@ class StreamingLocalizer:
     Args:
         mics: (M, D) microphone positions, metres.
         fs: sample rate, Hz.
-        grid: (G, D) candidates; default ``vinejax.pipeline.default_grid`` (3 m x 3 m at
+        grid: (G, D) candidates; default ``vinejax.grids.default_grid`` (3 m x 3 m at
             5 cm around the array centre = 3600 points in 2-D near field; 1-degree azimuths
             in far field).
         field: "near" or "far".
@@ -82,14 +84,14 @@ class StreamingLocalizer:
         hop: int | None = None,
         method: str = "fast",
         band: tuple[float, float] | str | None = "auto",
-        c: float = 343.0,
+        c: float = SPEED_OF_SOUND,
         interp: int = 1,
         smoothing: float = 0.0,
         gate: float | None = None,
         max_outliers: int = 3,
         return_map: bool = False,
     ) -> None:
-        from vinejax.pipeline import default_grid
+        from vinejax.grids import default_grid
         from vinejax.srp import make_localizer
 
         mics = np.asarray(mics, dtype=np.float32)

@@ -32,11 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from vinejax import grids  # numpy only
 from vinejax.commands.argtypes import finite_float, float_range, int_range, positive_int
 from vinejax.hw.mocap import UNITS as MOCAP_UNITS  # numpy and the standard library only
 
-#: the speed of sound of ``vinejax.srp`` (importing it loads JAX), m/s
-_SPEED_OF_SOUND = 343.0
 #: the shortest frame the command accepts (samples); longer ones are checked against the array
 MIN_FRAME = 16
 #: the largest near-field grid side the command takes, metres (sound travels 3 s across it)
@@ -389,7 +388,7 @@ def _check_mocap_args(args) -> None:
 
 
 #: the near-field grid when --extent / --resolution are not given (the paper's), metres
-DEFAULT_EXTENT, DEFAULT_RESOLUTION = 3.0, 0.05
+DEFAULT_EXTENT, DEFAULT_RESOLUTION = grids.DEFAULT_NEAR[2]
 
 
 def _grid_args(args) -> tuple[float, float]:
@@ -570,18 +569,13 @@ def _dedupe_events(meta: dict, initial: list[int], fs: float) -> None:
 
 def _check_frame(frame: int, mics: np.ndarray, fs: float) -> None:
     """A frame must hold the largest delay across the array both ways (GCC lags are circular)."""
+    from vinejax.arraycheck import check_frame
     from vinejax.cli import CommandError
 
-    iu = np.triu_indices(mics.shape[0], k=1)
-    aperture = float(np.linalg.norm(mics[iu[0]] - mics[iu[1]], axis=-1).max())
-    lag = math.ceil(aperture / _SPEED_OF_SOUND * fs)
-    if frame <= 2 * lag:
-        need = 1 << (2 * lag).bit_length()
-        raise CommandError(
-            f"--frame {frame} is too short for this array: its {aperture:.3g} m aperture delays"
-            f" sound by up to {lag} samples at {fs:g} Hz, and a frame must hold twice that;"
-            f" give --frame {need} or more"
-        )
+    try:
+        check_frame(mics, frame, fs, flag="--frame")
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
 
 
 def plan(args, rec) -> dict:
@@ -686,7 +680,7 @@ def plan(args, rec) -> dict:
                 " directions (1-degree azimuths in 2-D, 2000 sphere directions in 3-D): drop"
                 f" {' and '.join(given)} or give --field near"
             )
-        grid = check_grid = grids.azimuth_grid(1.0) if dims == 2 else grids.sphere_grid(2000)
+        grid = check_grid = grids.default_grid(np.zeros((1, dims)), "far")
         n_points = int(grid.shape[0])
     stages = stages_from_events(meta["eversion_events"], M, T, initial)
     planned, scored = [], 0
@@ -775,15 +769,13 @@ def evaluate(
 
     from vinejax.arraycheck import ArrayGeometryWarning
     from vinejax.metrics import angle_between, position_error, summarize
+    from vinejax.pipeline import run_localizer
     from vinejax.srp import make_localizer
 
     fs, field, frame, mics, source = p["fs"], p["field"], p["frame"], p["mics"], p["source"]
     grid = p["grid"]
     if isinstance(grid, tuple) and grid[0] == "lattice":  # implicit, for coarse-to-fine
-        try:
-            from vinejax.srp import lattice
-        except ImportError:  # the layout before vinejax.srp became a package
-            from vinejax.hierarchical import lattice
+        from vinejax.srp import lattice
 
         grid = lattice(*grid[1:], p["dims"])
     # every stage's localizer first, so a geometry the library refuses stops the run before
@@ -818,7 +810,6 @@ def evaluate(
             continue
         loc = localizers[len(out)]
         b = min(batch, 1 << int(np.ceil(np.log2(starts.size))))  # few distinct shapes
-        ests, valid = [], []
         bar = tqdm(
             total=int(starts.size),
             desc=f"stage {len(out)}",
@@ -827,17 +818,11 @@ def evaluate(
             disable=None,
             file=sys.stderr,
         )  # disable=None: shown on a terminal only
-        for i in range(0, starts.size, b):
-            s = starts[i : i + b]
-            x = np.zeros((b, len(sub), frame), np.float32)  # fixed shape: one compile
-            for j, q in enumerate(s):
-                x[j] = signals[sub, q : q + frame]
-            e = loc(x)
-            ests.append(np.asarray(e.estimate)[: s.size])
-            valid.append(np.asarray(e.valid)[: s.size])
-            bar.update(int(s.size))
+        est, _, ok, _ = run_localizer(
+            loc, signals, starts, frame, channels=sub, batch=b, on_batch=bar.update
+        )
         bar.close()
-        est, ok = np.concatenate(ests).astype(np.float64), np.concatenate(valid)
+        est = est.astype(np.float64)
         if field == "near":
             err, scale, unit = position_error(est, source[None, :]), 1.0, "m"
         else:

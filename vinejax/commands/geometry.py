@@ -25,7 +25,7 @@ from vinejax.commands.argtypes import int_range, nonnegative_float, positive_flo
 
 #: Names accepted besides the presets.
 SPECIAL = ("list", "paper-shapes")
-_PRESET_NAMES = (
+PRESET_NAMES = (
     "linear",
     "double-linear",
     "double-linear-hairpin",
@@ -59,8 +59,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "preset",
         metavar="PRESET",
-        choices=_PRESET_NAMES + SPECIAL,
-        help="array preset (" + ", ".join(_PRESET_NAMES) + "), 'paper-shapes' for the four "
+        choices=PRESET_NAMES + SPECIAL,
+        help="array preset (" + ", ".join(PRESET_NAMES) + "), 'paper-shapes' for the four "
         "shapes of the paper's Fig. 3, or 'list'",
     )
     parser.add_argument(

@@ -28,7 +28,6 @@ acts at once (SIGINT: ``vinejax live: interrupted``; SIGTERM: the default kill).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import sys
@@ -40,9 +39,6 @@ import numpy as np
 
 from vinejax.commands.argtypes import finite_float, positive_float, positive_int
 from vinejax.commands.emulate import add_emulator_arguments, add_geometry_arguments
-
-#: speed of sound the streaming localizer uses (m/s), for the shortest usable frame
-_C = 343.0
 
 _EPILOG = (
     "Exit status: 0 done (--seconds or window closed), 2 bad input, 130 after Ctrl-C"
@@ -305,7 +301,7 @@ def _non_interactive_backends() -> set[str]:
         return {b.lower() for b in rcsetup.non_interactive_bk}
 
 
-def _window_problem() -> str | None:
+def window_problem() -> str | None:
     """Why no live window can be shown (None if one can be tried)."""
     if not _has_display():
         return "no display (DISPLAY and WAYLAND_DISPLAY are unset)"
@@ -324,11 +320,11 @@ def _window_problem() -> str | None:
     return None
 
 
-class _NoWindow(Exception):
+class NoWindow(Exception):
     """The view could not open a window (the message says why)."""
 
 
-class _View:
+class View:
     """A live matplotlib view: SRP map, microphones, raw and tracked estimates."""
 
     def __init__(self, mics, grid, field):
@@ -341,7 +337,7 @@ class _View:
         if getattr(self.fig.canvas, "required_interactive_framework", None) is None:
             plt.close(self.fig)
             shown = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or "?"
-            raise _NoWindow(
+            raise NoWindow(
                 f"matplotlib fell back to its {plt.get_backend()!r} backend, which cannot open a"
                 f" window (is the display {shown} reachable, is a GUI toolkit such as Tk"
                 " installed?)"
@@ -423,7 +419,7 @@ def _check_port(port: str | None) -> None:
             )
 
 
-class _Signals:
+class Signals:
     """SIGINT / SIGTERM end the loop (first one) instead of killing it mid-frame."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -439,7 +435,7 @@ class _Signals:
         default = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL
         signal.signal(signum, default)
 
-    def __enter__(self) -> _Signals:
+    def __enter__(self) -> Signals:
         if threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
                 self._old[s] = signal.signal(s, self._handle)
@@ -456,7 +452,7 @@ class _Signals:
 def run(args: argparse.Namespace) -> int:
     # SIGINT/SIGTERM end the session cleanly from here on (checked between the start-up
     # stages and between packets); the summary is printed whenever one arrives
-    with _Signals() as signals:
+    with Signals() as signals:
         session = _prepare(args)
         try:
             return session.run(signals)
@@ -466,7 +462,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _prepare(args: argparse.Namespace) -> _Session:
     """Check every argument, the array and the port before any work."""
-    from vinejax.arraycheck import check_mics
+    from vinejax.arraycheck import check_frame, check_mics
     from vinejax.cli import CommandError
     from vinejax.commands.emulate import mics_from_args
 
@@ -484,14 +480,10 @@ def _prepare(args: argparse.Namespace) -> _Session:
         mics = check_mics(mics, name=name)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
-    aperture = float(np.linalg.norm(mics[:, None] - mics[None], axis=-1).max())
-    longest = math.ceil(aperture / _C * args.fs)  # samples
-    if frame < 2 * longest + 1:
-        raise CommandError(
-            f"--frame {frame} is too short for this array: its {aperture:.3g} m aperture gives"
-            f" delays up to {longest} samples at {args.fs:g} Hz, so a frame needs at least"
-            f" {2 * longest + 1} samples; pass --frame {max(2048, 2 * longest + 1)}"
-        )
+    try:
+        check_frame(mics, frame, args.fs, flag="--frame")
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
     if not args.emulate:
         given = [
             flag
@@ -505,7 +497,7 @@ def _prepare(args: argparse.Namespace) -> _Session:
                 " read a device"
             )
         _check_port(args.port)
-    note = None if args.text else _window_problem()
+    note = None if args.text else window_problem()
     if note is not None:
         print(f"vinejax live: note: {note}: printing text (--text silences this)", file=sys.stderr)
     return _Session(args, mics, name, hop, want_window=note is None and not args.text)
@@ -539,11 +531,11 @@ class _Session:
             self.view.close()
             self.view = None
 
-    def run(self, signals: _Signals) -> int:
+    def run(self, signals: Signals) -> int:
         from vinejax.arraycheck import check_array
         from vinejax.cli import CommandError
+        from vinejax.grids import default_grid
         from vinejax.hw.serial_reader import PortNotFoundError, SerialReader
-        from vinejax.pipeline import default_grid
         from vinejax.stream import StreamingLocalizer
 
         args, mics = self.args, self.mics
@@ -657,15 +649,15 @@ class _Session:
     def _open_window(self, grid):
         note = None
         try:
-            return _View(self.mics, grid, self.args.field)
-        except _NoWindow as exc:
+            return View(self.mics, grid, self.args.field)
+        except NoWindow as exc:
             note = str(exc)
         except Exception as exc:  # a GUI toolkit that cannot reach the display (TclError, ...)
             note = f"cannot open a window ({type(exc).__name__}: {exc})"
         _say(f"note: {note}: printing text (--text silences this)")
         return None
 
-    def finish(self, signals: _Signals, *, interrupted: bool = False) -> int:
+    def finish(self, signals: Signals, *, interrupted: bool = False) -> int:
         """Stop the device side, print the summary; the exit status."""
         self.stop_device()
         code, why = 0, ""

@@ -230,14 +230,14 @@ def _read_wav_scipy(path: str):
 # --------------------------------------------------------------------------- grid
 
 
-class _GridPlan:
+class GridPlan:
     """A grid counted but not yet built: ``count`` candidates, ``build()`` makes them."""
 
     def __init__(self, count: int, build, what: str):
         self.count, self.build, self.what = count, build, what
 
 
-def _plan_grid(spec: str | None, field: str, mics, search: str) -> _GridPlan:
+def _plan_grid(spec: str | None, field: str, mics, search: str) -> GridPlan:
     """Parse ``--grid`` and count its candidates without allocating them."""
 
     from vinejax import grids
@@ -245,9 +245,7 @@ def _plan_grid(spec: str | None, field: str, mics, search: str) -> _GridPlan:
 
     dim = mics.shape[1]
     if spec is None:
-        spec = (
-            ("3,0.05" if dim == 2 else "3,0.1") if field == "near" else "1" if dim == 2 else "2000"
-        )
+        spec = ",".join(f"{v:g}" for v in grids.default_grid_spec(field, dim))
     if spec.endswith((".json", ".npy")):
         return _plan_grid_file(spec, field, dim)
     try:
@@ -274,16 +272,13 @@ def _plan_grid(spec: str | None, field: str, mics, search: str) -> _GridPlan:
 
         def build():
             if search == "coarse-to-fine":  # an implicit lattice: never materialized
-                try:  # the coarse-to-fine search lives in the srp package
-                    from vinejax.srp import lattice
-                except ImportError:  # releases with a top-level vinejax.hierarchical
-                    from vinejax.hierarchical import lattice
+                from vinejax.srp import lattice
 
                 return lattice(extent, res, center, dim)
             make = grids.near_grid_2d if dim == 2 else grids.near_grid_3d
             return make(extent, res, center)
 
-        return _GridPlan(
+        return GridPlan(
             count, build, f"a {extent:g} m {'square' if dim == 2 else 'cube'} at {res:g} m"
         )
     if len(parts) != 1 or not math.isfinite(parts[0]):
@@ -296,14 +291,14 @@ def _plan_grid(spec: str | None, field: str, mics, search: str) -> _GridPlan:
         if not 0 < value <= 180:
             raise CommandError(f"bad --grid {spec!r}: the azimuth step must be in (0, 180] degrees")
         count = int(round(360.0 / value))
-        return _GridPlan(count, lambda: grids.azimuth_grid(value), f"azimuth every {value:g} deg")
+        return GridPlan(count, lambda: grids.azimuth_grid(value), f"azimuth every {value:g} deg")
     if value != int(value) or value < 2:
         raise CommandError(f"bad --grid {spec!r}: the number of directions must be an integer >= 2")
     count = int(min(value, 2**62))
-    return _GridPlan(count, lambda: grids.sphere_grid(count), f"{count:,} directions")
+    return GridPlan(count, lambda: grids.sphere_grid(count), f"{count:,} directions")
 
 
-def _plan_grid_file(spec: str, field: str, dim: int) -> _GridPlan:
+def _plan_grid_file(spec: str, field: str, dim: int) -> GridPlan:
     import numpy as np
 
     from vinejax.cli import CommandError
@@ -338,7 +333,7 @@ def _plan_grid_file(spec: str, field: str, dim: int) -> _GridPlan:
             )
         return a
 
-    return _GridPlan(int(g.shape[0]), build, f"the {g.shape[0]:,} candidates of {spec}")
+    return GridPlan(int(g.shape[0]), build, f"the {g.shape[0]:,} candidates of {spec}")
 
 
 # --------------------------------------------------------------------------- run
@@ -354,7 +349,7 @@ def run(args: argparse.Namespace) -> int:
     mics = _load_mics(args, meta, side)
     fs, signals, missing = _read_wav(wav_path)
     from vinejax import grids, pipeline
-    from vinejax.arraycheck import check_array
+    from vinejax.arraycheck import check_array, check_frame
     from vinejax.wavio import TruncatedWavWarning
 
     gaps: list[tuple[int, int]] = []
@@ -395,6 +390,10 @@ def run(args: argparse.Namespace) -> int:
             f"{wav_path} holds {n_samples} samples ({n_samples / fs:.3g} s), fewer than one"
             f" --frame of {args.frame}: give a shorter --frame or a longer recording"
         )
+    try:  # a frame shorter than the array's delays both ways wraps its GCC lags
+        check_frame(mics, args.frame, fs, flag="--frame")
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
     if args.band is not None:
         try:
             pipeline.check_band(args.band, fs, args.frame, name="--band")
@@ -442,7 +441,7 @@ def run(args: argparse.Namespace) -> int:
         )
     for note, category in notes:
         warnings.warn(note, category, stacklevel=2)
-    _announce(plan, args, mics.shape[0], n_frames)
+    announce(plan, args, mics.shape[0], n_frames)
     try:
         res = pipeline.localize(
             signals,
@@ -463,7 +462,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _announce(plan: _GridPlan, args, n_mics: int, n_frames: int) -> None:
+def announce(plan: GridPlan, args, n_mics: int, n_frames: int) -> None:
     """One line on stderr before a search long enough to wonder about."""
     pairs = n_mics * (n_mics - 1) // 2
     if args.search == "exhaustive":

@@ -342,9 +342,7 @@ def make_frame_localizer(
     if bins is None:
         bins = band_range(np.asarray(mask)) if _core.is_concrete(mask) else (1, n_freq - 1)
     k0, k1 = int(bins[0]), int(bins[1])
-    tau = _srp.near_delays(mics, grid, c) if field == "near" else _srp.far_delays(mics, grid, c)
-    tdoa = (tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]).T  # (P, G)
-    pos = tdoa * (fs * interp)
+    pos = _srp.tdoa(mics, grid, field, c, pairs).T * (fs * interp)  # (P, G)
     i0f = jnp.floor(pos)
     frac = (pos - i0f).astype(jnp.float32)
     i0 = i0f.astype(jnp.int32)

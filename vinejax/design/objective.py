@@ -62,6 +62,7 @@ from vinejax import grids as _grids
 from vinejax import peaks as _peaks
 from vinejax import simulate as _sim
 from vinejax import srp as _srp
+from vinejax.constants import SPEED_OF_SOUND
 from vinejax.simulate import propagation
 
 from .scenarios import ScenarioSet, ScenarioSpec
@@ -437,7 +438,7 @@ def room_transfer(
 # ----------------------------------------------------------------------------- synthesis
 
 
-def diffuse_mixing(mics: jax.Array, freqs: jax.Array, *, dim: int = 3, c: float = 343.0):
+def diffuse_mixing(mics: jax.Array, freqs: jax.Array, *, dim: int = 3, c: float = SPEED_OF_SOUND):
     """``(K, M, M)`` real factor ``A`` with ``A A^T = Gamma(f_k)`` (unit row norms).
 
     :func:`vinejax.simulate.diffuse_mixing` -- the simulator's own factor -- with
@@ -553,9 +554,7 @@ def pair_maps(
 def _pair_phases(mics, grid, omega, *, field, c):
     """``cos, sin`` of ``w_k tau_p(x_g)``: ``(P, G, K)`` each."""
     pairs = _srp.pair_indices(mics.shape[0])
-    tau = _srp.near_delays(mics, grid, c) if field == "near" else _srp.far_delays(mics, grid, c)
-    tdoa = tau[:, pairs[:, 0]] - tau[:, pairs[:, 1]]  # (G, P)
-    ph = tdoa.T[:, :, None] * omega  # (P, G, K)
+    ph = _srp.tdoa(mics, grid, field, c, pairs).T[:, :, None] * omega  # (P, G, K)
     return jnp.cos(ph), jnp.sin(ph)
 
 

@@ -390,7 +390,7 @@ def _ordered(arr: _geo.VineArray) -> np.ndarray:
     return pos - pos.mean(axis=0)
 
 
-def _preset_positions(name: str, ps: PathSpec) -> np.ndarray:
+def preset_positions(name: str, ps: PathSpec) -> np.ndarray:
     """:func:`_ordered` of preset ``name`` at the design's microphone count, spacing and
     placement (raises ValueError if the preset cannot be built that way)."""
     return _ordered(_geo.preset(name, n_mics=ps.n_mics, spacing=ps.spacing, placement=ps.placement))
@@ -428,7 +428,7 @@ def run_study(
         if name not in PAPER_PRESETS:
             continue  # extra presets that do not fit are skipped (and said) at the end
         try:
-            _preset_positions(name, ps)
+            preset_positions(name, ps)
         except ValueError as exc:
             raise ValueError(
                 f"evaluation preset {name!r} cannot be built with {ps.n_mics} mics at "
@@ -457,7 +457,7 @@ def run_study(
     train = draw_scenarios(spec, m, study.seed)
     far_ref_mics = None
     if study.objective.far_limit_weight > 0:
-        far_ref_mics = _preset_positions(study.select_far_reference, ps)
+        far_ref_mics = preset_positions(study.select_far_reference, ps)
     obj = make_objective(train, spec, study.objective, far_reference=far_ref_mics)
     log(
         f"[{study.name}] optimising {len(inits)} starts x {opt_cfg.steps} steps, "
@@ -516,7 +516,7 @@ def run_study(
     val_geos = {n: np.asarray(params_to_mics(cand[n], ps)) for n in names}
     far_ref = study.select_far_reference
     if far_ref is not None:
-        val_geos[f"ref:{far_ref}"] = _preset_positions(far_ref, ps)
+        val_geos[f"ref:{far_ref}"] = preset_positions(far_ref, ps)
     val_res = evaluate(val_geos, val, val_spec, study.evaluation)
     w_val = _stage_weights(study, val_res.stages)
     metric = _weighted_metric(val_res, w_val, study.objective)[: len(names)]
@@ -665,7 +665,7 @@ def _held_out(study: Study, optimized: np.ndarray, log):
     skipped = {}
     for name in study.presets:
         try:
-            geos[name] = _preset_positions(name, ps)
+            geos[name] = preset_positions(name, ps)
         except ValueError as exc:  # e.g. 7 mics at 0.30 m do not fit on the 0.33 m circle
             if name in PAPER_PRESETS:
                 raise

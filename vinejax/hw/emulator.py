@@ -449,7 +449,7 @@ class DeviceEmulator:
                 f"fs, block, ring_blocks and speed must be positive (speed finite), got fs={fs}, "
                 f"block={block}, ring_blocks={ring_blocks}, speed={speed}"
             )
-        P._check_format(sample_format)
+        P.check_format(sample_format)
         probe = np.asarray(source(0, block))
         if probe.ndim != 2 or probe.shape[1] != block:
             raise ValueError(

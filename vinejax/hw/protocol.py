@@ -156,7 +156,8 @@ class Packet:
         return self.payload.decode("utf-8", errors="replace")
 
 
-def _check_format(sample_format: int) -> int:
+def check_format(sample_format: int) -> int:
+    """The sample format as an int, or ValueError naming the valid ones."""
     if sample_format not in BYTES_PER_SAMPLE:
         raise ValueError(
             f"sample_format must be one of {[int(f) for f in SampleFormat]} "
@@ -170,7 +171,7 @@ def decode_raw(payload: bytes | memoryview, sample_format: int, n_channels: int)
 
     For S32 the value returned is the full 32-bit word; S24 is sign-extended to int32.
     """
-    fmt = _check_format(sample_format)
+    fmt = check_format(sample_format)
     if n_channels < 1:
         raise ValueError(f"n_channels must be >= 1, got {n_channels}")
     b = np.frombuffer(payload, dtype=np.uint8)
@@ -195,7 +196,7 @@ def decode_raw(payload: bytes | memoryview, sample_format: int, n_channels: int)
 
 def raw_to_float(raw: np.ndarray, sample_format: int) -> np.ndarray:
     """Integer codes -> float32 full scale +-1 (exact, see module docstring)."""
-    fmt = _check_format(sample_format)
+    fmt = check_format(sample_format)
     raw = np.asarray(raw)
     if fmt == SampleFormat.S16:
         return raw.astype(np.float32) * np.float32(2.0**-15)
@@ -212,7 +213,7 @@ def float_to_raw(x: np.ndarray, sample_format: int) -> np.ndarray:
     S32 codes have their low 8 bits zero (24-bit data left-justified), so
     ``raw_to_float(float_to_raw(x, f), f)`` is ``x`` quantized to the format's grid.
     """
-    fmt = _check_format(sample_format)
+    fmt = check_format(sample_format)
     x = np.asarray(x, dtype=np.float64)
     if fmt == SampleFormat.F32:
         return x.astype(np.float32)
@@ -226,7 +227,7 @@ def float_to_raw(x: np.ndarray, sample_format: int) -> np.ndarray:
 
 def encode_raw(raw: np.ndarray, sample_format: int) -> bytes:
     """(n_samples, n_channels) codes -> sample-major interleaved payload bytes."""
-    fmt = _check_format(sample_format)
+    fmt = check_format(sample_format)
     raw = np.asarray(raw)
     if raw.ndim != 2:
         raise ValueError(f"raw must be (n_samples, n_channels), got shape {raw.shape}")
@@ -267,7 +268,7 @@ def encode_packet(
     if len(payload) > MAX_PAYLOAD:
         raise ValueError(f"payload must be <= {MAX_PAYLOAD} bytes, got {len(payload)}")
     if msg_type == MsgType.AUDIO:
-        fmt = _check_format(sample_format)
+        fmt = check_format(sample_format)
         need = n_samples * n_channels * BYTES_PER_SAMPLE[fmt]
         if len(payload) != need or n_channels < 1:
             raise ValueError(

@@ -48,7 +48,7 @@ SIDECAR_VERSION = 1
 
 def wav_encoding(sample_format: int) -> tuple[int, int]:
     """(WAV format tag, bits per sample) used to store a TMAP sample format."""
-    fmt = P._check_format(sample_format)
+    fmt = P.check_format(sample_format)
     if fmt == P.SampleFormat.S16:
         return _PCM, 16
     if fmt == P.SampleFormat.F32:
@@ -58,7 +58,7 @@ def wav_encoding(sample_format: int) -> tuple[int, int]:
 
 def raw_to_wav(raw: np.ndarray, sample_format: int) -> np.ndarray:
     """Protocol codes (n, M) -> the WAV sample values stored for them."""
-    fmt = P._check_format(sample_format)
+    fmt = P.check_format(sample_format)
     if fmt == P.SampleFormat.S16:
         return np.asarray(raw, dtype="<i2")
     if fmt == P.SampleFormat.S32:
@@ -552,17 +552,35 @@ def read_recording(path: str | os.PathLike) -> Recording:
     side = d / SIDECAR_NAME
     if not side.exists():
         raise FileNotFoundError(f"{d} has no {SIDECAR_NAME}; is it a `vinejax record` directory?")
-    meta = json.loads(side.read_text())
-    if meta.get("format") != SIDECAR_FORMAT:
-        raise ValueError(f"{side} is not a {SIDECAR_FORMAT} sidecar")
-    wav = d / meta.get("wav", WAV_NAME)
-    if not wav.exists() or meta.get("n_channels") is None:
-        n = meta.get("n_channels") or 0
-        return Recording(d, np.zeros((n, 0), np.float32), meta.get("sample_rate") or 0, meta)
+    try:
+        meta = json.loads(side.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{side} is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
+        raise ValueError(f"{side} is not a {SIDECAR_FORMAT} sidecar (a JSON object)")
+    wav_name = meta.get("wav", WAV_NAME)
+    if not isinstance(wav_name, str) or not wav_name or Path(wav_name).name != wav_name:
+        raise ValueError(f"{side}: 'wav' must name a file in {d}, got {wav_name!r}")
+    n = meta.get("n_channels")
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 0):
+        raise ValueError(f"{side}: 'n_channels' must be a non-negative integer, got {n!r}")
+    frames = meta.get("frames")
+    if frames is not None and (
+        isinstance(frames, bool)
+        or not isinstance(frames, int | float)
+        or not frames >= 0
+        or frames != int(frames)
+    ):
+        raise ValueError(f"{side}: 'frames' must be a non-negative integer, got {frames!r}")
+    wav = d / wav_name
+    if not wav.exists() or n is None:
+        fs0 = meta.get("sample_rate")
+        fs0 = fs0 if isinstance(fs0, int | float) and not isinstance(fs0, bool) else 0
+        return Recording(d, np.zeros((n or 0, 0), np.float32), fs0, meta)
     x, fs, _, _ = read_wav(wav)
     x = wav_to_float(x).T
-    if not meta.get("complete") and meta.get("frames") is not None:
-        x = x[:, : int(meta["frames"])]
+    if not meta.get("complete") and frames is not None:
+        x = x[:, : int(frames)]
     return Recording(d, np.ascontiguousarray(x), fs, meta)
 
 

@@ -25,8 +25,8 @@ import numpy as np
 
 from vinejax import arraycheck as _arraycheck
 from vinejax import peaks as _peaks
+from vinejax.constants import SPEED_OF_SOUND
 
-SPEED_OF_SOUND = 343.0
 FIELDS = ("near", "far")
 METHODS = ("fast", "exact")
 SEARCHES = ("exhaustive", "coarse-to-fine")
