@@ -13,18 +13,32 @@ import time
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="vinejax-demo.png", help="PNG to write (default: %(default)s)")
-    p.add_argument("--frames", type=int, default=20, help="frames per source (%(default)s)")
-    p.add_argument("--snr", type=float, default=13.0, help="SNR in dB (default: %(default)s)")
-    p.add_argument("--azimuth", type=float, default=60.0, help="source azimuth, degrees")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    from vinejax.commands.argtypes import finite_float, int_range, nonnegative_int
+
+    p.add_argument(
+        "--out", default="vinejax-demo.png", help="figure to write (default: %(default)s)"
+    )
+    p.add_argument(
+        "--frames", type=int_range(1, 10000), default=20, help="frames per source (%(default)s)"
+    )
+    p.add_argument("--snr", type=finite_float, default=13.0, help="SNR in dB (%(default)s)")
+    p.add_argument(
+        "--azimuth", type=finite_float, default=60.0, help="source azimuth, degrees (%(default)s)"
+    )
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (%(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:
     from vinejax.cli import CommandError, prefer_fast_compilation
+    from vinejax.commands.argtypes import check_writable
+    from vinejax.plot_geometry import check_figure_path
 
-    if args.frames < 1:
-        raise CommandError("--frames must be at least 1")
+    # the figure is written last: check its name and folder before the simulation
+    check_writable(args.out, "--out")
+    try:
+        check_figure_path(args.out)
+    except ValueError as exc:
+        raise CommandError(f"--out {exc}") from None
     t0 = time.perf_counter()
     prefer_fast_compilation()  # a few frames: compiling dominates the run
     import jax

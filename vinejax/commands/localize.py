@@ -214,6 +214,8 @@ def _read_wav(path: str):
 
 
 def _read_wav_scipy(path: str):
+    import struct
+
     from scipy.io import wavfile
 
     from vinejax.cli import CommandError
@@ -222,7 +224,7 @@ def _read_wav_scipy(path: str):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", wavfile.WavFileWarning)
             fs, data = wavfile.read(path)
-    except (ValueError, OSError, EOFError) as exc:
+    except (ValueError, OSError, EOFError, struct.error) as exc:  # struct: a cut header
         raise CommandError(f"cannot read {path} as a WAV file: {exc}") from None
     return data, fs
 
