@@ -19,6 +19,7 @@ import sys
 import time
 
 from vinejax.commands.argtypes import finite_float, float_range, int_range, port, positive_float
+from vinejax.commands.geometry import PRESET_NAMES  # a bad --preset refused without JAX
 
 #: The paper's demonstration distance: 0.5 m from the array centre, at 60 degrees.
 DEFAULT_NEAR_SOURCE = (0.25, 0.4330127)
@@ -35,17 +36,6 @@ MAX_LOOP_SECONDS = 60.0
 #: host only overflows the device ring.
 MAX_SPEED = 100.0
 
-#: The array presets (kept in sync with vinejax.geometry.PRESETS by a test), listed here so
-#: a bad name is refused when the command line is parsed, without importing JAX.
-PRESET_NAMES = (
-    "linear",
-    "double-linear",
-    "double-linear-hairpin",
-    "circle",
-    "circle-arc",
-    "sinusoid",
-    "semicircle",
-)
 
 FAULTS_HELP = (
     "faults to inject, comma-separated KEY=VALUE: drop=P (a packet is lost on the link), "

@@ -25,6 +25,9 @@ from vinejax.commands.argtypes import int_range, nonnegative_float, positive_flo
 
 #: Names accepted besides the presets.
 SPECIAL = ("list", "paper-shapes")
+#: The array presets (kept in sync with vinejax.geometry.PRESETS by a test), listed here so
+#: a bad name is refused when the command line is parsed, without importing JAX (emulate,
+#: record and live take them from here too).
 PRESET_NAMES = (
     "linear",
     "double-linear",
