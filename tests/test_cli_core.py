@@ -169,3 +169,32 @@ def test_localize_in_a_fresh_process_with_fast_compilation(recording, monkeypatc
 
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     assert cli.prefer_fast_compilation() is False
+
+
+def test_every_option_of_every_command_has_help_with_its_default():
+    """`vinejax CMD --help` explains every option and names its default (issue 16)."""
+    import argparse
+
+    from vinejax.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    missing = []
+    for name, parser in sub.choices.items():
+        for a in parser._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            text = a.help % {**vars(a), "prog": name} if a.help and "%(" in a.help else a.help
+            if not text:
+                missing.append(f"{name} {a.option_strings or a.dest}: no help")
+                continue
+            d = a.default
+            if not a.option_strings or d in (None, False, argparse.SUPPRESS) or d == []:
+                continue
+            shown = {str(d)}
+            if isinstance(d, int | float) and not isinstance(d, bool):
+                shown.add(f"{d:g}")
+            if isinstance(d, list | tuple):
+                shown |= {" ".join(map(str, d)), " ".join(f"{v:g}" for v in d)}
+            if not any(s in text for s in shown) and "default" not in text.lower():
+                missing.append(f"{name} {a.option_strings}: default {d!r} not shown")
+    assert not missing, "\n".join(missing)
