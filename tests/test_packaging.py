@@ -173,5 +173,5 @@ def test_ci_runs_the_readme_test_command_then_the_plain_install_smoke():
     assert line in ci
     assert ci.index(line) < ci.index("bash .ci/smoke")
     smoke = (ROOT / ".ci" / "smoke").read_text()
-    assert 'pip install --no-cache-dir "$root"' in smoke  # no extras
+    assert 'pip install --no-cache-dir "$work/src"' in smoke  # no extras
     assert "python3 -m venv" in smoke
