@@ -344,9 +344,7 @@ FOUND = [
 ]
 
 #: commands with a known bad case this test finds, until their owner fixes it
-KNOWN = {
-    "demo": "demo --out /proc/x (unwritable) runs the whole demo, then fails at savefig",
-}
+KNOWN: dict[str, str] = {}
 
 
 @pytest.mark.parametrize(
