@@ -306,3 +306,42 @@ def test_scan_and_vmap_batching_agree():
     assert np.asarray(out[1].valid).tolist().count(False) == 1
     with pytest.raises(ValueError, match="batching must be 'vmap' or 'scan'"):
         srp.make_localizer(mics, grid, FS, frame_len=256, batching="loop")
+
+
+def test_localizer_config_is_one_validated_value_every_entry_point_takes():
+    from vinejax.srp import LocalizerConfig, localizer_config
+
+    cfg = LocalizerConfig(band=[300, 3000], interp=2)
+    assert cfg.band == (300.0, 3000.0) and hash(cfg) == hash(
+        LocalizerConfig(band=(300, 3000), interp=2)
+    )
+    assert localizer_config(cfg, {"field": "far"}) == LocalizerConfig(
+        field="far", band=(300.0, 3000.0), interp=2
+    )
+    assert localizer_config(None, {}) == LocalizerConfig()
+    for bad, match in [
+        (dict(field="mid"), "field must be"),
+        (dict(method="slow"), "method must be"),
+        (dict(search="random"), "search must be"),
+        (dict(interp=0), "interp must be"),
+        (dict(c=-343.0), "c must be"),
+        (dict(band="wide"), "band must be"),
+        (dict(band=(1.0, 2.0, 3.0)), "band must be a pair"),
+        (dict(chunk=0), "chunk must be"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            LocalizerConfig(**bad)
+    with pytest.raises(TypeError, match=r"\['fild'\]"):
+        localizer_config(None, {"fild": "near"})
+    with pytest.raises(TypeError, match="LocalizerConfig"):
+        localizer_config({"field": "near"}, {})
+    # a config and the same settings as keywords build the same localizer (same answers)
+    rng = np.random.default_rng(3)
+    mics = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3], [0.3, 0.3]])
+    grid = grids.near_grid_2d(1.0, 0.1)
+    x = rng.standard_normal((2, 4, 256)).astype(np.float32)
+    a = srp.make_localizer(mics, grid, 16000.0, LocalizerConfig(band=None), frame_len=256)(x)
+    b = srp.make_localizer(mics, grid, 16000.0, frame_len=256, band=None)(x)
+    np.testing.assert_array_equal(np.asarray(a.estimate), np.asarray(b.estimate))
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        srp.make_localizer(mics, grid, 16000.0, frame_len=256, bnad=None)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -326,19 +326,15 @@ def localize(
     signals,
     mics,
     fs: float,
+    config: _srp.LocalizerConfig | None = None,
     *,
-    field: str = "near",
     grid=None,
     frame: int = 2048,
     hop: int = 2048,
-    method: str = "fast",
-    band: tuple[float, float] | str | None = "auto",
-    c: float = _srp.SPEED_OF_SOUND,
-    refine: bool = True,
     batch: int = 256,
-    search: str = "exhaustive",
     search_options: dict | None = None,
     gaps: Sequence | None = None,
+    **overrides: Any,
 ) -> LocalizationResult:
     """Localize every frame of a multichannel recording.
 
@@ -350,18 +346,21 @@ def localize(
       signals: ``(M, T)`` samples, channel k is microphone k.
       mics: ``(M, D)`` microphone positions in metres.
       fs: sample rate (Hz), at least :data:`MIN_SAMPLE_RATE`.
-      field: "near" (positions) or "far" (directions).
+      config: :class:`vinejax.srp.LocalizerConfig` (``field``, ``method``, ``band``,
+        ``c``, ``interp``, ``refine``, ``search``), passed to the localizer as it is;
+        an explicit band must lie below the Nyquist frequency (:func:`check_band`).
+      **overrides: any :class:`vinejax.srp.LocalizerConfig` field, e.g.
+        ``field="far"``, replacing ``config``'s.
       grid: ``(G, D)`` candidates; default :func:`vinejax.grids.default_grid`.
       frame, hop: frame length and hop in samples (paper: 2048 and 2048).
-      method, band, c, refine: see :func:`vinejax.srp.localize_frames`; an explicit
-        band must lie below the Nyquist frequency (:func:`check_band`).
       batch: frames per jitted call (one compilation serves all batches; fewer if
         they would hold more than :data:`MAX_BATCH_SAMPLES` samples). Up to
         :data:`SCAN_FRAMES` frames in all run one after the other inside the call
         (``batching="scan"`` of :func:`vinejax.srp.make_localizer`: compiles ~0.4 s
         faster), longer recordings vectorized (~1.5x the throughput).
-      search, search_options: ``"coarse-to-fine"`` for large 3D / sphere grids,
-        see :func:`vinejax.srp.make_localizer`.
+      search_options: extra keywords of the coarse-to-fine search (``search=
+        "coarse-to-fine"``, for large 3D / sphere grids), see
+        :func:`vinejax.srp.make_localizer`.
       gaps: ``(wav_sample, missing_samples)`` pairs for a recording with samples
         missing (the ``gaps`` of a ``vinejax record`` sidecar): times count them
         (:func:`frame_times`) and a frame spanning a gap is not valid.
@@ -369,6 +368,8 @@ def localize(
     Returns:
       :class:`LocalizationResult`.
     """
+    o = _srp.localizer_config(config, overrides)
+    field, band, c, search = o.field, o.band, o.c, o.search
     mics = np.asarray(mics, dtype=np.float32)
     if mics.ndim != 2 or mics.shape[1] not in (2, 3):
         raise ValueError(f"mics must have shape (M, 2) or (M, 3), got {mics.shape}")
@@ -401,13 +402,8 @@ def localize(
         mics,
         grid,
         fs,
+        o,
         frame_len=frame,
-        field=field,
-        method=method,
-        band=band,
-        c=c,
-        refine=refine,
-        search=search,
         search_options=search_options,
         batching="scan" if n <= SCAN_FRAMES else "vmap",
     )

@@ -15,11 +15,12 @@ sample (``arrival`` host time) to the estimate.
 from __future__ import annotations
 
 import time
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from vinejax.constants import SPEED_OF_SOUND
+if TYPE_CHECKING:  # vinejax.srp (JAX) is imported when a localizer is built
+    from vinejax.srp import LocalizerConfig
 
 
 class StreamEstimate(NamedTuple):
@@ -60,11 +61,12 @@ class StreamingLocalizer:
         grid: (G, D) candidates; default ``vinejax.grids.default_grid`` (3 m x 3 m at
             5 cm around the array centre = 3600 points in 2-D near field; 1-degree azimuths
             in far field).
-        field: "near" or "far".
+        config: ``vinejax.srp.LocalizerConfig`` passed to ``vinejax.srp.make_localizer``
+            (default: near field, fast method, ``band="auto"`` so the grid does not
+            alias the map, like ``vinejax.localize``); any of its fields may also be
+            given as a keyword (``field="far"``).
         frame_len: samples per frame N (paper: 2048).
         hop: samples between frame starts (default ``frame_len``).
-        method, band, c, interp: passed to ``vinejax.srp.make_localizer`` (``band="auto"``
-            limits the band so the grid does not alias the map, like ``vinejax.localize``).
         smoothing: weight in [0, 1) of the previous tracked estimate (exponential
             smoothing; 0 = none).
         gate: tracked estimates jump at most this far (m, or radians in far field);
@@ -77,22 +79,22 @@ class StreamingLocalizer:
         self,
         mics: np.ndarray,
         fs: float,
+        config: LocalizerConfig | None = None,
         *,
         grid: np.ndarray | None = None,
-        field: str = "near",
         frame_len: int = 2048,
         hop: int | None = None,
-        method: str = "fast",
-        band: tuple[float, float] | str | None = "auto",
-        c: float = SPEED_OF_SOUND,
-        interp: int = 1,
         smoothing: float = 0.0,
         gate: float | None = None,
         max_outliers: int = 3,
         return_map: bool = False,
+        **overrides: Any,
     ) -> None:
         from vinejax.grids import default_grid
-        from vinejax.srp import make_localizer
+        from vinejax.srp import localizer_config, make_localizer
+
+        cfg = localizer_config(config, overrides)
+        field = cfg.field
 
         mics = np.asarray(mics, dtype=np.float32)
         if mics.ndim != 2 or mics.shape[1] not in (2, 3) or mics.shape[0] < 2:
@@ -104,8 +106,6 @@ class StreamingLocalizer:
             raise ValueError(f"smoothing must be in [0, 1), got {smoothing}")
         if gate is not None and gate <= 0:
             raise ValueError(f"gate must be > 0 (m or rad) or None, got {gate}")
-        if field not in ("near", "far"):
-            raise ValueError(f"field must be 'near' or 'far', got {field!r}")
         self.mics = mics
         self.fs = float(fs)
         self.field = field
@@ -116,17 +116,9 @@ class StreamingLocalizer:
         self.gate = gate
         self.max_outliers = int(max_outliers)
         self.return_map = return_map
+        self.config = cfg
         self._loc = make_localizer(
-            mics,
-            self.grid,
-            self.fs,
-            frame_len=self.frame_len,
-            field=field,
-            method=method,
-            band=band,
-            c=c,
-            interp=interp,
-            return_map=return_map,
+            mics, self.grid, self.fs, cfg, frame_len=self.frame_len, return_map=return_map
         )
         M = mics.shape[0]
         self.n_channels = M

@@ -16,8 +16,9 @@ change between releases.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +40,97 @@ STATUS_MESSAGES = {
     1: "non-finite samples (NaN or inf) in the frame",
     2: "silent frame: fewer than two microphones carry signal",
 }
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalizerConfig:
+    """The settings every localizer entry point shares, as one frozen (hashable) value.
+
+    :func:`vinejax.srp.srp_map`, :func:`~vinejax.srp.localize_frames`,
+    :func:`~vinejax.srp.make_localizer`, the coarse-to-fine search,
+    :func:`vinejax.localize` and :class:`vinejax.stream.StreamLocalizer` take it as
+    ``config`` and pass it on unchanged; each also takes any of its fields as a
+    keyword (``make_localizer(mics, grid, fs, band=None)``), which replaces that
+    field of ``config`` (default ``LocalizerConfig()``).
+
+    Attributes:
+      field: ``"near"`` (eq. 2 delays, positions) or ``"far"`` (eq. 5, directions).
+      method: ``"fast"`` (GCC lag lookup) or ``"exact"`` (frequency-domain steering).
+      band: ``"auto"`` (:func:`auto_band`: the band the grid samples without
+        aliasing), None (every bin between DC and Nyquist: the paper's functional)
+        or ``(fmin, fmax)`` in Hz.
+      c: speed of sound (m/s).
+      interp: lag oversampling of the fast method's GCC.
+      refine: quadratic sub-grid refinement around the grid maximum.
+      search: ``"exhaustive"`` or ``"coarse-to-fine"`` (:mod:`vinejax.srp.hierarchical`).
+      chunk: grid points per block of the exact method's map (bounds memory); None:
+        one block.
+    """
+
+    field: str = "near"
+    method: str = "fast"
+    band: tuple[float, float] | str | None = "auto"
+    c: float = SPEED_OF_SOUND
+    interp: int = 1
+    refine: bool = True
+    search: str = "exhaustive"
+    chunk: int | None = 1024
+
+    def __post_init__(self) -> None:
+        if self.field not in FIELDS:
+            raise ValueError(f"field must be 'near' or 'far', got {self.field!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be 'fast' or 'exact', got {self.method!r}")
+        if self.search not in SEARCHES:
+            raise ValueError(
+                f"search must be 'exhaustive' or 'coarse-to-fine', got {self.search!r}"
+            )
+        if isinstance(self.interp, bool) or int(self.interp) != self.interp or self.interp < 1:
+            raise ValueError(f"interp must be a positive integer, got {self.interp!r}")
+        if not (np.isscalar(self.c) and np.isfinite(self.c) and self.c > 0):
+            raise ValueError(f"c must be a positive speed of sound in m/s, got {self.c!r}")
+        if self.chunk is not None and (int(self.chunk) != self.chunk or self.chunk < 1):
+            raise ValueError(f"chunk must be None or a positive integer, got {self.chunk!r}")
+        band = self.band
+        if isinstance(band, str):
+            if band != "auto":
+                raise ValueError(f"band must be None, 'auto' or (fmin, fmax) in Hz, got {band!r}")
+        elif band is not None:
+            try:
+                band = tuple(float(b) for b in band)
+            except (TypeError, ValueError):
+                raise ValueError(f"band must be a pair (fmin, fmax) in Hz, got {band!r}") from None
+            if len(band) != 2:
+                raise ValueError(f"band must be a pair (fmin, fmax) in Hz, got {self.band!r}")
+        object.__setattr__(self, "band", band)  # hashable: a tuple of floats
+        object.__setattr__(self, "interp", int(self.interp))
+        object.__setattr__(self, "c", float(self.c))
+        object.__setattr__(self, "refine", bool(self.refine))
+
+
+def localizer_config(
+    config: LocalizerConfig | None,
+    overrides: dict[str, Any],
+    *,
+    default: LocalizerConfig | None = None,
+) -> LocalizerConfig:
+    """``config`` (or ``default``) with the keyword ``overrides`` of an entry point applied.
+
+    Raises:
+      TypeError: a keyword that is not a :class:`LocalizerConfig` field (named, with
+        the valid ones), or a ``config`` that is not a LocalizerConfig.
+    """
+    names = {f.name for f in dataclasses.fields(LocalizerConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise TypeError(
+            f"unexpected keyword argument(s) {unknown}; the localizer settings are {sorted(names)}"
+        )
+    if config is None:
+        config = LocalizerConfig() if default is None else default
+    elif not isinstance(config, LocalizerConfig):
+        raise TypeError(f"config must be a LocalizerConfig, got {type(config).__name__}")
+    return dataclasses.replace(config, **overrides) if overrides else config
 
 
 class Estimate(NamedTuple):

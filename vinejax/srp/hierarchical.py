@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -71,16 +71,17 @@ import numpy as np
 from vinejax import arraycheck as _arraycheck
 from vinejax import grids
 from vinejax import peaks as _peaks
-from vinejax.srp import core as _core
 from vinejax.srp.core import (
     SPEED_OF_SOUND,
     Estimate,
+    LocalizerConfig,
     band_bins,
     check_frames,
     check_fs,
     estimate_at,
     exact_map,
     frame_status,
+    localizer_config,
     pair_indices,
     resolve_band,
     sanitize,
@@ -547,14 +548,9 @@ def make_hierarchical_localizer(
     mics,
     grid,
     fs: float,
+    config: LocalizerConfig | None = None,
     *,
     frame_len: int = 2048,
-    field: str = "near",
-    method: str = "fast",
-    band: tuple[float, float] | str | None = "auto",
-    c: float = SPEED_OF_SOUND,
-    interp: int = 1,
-    refine: bool = True,
     return_map: bool = False,
     levels: Sequence[int] | None = None,
     keep: int = 4,
@@ -565,6 +561,7 @@ def make_hierarchical_localizer(
     climb_radius: int | None = 3,
     range_search: int = 16,
     final_keep: int | None = 2,
+    **overrides: Any,
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted coarse-to-fine localizer (same contract as :func:`srp.make_localizer`).
 
@@ -577,17 +574,13 @@ def make_hierarchical_localizer(
         explicit grid). Far field: ``(G, D)`` unit vectors (e.g.
         :func:`vinejax.grids.sphere_grid` or ``azimuth_grid``).
       fs: sample rate in Hz.
+      config: :class:`vinejax.srp.LocalizerConfig` (its ``search`` is implied):
+        ``field``; ``method`` (``"exact"`` steers on every level); ``band`` for the
+        *fine* level, exactly as in the exhaustive search (coarse levels use
+        ``fmin`` and their own aliasing limit, :func:`level_band`); ``c``;
+        ``interp`` (the fine level's GCC oversampling); ``refine`` (quadratic
+        sub-grid refinement around the fine maximum).
       frame_len: samples per frame ``N`` the localizer will be called with.
-      field: ``"near"`` or ``"far"``.
-      method: ``"fast"`` (GCC lookup) or ``"exact"`` (frequency-domain steering
-        on every level).
-      band: ``(fmin, fmax)`` in Hz, None (all bins) or ``"auto"`` (the fine
-        grid's aliasing-free band, :func:`vinejax.srp.auto_band`) for the *fine*
-        level, exactly as in the exhaustive search; coarse levels use ``fmin``
-        and their own aliasing limit (:func:`level_band`).
-      c: speed of sound in m/s.
-      interp: lag oversampling of the fine level's GCC (fast method).
-      refine: quadratic sub-grid refinement around the fine maximum.
       return_map: not available (the fine map is never computed); must be False.
       levels: lattice: strides in fine cells, strictly decreasing, ending in 1,
         e.g. ``(11, 4, 1)``; explicit grid: numbers of points per level,
@@ -635,6 +628,8 @@ def make_hierarchical_localizer(
       ValueError: for malformed geometry, grids, bands or options (the message
         names the argument).
     """
+    o = localizer_config(config, overrides)
+    field, method, band, c, interp, refine = o.field, o.method, o.band, o.c, o.interp, o.refine
     mics_np = np.asarray(mics, dtype=np.float32)
     if mics_np.ndim != 2 or mics_np.shape[1] not in (2, 3) or mics_np.shape[0] < 2:
         raise ValueError(
@@ -645,14 +640,8 @@ def make_hierarchical_localizer(
     dim = mics_np.shape[1]
     _arraycheck.check_mics(mics_np)  # zero aperture, coincident microphones
     check_fs(fs)
-    if field not in _core.FIELDS:
-        raise ValueError(f"field must be 'near' or 'far', got {field!r}")
-    if method not in _core.METHODS:
-        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
     if int(frame_len) != frame_len or frame_len < 4:
         raise ValueError(f"frame_len must be an integer >= 4, got {frame_len!r}")
-    if int(interp) != interp or interp < 1:
-        raise ValueError(f"interp must be a positive integer, got {interp!r}")
     if return_map:
         raise ValueError(
             "return_map=True is not available with the coarse-to-fine search (the fine map is"

@@ -8,8 +8,10 @@ are one-call conveniences over the same kernels.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -19,10 +21,9 @@ from vinejax import arraycheck as _arraycheck
 from vinejax import peaks as _peaks
 from vinejax.srp.core import (
     BATCHINGS,
-    METHODS,
-    SEARCHES,
     SPEED_OF_SOUND,
     Estimate,
+    LocalizerConfig,
     band_bins,
     check_frames,
     check_fs,
@@ -30,6 +31,7 @@ from vinejax.srp.core import (
     exact_map,
     finish,
     frame_status,
+    localizer_config,
     pair_indices,
     resolve_band,
     sanitize,
@@ -41,32 +43,19 @@ from vinejax.srp.lagwindow import fast_localize, fast_map, window_table
 # --------------------------------------------------------------------------- public maps
 
 
-@functools.partial(
-    jax.jit, static_argnames=("fs", "field", "method", "band", "c", "interp", "chunk")
-)
-def _srp_map_jit(frames, mics, grid, *, fs, field, method, band, c, interp, chunk):
+@functools.partial(jax.jit, static_argnames=("fs", "config"))
+def _srp_map_jit(frames, mics, grid, *, fs, config: LocalizerConfig):
     n = frames.shape[-1]
-    bins = band_bins(n, fs, band)
+    o = config
+    bins = band_bins(n, fs, o.band)
     spec = spectra(sanitize(frames).astype(jnp.float32))
-    if method == "exact":
-        return exact_map(spec, mics, grid, fs, n, bins, field, c, chunk)
-    return fast_map(spec, mics, grid, fs, n, bins, field, c, interp)
+    if o.method == "exact":
+        return exact_map(spec, mics, grid, fs, n, bins, o.field, o.c, o.chunk)
+    return fast_map(spec, mics, grid, fs, n, bins, o.field, o.c, o.interp)
 
 
-def _prep(frames, mics, grid, fs, field, method, band, interp, c):
-    frames = jnp.asarray(frames)
-    mics = jnp.asarray(mics, dtype=jnp.float32)
-    grid = jnp.asarray(grid, dtype=jnp.float32)
-    check_frames(frames)
-    check_fs(fs)
-    check_geometry(mics, grid, field, num_channels=frames.shape[-2])
-    if method not in METHODS:
-        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
-    if int(interp) != interp or interp < 1:
-        raise ValueError(f"interp must be a positive integer, got {interp!r}")
-    band = resolve_band(band, grid, mics, field, fs, c)
-    band_bins(frames.shape[-1], fs, band)  # validates the band early
-    return frames, mics, grid, float(fs), band, int(interp)
+#: the defaults of :func:`srp_map`: the paper's full-band functional (``band=None``)
+SRP_MAP_DEFAULTS = LocalizerConfig(band=None)
 
 
 def srp_map(
@@ -74,13 +63,8 @@ def srp_map(
     mics: jax.Array,
     grid: jax.Array,
     fs: float,
-    *,
-    field: str = "near",
-    method: str = "fast",
-    band: tuple[float, float] | str | None = None,
-    c: float = SPEED_OF_SOUND,
-    interp: int = 1,
-    chunk: int | None = 1024,
+    config: LocalizerConfig | None = None,
+    **overrides: Any,
 ) -> jax.Array:
     """SRP-PHAT map of each frame, eq. (3).
 
@@ -90,34 +74,27 @@ def srp_map(
       grid: ``(G, D)`` candidate positions (near field, metres) or unit direction
         vectors (far field).
       fs: sample rate in Hz (static).
-      field: ``"near"`` (eq. 2 delays) or ``"far"`` (eq. 5 delays).
-      method: ``"fast"`` (GCC lookup) or ``"exact"`` (frequency-domain steering).
-      band: None (every bin between DC and Nyquist: the paper's functional),
-        ``(fmin, fmax)`` in Hz, or ``"auto"`` (:func:`auto_band`: the band the
-        grid can sample without aliasing).
-      c: speed of sound in m/s.
-      interp: lag oversampling of the fast method.
-      chunk: grid points per block of the exact method (bounds memory).
+      config: the settings (:class:`LocalizerConfig`: ``field``, ``method``, ``band``,
+        ``c``, ``interp``, ``chunk``; ``refine`` and ``search`` do not apply to a
+        map). Default :data:`SRP_MAP_DEFAULTS`: every bin between DC and Nyquist
+        (the paper's functional); ``band="auto"`` limits it to what the grid
+        samples without aliasing.
+      **overrides: any :class:`LocalizerConfig` field, replacing ``config``'s.
 
     Returns:
       ``(..., G)`` float32 map in pair units (``[-P, P]``). Non-finite samples are
       treated as zeros here; use :func:`localize_frames` to get them flagged.
     """
-    frames, mics, grid, fs, band, interp = _prep(
-        frames, mics, grid, fs, field, method, band, interp, c
-    )
-    return _srp_map_jit(
-        frames,
-        mics,
-        grid,
-        fs=fs,
-        field=field,
-        method=method,
-        band=band,
-        c=float(c),
-        interp=interp,
-        chunk=chunk,
-    )
+    o = localizer_config(config, overrides, default=SRP_MAP_DEFAULTS)
+    frames = jnp.asarray(frames)
+    mics = jnp.asarray(mics, dtype=jnp.float32)
+    grid = jnp.asarray(grid, dtype=jnp.float32)
+    check_frames(frames)
+    check_fs(fs)
+    check_geometry(mics, grid, o.field, num_channels=frames.shape[-2])
+    o = dataclasses.replace(o, band=resolve_band(o.band, grid, mics, o.field, fs, o.c))
+    band_bins(frames.shape[-1], fs, o.band)  # validates the band early
+    return _srp_map_jit(frames, mics, grid, fs=float(fs), config=o)
 
 
 def srp_map_from_spectra(
@@ -162,57 +139,38 @@ def localize_frames(
     mics: jax.Array,
     grid: jax.Array,
     fs: float,
+    config: LocalizerConfig | None = None,
     *,
-    field: str = "near",
-    method: str = "fast",
-    band: tuple[float, float] | str | None = "auto",
-    c: float = SPEED_OF_SOUND,
-    interp: int = 1,
-    refine: bool = True,
     return_map: bool = False,
+    **overrides: Any,
 ) -> Estimate:
     """SRP map + peak for every frame (eq. 4), with invalid frames flagged.
 
-    Args: as :func:`srp_map` (but ``band`` defaults to ``"auto"``, so a coarse
-    grid does not alias), plus ``refine`` (quadratic fit around the grid
-    maximum, shift of at most one grid spacing) and ``return_map``.
+    Args: as :func:`srp_map`, but ``config`` defaults to ``LocalizerConfig()``
+    (``band="auto"``, so a coarse grid does not alias; ``refine``: quadratic fit
+    around the grid maximum, shift of at most one grid spacing), plus
+    ``return_map``. Compiled localizers are reused for repeated geometries.
 
     Returns:
       :class:`Estimate` with leading axes equal to the frames' batch axes.
     """
+    o = localizer_config(config, overrides)
     mics_np = np.asarray(mics, dtype=np.float32)
     grid_np = np.asarray(grid, dtype=np.float32)
-    band_key = band if band is None or isinstance(band, str) else tuple(float(b) for b in band)
+    n = int(jnp.shape(frames)[-1])
     key = (
         mics_np.shape,
         mics_np.tobytes(),
         grid_np.shape,
         hash(grid_np.tobytes()),
         float(fs),
-        int(jnp.shape(frames)[-1]),
-        field,
-        method,
-        band_key,
-        float(c),
-        interp,
-        bool(refine),
+        n,
+        o,
         bool(return_map),
     )
     loc = _LOCALIZER_CACHE.get(key)
     if loc is None:
-        loc = make_localizer(
-            mics_np,
-            grid_np,
-            fs,
-            field=field,
-            method=method,
-            band=band,
-            c=c,
-            interp=interp,
-            refine=refine,
-            return_map=return_map,
-            frame_len=jnp.shape(frames)[-1],
-        )
+        loc = make_localizer(mics_np, grid_np, fs, o, return_map=return_map, frame_len=n)
         if len(_LOCALIZER_CACHE) >= 8:
             _LOCALIZER_CACHE.pop(next(iter(_LOCALIZER_CACHE)))
         _LOCALIZER_CACHE[key] = loc
@@ -227,88 +185,72 @@ def make_localizer(
     mics,
     grid,
     fs: float,
+    config: LocalizerConfig | None = None,
     *,
     frame_len: int = 2048,
-    field: str = "near",
-    method: str = "fast",
-    band: tuple[float, float] | str | None = "auto",
-    c: float = SPEED_OF_SOUND,
-    interp: int = 1,
-    refine: bool = True,
     return_map: bool = False,
-    search: str = "exhaustive",
     search_options: dict | None = None,
     batching: str = "vmap",
+    **overrides: Any,
 ) -> Callable[[jax.Array], Estimate]:
     """Build a jitted localizer for a fixed geometry (the real-time path).
 
     The lag table (fast method) is computed once here, so each call does only
     the FFTs, the cross-spectra, one gather and the peak search.
 
-    ``search="coarse-to-fine"`` hands the same arguments to
+    ``search="coarse-to-fine"`` hands the same ``config`` to
     :func:`vinejax.srp.hierarchical.make_hierarchical_localizer` (band-limited coarse
     level, finer levels around the best cells, sub-grid refinement) for large
     3D grids and sphere grids; ``grid`` may then also be a
     :class:`vinejax.srp.hierarchical.Lattice` (an implicit Cartesian grid that is
     never materialized) and ``search_options`` holds its extra keywords
-    (``levels``, ``keep``, ...).
+    (``levels``, ``keep``, ...). This is the one dispatch between the searches.
 
     Args:
       mics: ``(M, D)`` microphone positions (m).
       grid: ``(G, D)`` candidates.
       fs: sample rate (Hz).
+      config: :class:`LocalizerConfig` (default ``LocalizerConfig()``: near field,
+        fast method, auto band, refinement, exhaustive search).
       frame_len: samples per frame ``N`` the localizer will be called with.
-      field, method, band, c, interp, refine, return_map: see :func:`localize_frames`.
+      return_map: also return each frame's ``(G,)`` map.
       batching: how a batch of frames runs (fast method): ``"vmap"`` vectorizes
         over frames in chunks (highest throughput: ~85 us/frame on one core for
         the paper's 5 mics and 3600 points) or ``"scan"`` loops over single frames
         (~1.5x slower per frame but ~0.4 s faster to compile: the better choice
         when compilation dominates, e.g. a recording of a few minutes).
+      **overrides: any :class:`LocalizerConfig` field, replacing ``config``'s.
 
     Returns:
       ``f(frames (..., M, N)) -> Estimate``. Frames with NaN/inf samples or
       fewer than two active channels come back with ``valid=False``.
     """
-    if search not in SEARCHES:
-        raise ValueError(f"search must be 'exhaustive' or 'coarse-to-fine', got {search!r}")
+    o = localizer_config(config, overrides)
     if batching not in BATCHINGS:
         raise ValueError(f"batching must be 'vmap' or 'scan', got {batching!r}")
-    if search == "coarse-to-fine":
+    if o.search == "coarse-to-fine":
         return make_hierarchical_localizer(
-            mics,
-            grid,
-            fs,
-            frame_len=frame_len,
-            field=field,
-            method=method,
-            band=band,
-            c=c,
-            interp=interp,
-            refine=refine,
-            return_map=return_map,
+            mics, grid, fs, o, frame_len=frame_len, return_map=return_map,
             **(search_options or {}),
-        )
+        )  # fmt: skip
     if search_options:
         raise ValueError("search_options only apply to search='coarse-to-fine'")
+    field, method, c, interp = o.field, o.method, o.c, o.interp
     mics = jnp.asarray(mics, dtype=jnp.float32)
     grid = jnp.asarray(grid, dtype=jnp.float32)
     check_fs(fs)
     check_geometry(mics, grid, field)
     _arraycheck.check_array(np.asarray(mics), np.asarray(grid), field)  # warns once if limited
-    if method not in METHODS:
-        raise ValueError(f"method must be 'fast' or 'exact', got {method!r}")
     if int(frame_len) != frame_len or frame_len < 4:
         raise ValueError(f"frame_len must be an integer >= 4, got {frame_len!r}")
-    if int(interp) != interp or interp < 1:
-        raise ValueError(f"interp must be a positive integer, got {interp!r}")
     n = int(frame_len)
     fs = float(fs)
-    c = float(c)
-    interp = int(interp)
-    band = resolve_band(band, grid, mics, field, fs, c)
+    band = resolve_band(o.band, grid, mics, field, fs, c)
     bins = band_bins(n, fs, band)
     pairs = pair_indices(mics.shape[0])
-    rtable = _peaks.refine_table(np.asarray(grid), directions=(field == "far")) if refine else None
+    rtable = (
+        _peaks.refine_table(np.asarray(grid), directions=(field == "far")) if o.refine else None
+    )
     m_count = mics.shape[0]
     if method == "fast":
         table = window_table(
@@ -323,7 +265,7 @@ def make_localizer(
             )
         status = frame_status(frames)
         spec = spectra(sanitize(frames).astype(jnp.float32))
-        m = exact_map(spec, mics, grid, fs, n, bins, field, c, 1024)
+        m = exact_map(spec, mics, grid, fs, n, bins, field, c, o.chunk)
         return finish(m, grid, status, field, rtable, return_map)
 
     def localizer(frames) -> Estimate:
