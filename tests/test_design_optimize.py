@@ -85,8 +85,6 @@ def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
         bin_step=4,
         near_extent=2.0,
         near_resolution=0.125,
-        beta_start=15.0,
-        beta_end=15.0,
     )
     obj = make_objective(scen, spec, cfg, chunk=1)
     ps = PathSpec(n_mics=4, lead=0.0, seg_length=0.15, kappa_max=8.0)
@@ -97,7 +95,9 @@ def test_few_steps_reduce_loss_from_a_straight_line_and_constraints_hold():
         ps,
         [start],
         ["linear"],
-        OptimizerConfig(steps=4, lr=0.15, anneal_frac=0.0, patience=100),
+        OptimizerConfig(
+            steps=4, lr=0.15, anneal_frac=0.0, patience=100, beta_start=15.0, beta_end=15.0
+        ),
         progress=False,
         compiler_options=FAST_COMPILE,  # same step, compiled 3-4x faster
     )
@@ -130,9 +130,7 @@ def test_perturbed_starts_and_resampled_scenarios():
         n_near=1, near_distance=(0.5, 0.9), snr_db=(10.0, 10.0), noise="white", mic_sigma=0.01
     )
     scen = draw_scenarios(spec, 3, seed=5)
-    cfg = ObjectiveConfig(
-        band=(400.0, 2000.0), bin_step=8, near_extent=1.0, near_resolution=0.25, beta_start=10.0
-    )
+    cfg = ObjectiveConfig(band=(400.0, 2000.0), bin_step=8, near_extent=1.0, near_resolution=0.25)
     obj = make_objective(scen, spec, cfg, chunk=1)
     asked = []
 
@@ -140,7 +138,9 @@ def test_perturbed_starts_and_resampled_scenarios():
         asked.append(epoch)
         return draw_scenarios(spec, 3, seed=5, epoch=epoch)
 
-    opt = OptimizerConfig(steps=2, lr=0.1, resample_every=1, init=("linear",), n_random=0)
+    opt = OptimizerConfig(
+        steps=2, lr=0.1, resample_every=1, init=("linear",), n_random=0, beta_start=10.0
+    )
     with pytest.raises(ValueError, match="scenario_fn"):
         optimize(obj, ps, starts[:1], ["s"], opt, progress=False)
     res = optimize(
@@ -277,3 +277,13 @@ def test_paired_difference():
         paired_difference(ref[:1], cand[:1])
     with pytest.raises(ValueError, match="NaN"):
         paired_difference(np.r_[ref[:-1], np.nan], cand)
+
+
+def test_annealing_schedule_is_the_optimizers():
+    from vinejax.design import ObjectiveConfig
+
+    assert OptimizerConfig().beta_start == 8.0 and OptimizerConfig().beta_end == 40.0
+    with pytest.raises(ValueError, match="beta_end must be a finite inverse temperature"):
+        OptimizerConfig(beta_end=0.0)
+    with pytest.raises(ValueError, match=r"\['beta_start'\] belong in \[optimizer\]"):
+        ObjectiveConfig.from_dict({"beta_start": 8.0})

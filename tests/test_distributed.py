@@ -116,11 +116,11 @@ CHILD = textwrap.dedent(
                          noise="white", mic_sigma=0.01)
     obj = make_objective(draw_scenarios(dspec, 3, seed=5), dspec,
                          ObjectiveConfig(band=(400.0, 2000.0), bin_step=8, near_extent=1.0,
-                                         near_resolution=0.25, beta_start=10.0), chunk=1)
+                                         near_resolution=0.25), chunk=1)
     ps = PathSpec(n_mics=3, lead=0.0, seg_length=0.15, kappa_max=8.0)
     starts = [DesignParams(jnp.full((ps.n_segments,), v, jnp.float32), jnp.float32(h))
               for v, h in ((0.05, 0.0), (0.4, 0.3), (-0.3, 1.0), (0.2, -0.5))]
-    ocfg = OptimizerConfig(steps=3, lr=0.1, anneal_frac=0.0, patience=100)
+    ocfg = OptimizerConfig(steps=3, lr=0.1, anneal_frac=0.0, patience=100, beta_start=10.0)
     plain = optimize(obj, ps, starts, list("abcd"), ocfg, progress=False)
     spread = optimize(obj, ps, starts, list("abcd"), ocfg, progress=False,
                       mesh=D.make_mesh(2, 1, devices=devs[:2]))

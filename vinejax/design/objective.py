@@ -101,8 +101,6 @@ class ObjectiveConfig:
         means only the full array.
       stage_weights: one weight per stage (normalised to sum 1); None = equal.
       form: ``"gibbs"`` (recommended), ``"expected_distance"`` or ``"mean"``.
-      beta_start, beta_end: inverse temperature of the soft-argmax on the
-        normalised map, annealed geometrically over the run.
       crb_weight: weight of the Cramer-Rao regularizer (:mod:`vinejax.design.crb`), 0 = off.
       far_band: ``"fixed"`` (the far term uses ``band``) or ``"auto"``: each eversion
         stage's far-field map keeps only the bins below the core localizer's
@@ -151,8 +149,6 @@ class ObjectiveConfig:
     stages: tuple[int, ...] | None = None
     stage_weights: tuple[float, ...] | None = None
     form: str = "gibbs"
-    beta_start: float = 8.0
-    beta_end: float = 40.0
     crb_weight: float = 0.0
     far_band: str = "fixed"
     far_auto_step_deg: float = 1.0
@@ -185,10 +181,6 @@ class ObjectiveConfig:
                 "all objective weights are zero (near_weight = far_weight = crb_weight = 0): "
                 "give at least one term a positive weight"
             )
-        for name in ("beta_start", "beta_end"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite inverse temperature > 0; got {v!r}")
         if not (math.isfinite(self.near_resolution) and self.near_resolution > 0):
             raise ValueError(f"near_resolution must be > 0 m; got {self.near_resolution!r}")
         if self.far_band not in ("fixed", "auto"):
@@ -250,6 +242,9 @@ class ObjectiveConfig:
     def from_dict(cls, d: dict[str, Any]) -> ObjectiveConfig:
         """Build from a TOML/JSON table; unknown keys raise ValueError naming them."""
         fields = {f.name for f in dataclasses.fields(cls)}
+        moved = sorted(set(d) & {"beta_start", "beta_end"})
+        if moved:  # the annealing schedule is the optimizer's
+            raise ValueError(f"{moved} belong in [optimizer] (OptimizerConfig), not [objective]")
         unknown = sorted(set(d) - fields)
         if unknown:
             raise ValueError(f"unknown objective keys {unknown}; allowed: {sorted(fields)}")

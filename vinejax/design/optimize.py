@@ -345,6 +345,8 @@ class OptimizerConfig:
     Attributes:
       steps: maximum number of steps. lr: Adam peak learning rate (cosine decay to
         ``lr * lr_final_frac``). clip: global-norm gradient clipping per restart.
+      beta_start, beta_end: inverse temperature of the objective's soft-argmax on the
+        normalised map, annealed geometrically from start to end.
       anneal_frac: fraction of the steps over which beta goes from start to end.
       patience: stop when no restart improved (relative ``tol``) for this many steps
         after annealing. init: presets to start from. n_random: extra random starts.
@@ -362,6 +364,8 @@ class OptimizerConfig:
     lr: float = 0.05
     lr_final_frac: float = 0.1
     clip: float = 1.0
+    beta_start: float = 8.0
+    beta_end: float = 40.0
     anneal_frac: float = 0.6
     patience: int = 30
     tol: float = 1e-3
@@ -379,6 +383,10 @@ class OptimizerConfig:
             raise ValueError(f"lr must be > 0; got {self.lr!r}")
         if not (self.clip > 0):
             raise ValueError(f"clip must be > 0; got {self.clip!r}")
+        for name in ("beta_start", "beta_end"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite inverse temperature > 0; got {v!r}")
         if not 0 <= self.anneal_frac <= 1:
             raise ValueError(f"anneal_frac must be in [0, 1]; got {self.anneal_frac!r}")
         object.__setattr__(self, "init", tuple(self.init))
@@ -483,7 +491,7 @@ def optimize(
     sched = optax.cosine_decay_schedule(config.lr, steps, alpha=config.lr_final_frac)
     tx = optax.chain(optax.clip_by_global_norm(config.clip), optax.adam(sched))
     state = jax.vmap(tx.init)(params)
-    b0, b1 = float(objective.config.beta_start), float(objective.config.beta_end)
+    b0, b1 = float(config.beta_start), float(config.beta_end)
     n_anneal = max(1, int(round(config.anneal_frac * steps)))
 
     def beta_at(i: int) -> float:
