@@ -41,13 +41,22 @@ class CommandError(Exception):
     """A user-facing error: printed as one line, exit status 2, no traceback."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``vinejax`` parser; with ``only``, just that subcommand's options are built.
+
+    Every subcommand is listed either way (``vinejax --help`` needs only the names and
+    one-line helps of :data:`COMMANDS`); ``only`` spares a command's start-up the imports
+    of the other nine modules (``vinejax localize`` does not load the mocap reader).
+    """
     parser = argparse.ArgumentParser(
         prog="vinejax",
         description="Acoustic localization with vine-robot microphone arrays.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (modname, help_text) in COMMANDS.items():
+        if only is not None and name != only:
+            sub.add_parser(name, help=help_text, description=help_text, add_help=False)
+            continue
         try:
             mod = importlib.import_module(modname)
         except ModuleNotFoundError as exc:
@@ -123,8 +132,9 @@ def _one_line_warnings(command: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _persistent_compilation_cache()
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(words[0] if words and words[0] in COMMANDS else None)
+    args = parser.parse_args(words)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

@@ -338,9 +338,11 @@ def localize(
 ) -> LocalizationResult:
     """Localize every frame of a multichannel recording.
 
-    Every argument is checked before any JAX work (the microphones by
-    :func:`vinejax.arraycheck.check_array`, the band by :func:`resolve_band`, the
-    grid's size by :func:`vinejax.grids.check_grid_size`).
+    Every argument is checked before any compilation, once: the microphones by the
+    localizer (:func:`vinejax.srp.make_localizer` runs
+    :func:`vinejax.arraycheck.check_array`), the frame against the array's delays
+    (:func:`vinejax.arraycheck.check_frame`), the band by :func:`resolve_band`, the
+    grid's size by :func:`vinejax.grids.check_grid_size`.
 
     Args:
       signals: ``(M, T)`` samples, channel k is microphone k.
@@ -387,7 +389,6 @@ def localize(
             f"fs {float(fs):g} Hz is too low to localize sound (at least {MIN_SAMPLE_RATE:g} Hz;"
             " microphones are sampled at 16-48 kHz): check the recording's sample rate"
         )
-    _arraycheck.check_mics(mics)  # zero aperture / coincident microphones, before any work
     n = _frame_count(x.shape[1], frame, hop)
     _arraycheck.check_frame(mics, int(frame), fs, c=c)  # delays must fit the frame both ways
     times, gap_samples = frame_times(n, frame, hop, fs, _check_gaps(gaps, x.shape[1]))

@@ -267,8 +267,12 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def check_geometry(mics, grid, field: str, *, num_channels: int | None = None) -> None:
-    """Shapes, finiteness and (when concrete) a usable array (:mod:`vinejax.arraycheck`)."""
+def check_geometry(
+    mics, grid, field: str, *, num_channels: int | None = None, array: bool = True
+) -> None:
+    """Shapes, finiteness and (when concrete and ``array``) a usable array
+    (:func:`vinejax.arraycheck.check_mics`; pass ``array=False`` where
+    :func:`vinejax.arraycheck.check_array` follows, which checks it too)."""
     if field not in FIELDS:
         raise ValueError(f"field must be 'near' or 'far', got {field!r}")
     if mics.ndim != 2 or mics.shape[1] not in (2, 3):
@@ -290,7 +294,7 @@ def check_geometry(mics, grid, field: str, *, num_channels: int | None = None) -
     for name, arr in (("mics", mics), ("grid", grid)):
         if is_concrete(arr) and not bool(np.all(np.isfinite(np.asarray(arr)))):
             raise ValueError(f"{name} contains NaN or inf")
-    if is_concrete(mics):
+    if array and is_concrete(mics):
         _arraycheck.check_mics(np.asarray(mics))  # zero aperture, coincident microphones
 
 

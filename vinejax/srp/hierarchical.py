@@ -638,7 +638,6 @@ def make_hierarchical_localizer(
     if not np.all(np.isfinite(mics_np)):
         raise ValueError("mics contains NaN or inf")
     dim = mics_np.shape[1]
-    _arraycheck.check_mics(mics_np)  # zero aperture, coincident microphones
     check_fs(fs)
     if int(frame_len) != frame_len or frame_len < 4:
         raise ValueError(f"frame_len must be an integer >= 4, got {frame_len!r}")
@@ -712,8 +711,9 @@ def make_hierarchical_localizer(
             raise ValueError("grid contains NaN or inf")
         if field == "near":
             lat = detect_lattice(pts)
-    # mirror ambiguity / undersized aperture warned once (an implicit Lattice is checked
-    # by its corners, which span the same sides)
+    # the array check, once the grid is known: degenerate arrays refused, mirror
+    # ambiguity / undersized aperture warned once (a Lattice is checked by its corners,
+    # which span the same sides)
     if lat is not None:
         _arraycheck.check_array(mics_np, lat.corners(), field, resolution=lat.resolution)
     else:

@@ -37,7 +37,6 @@ from vinejax.srp.core import (
     sanitize,
     spectra,
 )
-from vinejax.srp.hierarchical import make_hierarchical_localizer
 from vinejax.srp.lagwindow import fast_localize, fast_map, window_table
 
 # --------------------------------------------------------------------------- public maps
@@ -228,7 +227,9 @@ def make_localizer(
     o = localizer_config(config, overrides)
     if batching not in BATCHINGS:
         raise ValueError(f"batching must be 'vmap' or 'scan', got {batching!r}")
-    if o.search == "coarse-to-fine":
+    if o.search == "coarse-to-fine":  # imported here: the exhaustive path never needs it
+        from vinejax.srp.hierarchical import make_hierarchical_localizer
+
         return make_hierarchical_localizer(
             mics, grid, fs, o, frame_len=frame_len, return_map=return_map,
             **(search_options or {}),
@@ -239,8 +240,9 @@ def make_localizer(
     mics = jnp.asarray(mics, dtype=jnp.float32)
     grid = jnp.asarray(grid, dtype=jnp.float32)
     check_fs(fs)
-    check_geometry(mics, grid, field)
-    _arraycheck.check_array(np.asarray(mics), np.asarray(grid), field)  # warns once if limited
+    check_geometry(mics, grid, field, array=False)
+    # the one array check of the localize path: refuses degenerate arrays, warns once
+    _arraycheck.check_array(np.asarray(mics), np.asarray(grid), field)
     if int(frame_len) != frame_len or frame_len < 4:
         raise ValueError(f"frame_len must be an integer >= 4, got {frame_len!r}")
     n = int(frame_len)
