@@ -16,9 +16,9 @@ JAX, like ``taskset -c 1``; the load average is recorded at start and end):
   minimum) of ``--reps`` calls, then the median / p90 over ``--latency-frames``
   frames (the hill climbs make the cost depend on the frame);
 * the exhaustive search over all 3.375 M points, one frame, measured twice:
-  (a) the generic SRP path (``lagwindow.gcc`` + ``lagwindow.lag_table`` + ``lagwindow.lookup``
-  in a jitted chunked scan, lag tables on the fly: a precomputed table would
-  need 3.375 M x 28 x 12 B = 1.1 GB), (b) the same scan with the coarse-to-fine
+  (a) the generic SRP path (``lagwindow.gcc`` + ``previous_fast.lag_table`` +
+  ``previous_fast.lookup`` in a jitted chunked scan, lag tables on the fly: a precomputed
+  table would need 3.375 M x 28 x 12 B = 1.1 GB), (b) the same scan with the coarse-to-fine
   search's own per-candidate evaluator (lag-window GCC, one value + slope read
   per pair), the fairest like-for-like baseline; plus (c) the lookup-only cost
   of a precomputed table (``srp.make_localizer``), measured on a 216 000-point
@@ -95,13 +95,14 @@ def timeit(fn, x, reps: int):
 def make_exhaustive(mics, lat, band, *, evaluator: bool, chunk: int = 1 << 15):
     """Jitted exhaustive argmax over every lattice point, ``frames (B, M, N) -> (index, power)``.
 
-    ``evaluator=False``: the generic SRP path (full irfft GCC, ``lagwindow.lag_table`` and
-    ``lagwindow.lookup``, two flat gathers per pair); ``True``: the coarse-to-fine search's
+    ``evaluator=False``: the generic SRP path (full irfft GCC, ``previous_fast.lag_table`` and
+    ``previous_fast.lookup``, two flat gathers per pair); ``True``: the coarse-to-fine search's
     own fine-level evaluator (lag-window GCC, one value + slope read per pair).
     """
     import jax
     import jax.numpy as jnp
     import numpy as np
+    import previous_fast
 
     from vinejax import srp
     from vinejax.srp import hierarchical as H
@@ -136,7 +137,7 @@ def make_exhaustive(mics, lat, band, *, evaluator: bool, chunk: int = 1 << 15):
             else:
                 tau = jnp.stack(ev.delays(pts), axis=-1)  # (chunk, M)
                 tdoa = jnp.dot(tau, pmat, precision="highest")
-                m = lagwindow.lookup(gcc, *lagwindow.lag_table(tdoa, FS, 1, N))
+                m = previous_fast.lookup(gcc, *previous_fast.lag_table(tdoa, FS, 1, N))
             m = jnp.where(idx < g, m, -jnp.inf)
             j = jnp.argmax(m)
             upd = m[j] > best_v

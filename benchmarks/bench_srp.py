@@ -140,6 +140,7 @@ def _jax_contenders(mics, grid, frames, batches, include_previous: bool):
     import jax
     import jax.numpy as jnp
     import numpy as np
+    import previous_fast
 
     from vinejax import peaks, srp
     from vinejax.srp import core, lagwindow
@@ -151,7 +152,7 @@ def _jax_contenders(mics, grid, frames, batches, include_previous: bool):
         band = srp.auto_band(grid, mics, "near", FS)
         bins = srp.band_bins(N, FS, band)
         pairs = srp.pair_indices(mics.shape[0])
-        table = lagwindow.lag_table_np(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
+        table = previous_fast.lag_table_np(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
         rtable = peaks.refine_table(grid)
         gj = jnp.asarray(grid)
 
@@ -159,7 +160,7 @@ def _jax_contenders(mics, grid, frames, batches, include_previous: bool):
         def previous(f):  # make_localizer's fast branch before the lag-window rewrite
             status = srp.frame_status(f)
             spec = srp.spectra(core.sanitize(f).astype(jnp.float32))
-            m = lagwindow.lookup(lagwindow.gcc(spec, pairs, bins, N, 1), *table)
+            m = previous_fast.lookup(lagwindow.gcc(spec, pairs, bins, N, 1), *table)
             return core.finish(m, gj, status, "near", rtable, False)
 
         fns["vinejax fast, previous path"] = previous
@@ -328,6 +329,7 @@ def _agreement(mics, grid, frames, base):
     """Max |map difference| of the fast path (new and previous) vs numpy and exact."""
     import jax.numpy as jnp
     import numpy as np
+    import previous_fast
 
     from vinejax import srp
     from vinejax.srp import lagwindow
@@ -338,9 +340,9 @@ def _agreement(mics, grid, frames, base):
     band = srp.auto_band(grid, mics, "near", FS)
     bins = srp.band_bins(N, FS, band)
     pairs = srp.pair_indices(mics.shape[0])
-    table = lagwindow.lag_table_np(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
+    table = previous_fast.lag_table_np(mics, grid, "near", srp.SPEED_OF_SOUND, pairs, FS, 1, N)
     prev = np.asarray(
-        lagwindow.lookup(lagwindow.gcc(srp.spectra(jnp.asarray(x)), pairs, bins, N, 1), *table)
+        previous_fast.lookup(lagwindow.gcc(srp.spectra(jnp.asarray(x)), pairs, bins, N, 1), *table)
     )
     nm = base.map(x)
     m = np.asarray(new.map)

@@ -7,7 +7,7 @@
 * No import circle between vinejax modules, counting imports inside functions
   (a deferred import that closes a circle is still a circle).
 * The SRP engine's kernels live once: PHAT, the TDOA model, the lag-window GCC and
-  the lag lookup are defined only in ``vinejax/srp/``.
+  the lag lookup (value + forward difference) are defined only in ``vinejax/srp/``.
 """
 
 from __future__ import annotations
@@ -156,7 +156,7 @@ def test_cycle_finder_finds_a_circle():
     assert _cycles({"a": {"b"}, "b": set()}) == []
 
 
-@pytest.mark.parametrize("kernel", ["phat", "tdoa", "gcc_window", "lookup_value_slope"])
+@pytest.mark.parametrize("kernel", ["phat", "tdoa", "gcc_window", "pair_lookup", "value_slope"])
 def test_each_srp_kernel_is_defined_once(kernel):
     where = [
         f"{p.relative_to(ROOT)}"

@@ -335,7 +335,7 @@ class Evaluator:
     Fast method: each level's GCC is evaluated once per frame on the lag window
     of :class:`Level` (:func:`lagwindow.table_gcc`, the band-DFT matmul of the
     real-time path); a candidate's map value is the pair sum of the linearly
-    interpolated GCC at its TDOAs, the arithmetic of :func:`lagwindow.lookup`
+    interpolated GCC at its TDOAs, the arithmetic of :func:`lagwindow.pair_lookup`
     (``g[i] + frac (g[i+1] - g[i])``, ``i = floor(tdoa fs interp)``), read as
     one value and one slope per pair (:func:`lagwindow.lookup_value_slope`), at the
     TDOAs of :func:`core.tdoa`. Exact method: :func:`core.exact_map`.

@@ -2,15 +2,16 @@
 
 The map value of a candidate is the pair sum of each pair's GCC-PHAT, linearly
 interpolated at the pair's TDOA (``r0 + frac (r1 - r0)`` at lag ``floor(tdoa fs
-interp)``). Two layouts compute it:
+interp)``), read by the one lag lookup, :func:`pair_lookup` (a value and a forward
+difference per pair; :func:`pair_lookup_frames_minor` is the same arithmetic for a
+batch of frames laid out frames-minor). Two GCCs feed it:
 
-* the generic one (:func:`gcc`, :func:`lag_table`, :func:`lookup`): the full
-  zero-padded irfft and two flat gathers, for any (traced) geometry;
-* the real-time one (:class:`WindowTable`, :func:`gcc_window`,
-  :func:`lookup_window`, :func:`fast_localize`): the GCC only at the lags
-  inside the geometry's TDOA window, by a band-DFT matmul, read as one value
-  and one slope per pair. The coarse-to-fine search and the design evaluator
-  build on these.
+* :func:`gcc`: the full zero-padded irfft (a periodic lag axis), for any (traced)
+  geometry (:func:`fast_map`, behind ``srp_map``);
+* :func:`gcc_window`: the GCC only at the lags inside the geometry's TDOA window,
+  by a band-DFT matmul (:class:`WindowTable`, :func:`lookup_window`,
+  :func:`fast_localize`: the real-time path). The coarse-to-fine search and the
+  design evaluator build on it.
 
 Internal building blocks (public names, signatures may change): see
 :mod:`vinejax.srp.core`.
@@ -75,51 +76,6 @@ def gcc(spec, pairs, bins, nfft, interp):
     return jnp.fft.irfft(cross, n=n_out, axis=-1) * (n_out / (2.0 * bins.size))
 
 
-def lag_table(tdoas, fs, interp, n_out):
-    """Flat gather indices and weights for linear lag interpolation: ``(G, P)`` each."""
-    pos = tdoas * (fs * interp)
-    i0 = jnp.floor(pos)
-    frac = pos - i0
-    i0 = i0.astype(jnp.int32)
-    p = tdoas.shape[-1]
-    base = (jnp.arange(p, dtype=jnp.int32) * n_out)[None, :]
-    idx0 = base + jnp.mod(i0, n_out)
-    idx1 = base + jnp.mod(i0 + 1, n_out)
-    return idx0, idx1, frac.astype(jnp.float32)
-
-
-def lag_table_np(mics, grid, field, c, pairs, fs, interp, nfft):
-    """:func:`lag_table` of the geometry's TDOAs, computed once in float64 numpy
-    (no per-op compilation when a localizer is built)."""
-    t = tdoa(np.asarray(mics, np.float64), np.asarray(grid, np.float64), field, c, pairs)
-    n_out = interp * nfft
-    pos = t * (fs * interp)
-    i0 = np.floor(pos)
-    frac = (pos - i0).astype(np.float32)
-    i0 = i0.astype(np.int64)
-    base = (np.arange(pairs.shape[0]) * n_out)[None, :]
-    idx0 = (base + np.mod(i0, n_out)).astype(np.int32)
-    idx1 = (base + np.mod(i0 + 1, n_out)).astype(np.int32)
-    return jnp.asarray(idx0), jnp.asarray(idx1), jnp.asarray(frac)
-
-
-def lookup(gccs, idx0, idx1, frac):
-    """Generic lag lookup: pair sum of ``gccs (..., P, L)`` interpolated at :func:`lag_table`
-    indices, ``(..., G)`` (two flat gathers; any traced geometry)."""
-    flat = gccs.reshape(*gccs.shape[:-2], -1)
-    r0 = jnp.take(flat, idx0, axis=-1)
-    r1 = jnp.take(flat, idx1, axis=-1)
-    return jnp.sum(r0 + frac * (r1 - r0), axis=-1)
-
-
-def fast_map(spec, mics, grid, fs, nfft, bins, field, c, interp):
-    """Fast-method map ``(..., G)`` of spectra for any (traced) geometry: generic layout."""
-    pairs = pair_indices(mics.shape[0])
-    g = gcc(spec, pairs, bins, nfft, interp)
-    idx0, idx1, frac = lag_table(tdoa(mics, grid, field, c, pairs), fs, interp, interp * nfft)
-    return lookup(g, idx0, idx1, frac)
-
-
 # ------------------------------------------------ fast method, real-time path (fixed geometry)
 #
 # Same functional as gcc + lookup (linear interpolation of the interp-times
@@ -167,7 +123,7 @@ class WindowTable(NamedTuple):
 def window_table(mics, grid, field, c, pairs, fs, interp, nfft, bins) -> WindowTable:
     """:class:`WindowTable` of a fixed geometry (float64 numpy, once per localizer).
 
-    The integer lags and weights are those of :func:`lag_table_np`; only the
+    The integer lags and weights are those of :func:`fast_map`'s lookup; only the
     indexing differs (window-relative instead of wrapped into ``interp * nfft``).
     """
     t = tdoa(np.asarray(mics, np.float64), np.asarray(grid, np.float64), field, c, pairs)
@@ -320,6 +276,28 @@ def lookup_window(gw, idx, frac):
     the pairs).
     """
     return lookup_value_slope(*value_slope(gw), idx, frac)
+
+
+def fast_map(spec, mics, grid, fs, nfft, bins, field, c, interp):
+    """Fast-method map ``(..., G)`` of spectra for any (traced) geometry.
+
+    The GCC on the full periodic lag axis (:func:`gcc`) read by the one lag lookup
+    (:func:`pair_lookup`, value + forward difference; the difference wraps around, as
+    the lags do), at lag ``floor(tdoa fs interp)`` of :func:`vinejax.srp.core.tdoa`.
+    """
+    pairs = pair_indices(mics.shape[0])
+    g = gcc(spec, pairs, bins, nfft, interp)  # (..., P, L), L = interp nfft
+    n_out = interp * nfft
+    pos = tdoa(mics, grid, field, c, pairs).T * (fs * interp)  # (P, G)
+    i0 = jnp.floor(pos)
+    frac = (pos - i0).astype(jnp.float32)
+    offset = (jnp.arange(pairs.shape[0], dtype=jnp.int32) * n_out)[:, None]
+    idx = jnp.mod(i0.astype(jnp.int32), n_out) + offset
+    lead = g.shape[:-2]
+    val = g.reshape(-1, g.shape[-2] * n_out)
+    slope = (jnp.roll(g, -1, axis=-1) - g).reshape(val.shape)
+    m = jax.vmap(lambda v, d: lookup_value_slope(v, d, idx, frac))(val, slope)
+    return m.reshape(*lead, m.shape[-1])
 
 
 def first_argmax(m, axis: int = -1):
