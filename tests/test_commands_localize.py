@@ -445,3 +445,11 @@ def test_frame_shorter_than_the_arrays_delays_is_refused(rec, capsys):
     argv = [d / "a.wav", "--mics", d / "mics.json", "--frame", "32", "--hop", "32"]
     line = _one_line_error(argv, capsys, "--frame 32 is too short for this array")
     assert "give --frame 64 or more" in line
+
+
+def test_sidecar_constants_are_the_recorders():
+    from vinejax.commands import localize
+    from vinejax.hw import recorder
+
+    assert localize.SIDECAR_NAME == recorder.SIDECAR_NAME
+    assert localize.SIDECAR_FORMAT == recorder.SIDECAR_FORMAT

@@ -52,7 +52,7 @@ MAX_EXHAUSTIVE_POINTS = 1_000_000
 
 #: measured cost of the fast exhaustive search on one core (``benchmarks/bench_srp.py``:
 #: 85 us a frame for 3600 points and 10 pairs), seconds per point and pair
-_SECONDS_PER_POINT_PAIR = 85e-6 / (3600 * 10)
+SECONDS_PER_POINT_PAIR = 85e-6 / (3600 * 10)
 #: frames mapped per batch by :func:`vinejax.localize` (its ``batch=256``)
 _BATCH = 256
 
@@ -276,7 +276,7 @@ def check_grid_size(n_points: int, n_mics: int, *, search: str = "exhaustive") -
         return
     pairs = max(1, n_mics * (n_mics - 1) // 2)
     gb = n_points * (8 * pairs + 4 * _BATCH) / 1e9
-    ms = n_points * pairs * _SECONDS_PER_POINT_PAIR * 1e3
+    ms = n_points * pairs * SECONDS_PER_POINT_PAIR * 1e3
     fix = "use a coarser resolution or a smaller extent"
     if search == "exhaustive":
         fix += ", or the coarse-to-fine search (--search coarse-to-fine)"

@@ -26,11 +26,10 @@ MAX_FRAME = 1 << 20
 LARGE_GRID = 100_000
 #: expected runs above this many seconds get that line too
 LONG_RUN_S = 10.0
-#: measured cost of the fast exhaustive search on one core (benchmarks/bench_srp.py:
-#: 85 us a frame for 3600 points and 10 pairs), seconds per frame, point and pair
-_S_PER_POINT_PAIR = 85e-6 / (3600 * 10)
-_SIDECAR = "recording.json"
-_SIDECAR_FORMAT = "vinejax-recording"
+#: vinejax.hw.recorder's SIDECAR_NAME / SIDECAR_FORMAT (a test keeps them equal), copied
+#: so that looking for a sidecar does not import the hardware modules at start-up
+SIDECAR_NAME = "recording.json"
+SIDECAR_FORMAT = "vinejax-recording"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -104,15 +103,15 @@ def _locate(path: str):
     from vinejax.cli import CommandError
 
     if os.path.isdir(path):
-        side = os.path.join(path, _SIDECAR)
+        side = os.path.join(path, SIDECAR_NAME)
         if not os.path.isfile(side):
             raise CommandError(
-                f"cannot read {path} as a WAV file: it is a directory (and holds no {_SIDECAR};"
+                f"cannot read {path} as a WAV file: it is a directory (and holds no {SIDECAR_NAME};"
                 " give a WAV file or a `vinejax record` folder)"
             )
         meta = _read_sidecar(side, required=True)
         return os.path.join(path, str(meta.get("wav") or "audio.wav")), meta, side
-    side = os.path.join(os.path.dirname(os.path.abspath(path)), _SIDECAR)
+    side = os.path.join(os.path.dirname(os.path.abspath(path)), SIDECAR_NAME)
     if os.path.isfile(path) and os.path.isfile(side):
         meta = _read_sidecar(side, required=False)
         if meta is not None and meta.get("wav", "audio.wav") == os.path.basename(path):
@@ -130,9 +129,9 @@ def _read_sidecar(side: str, *, required: bool):
         raise CommandError(
             f"cannot read the recording sidecar {side}: {exc}; fix it or move it away"
         ) from None
-    if not isinstance(meta, dict) or meta.get("format") != _SIDECAR_FORMAT:
+    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
         if required:
-            raise CommandError(f"{side} is not a {_SIDECAR_FORMAT} sidecar (`vinejax record`)")
+            raise CommandError(f"{side} is not a {SIDECAR_FORMAT} sidecar (`vinejax record`)")
         return None  # someone else's recording.json next to this WAV
     return meta
 
@@ -466,11 +465,12 @@ def run(args: argparse.Namespace) -> int:
 
 def announce(plan: GridPlan, args, n_mics: int, n_frames: int) -> None:
     """One line on stderr before a search long enough to wonder about."""
+    from vinejax.grids import SECONDS_PER_POINT_PAIR
+
     pairs = n_mics * (n_mics - 1) // 2
     if args.search == "exhaustive":
-        est = (
-            n_frames * plan.count * pairs * _S_PER_POINT_PAIR * (4 if args.method == "exact" else 1)
-        )
+        slower = 4 if args.method == "exact" else 1
+        est = n_frames * plan.count * pairs * SECONDS_PER_POINT_PAIR * slower
         if plan.count > LARGE_GRID or est > LONG_RUN_S:
             print(
                 f"vinejax localize: exhaustive search of {plan.what} ({plan.count:,} points x"

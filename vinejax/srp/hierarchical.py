@@ -32,11 +32,11 @@ lookups per frame (theory.md 1.3-1.4, ODAS SRP-PHAT-HSDA):
    fine-level power is the answer.
 5. **Sub-grid refinement.** The ``3^d`` fine neighbourhood of the answer is
    evaluated and fitted with :func:`vinejax.peaks.quadratic_refine` through
-   :func:`vinejax.srp._estimate_at`, the exhaustive localizer's finishing step.
+   :func:`vinejax.srp.core.estimate_at`, the exhaustive localizer's finishing step.
 
 Every level's GCC is evaluated once per frame, only on the lag window of the
 physically possible TDOAs, by the band-DFT matmul of the real-time path
-(:func:`vinejax.lagwindow.table_gcc`); a candidate costs one value and one slope
+(:func:`vinejax.srp.lagwindow.table_gcc`); a candidate costs one value and one slope
 read per pair (about 0.1 us per candidate with 28 pairs on one core).
 
 Two kinds of fine grid are supported:
@@ -762,7 +762,7 @@ def _level_descs(spacings, band, mics, o: _Options):
 
 
 def _finish(status, power, pts, vals, rtable, clip, field) -> Estimate:
-    """:class:`Estimate` of one frame by :func:`srp._estimate_at`, the exhaustive path's
+    """:class:`Estimate` of one frame by :func:`vinejax.srp.core.estimate_at`, the exhaustive path's
     finishing step, applied to the best point's neighbourhood.
 
     ``pts (K, D)`` are the best point (row 0) and its neighbours, ``vals (K,)`` the
