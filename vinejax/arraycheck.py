@@ -34,6 +34,7 @@ __all__ = [
     "ArrayReport",
     "check_mics",
     "check_array",
+    "aperture",
     "min_frame",
     "check_frame",
 ]
@@ -95,12 +96,12 @@ def check_mics(mics, *, name: str = "mics", tol: float = COINCIDENT_TOLERANCE) -
         raise ValueError(f"{name} must hold at least 2 microphones, got {m.shape[0]}")
     if not np.all(np.isfinite(m)):
         raise ValueError(f"{name} contains NaN or inf: give finite positions in metres")
-    dist = np.linalg.norm(m[:, None, :] - m[None, :, :], axis=-1)
-    aperture = float(dist.max())
-    if aperture <= tol:
+    dist = _distances(m)
+    span = float(dist.max())
+    if span <= tol:
         raise ValueError(
             f"{name}: all {m.shape[0]} microphones are at one point (aperture"
-            f" {aperture * 1e3:.3g} mm, at most the {tol * 1e3:g} mm tolerance): an array"
+            f" {span * 1e3:.3g} mm, at most the {tol * 1e3:g} mm tolerance): an array"
             " needs microphones at different positions to localize anything"
         )
     iu = np.triu_indices(m.shape[0], k=1)
@@ -116,13 +117,23 @@ def check_mics(mics, *, name: str = "mics", tol: float = COINCIDENT_TOLERANCE) -
     return m
 
 
-def _rank_and_normal(m: np.ndarray) -> tuple[int, np.ndarray, float]:
-    """Rank of the centred positions, the last principal axis, and the aperture scale."""
+def _distances(m: np.ndarray) -> np.ndarray:
+    """``(M, M)`` distances between the microphones (m)."""
+    return np.linalg.norm(m[:, None, :] - m[None, :, :], axis=-1)
+
+
+def aperture(mics) -> float:
+    """Largest distance between two microphones of ``mics (M, D)``, in metres."""
+    return float(_distances(np.asarray(mics, dtype=np.float64)).max())
+
+
+def _rank_and_normal(m: np.ndarray) -> tuple[int, np.ndarray]:
+    """Rank of the centred positions and their last principal axis."""
     centred = m - m.mean(axis=0)
     _, sv, vt = np.linalg.svd(centred, full_matrices=True)
     sv = np.pad(sv, (0, m.shape[1] - sv.size))
     rank = int(np.sum(sv > _FLAT_RTOL * sv[0]))
-    return rank, vt[-1], float(sv[0])
+    return rank, vt[-1]
 
 
 def _grid_spacing(grid: np.ndarray) -> float | None:
@@ -183,9 +194,8 @@ def check_array(
     """
     m = check_mics(mics, name=name, tol=tol)
     dim = m.shape[1]
-    iu = np.triu_indices(m.shape[0], k=1)
-    aperture = float(np.linalg.norm(m[iu[0]] - m[iu[1]], axis=-1).max())
-    rank, normal, _ = _rank_and_normal(m)
+    d_max = aperture(m)
+    rank, normal = _rank_and_normal(m)
     ambiguity = undersized = None
     g = None
     if grid is not None:
@@ -196,7 +206,7 @@ def check_array(
         shape = "on one line" if rank == 1 else "in one plane"
         origin = m.mean(axis=0) if field == "near" else np.zeros(dim)
         side = (g - origin) @ normal
-        scale = max(aperture, 1e-9) if field == "near" else 1.0
+        scale = max(d_max, 1e-9) if field == "near" else 1.0
         both = bool(np.any(side > 1e-6 * scale) and np.any(side < -1e-6 * scale))
         if rank == 1 and dim == 3 or both:
             what = "source positions" if field == "near" else "directions"
@@ -209,9 +219,9 @@ def check_array(
             )
     if field == "near" and g is not None:
         spacing = _grid_spacing(g) if resolution is None else float(resolution)
-        if spacing is not None and aperture < spacing:
+        if spacing is not None and d_max < spacing:
             undersized = (
-                f"{name}: the array's aperture ({aperture * 100:.3g} cm) is smaller than the"
+                f"{name}: the array's aperture ({d_max * 100:.3g} cm) is smaller than the"
                 f" grid's resolution ({spacing * 100:.3g} cm): the map hardly changes from cell"
                 " to cell; use a finer grid or a larger array"
             )
@@ -220,7 +230,7 @@ def check_array(
         for kind, msg in (("ambiguity", ambiguity), ("undersized", undersized)):
             if msg is not None:
                 _warn_once((kind, *key), msg, stacklevel=2)
-    return ArrayReport(aperture=aperture, rank=rank, ambiguity=ambiguity, undersized=undersized)
+    return ArrayReport(aperture=d_max, rank=rank, ambiguity=ambiguity, undersized=undersized)
 
 
 def min_frame(mics, fs: float, c: float = SPEED_OF_SOUND) -> int:
@@ -230,10 +240,7 @@ def min_frame(mics, fs: float, c: float = SPEED_OF_SOUND) -> int:
     way; the GCC of an ``N``-sample frame holds lags ``-N/2..N/2``, so ``N`` must be at
     least ``2 ceil(d_max fs / c) + 1`` or the longest delays wrap onto short ones.
     """
-    m = np.asarray(mics, dtype=np.float64)
-    iu = np.triu_indices(m.shape[0], k=1)
-    aperture = float(np.linalg.norm(m[iu[0]] - m[iu[1]], axis=-1).max())
-    return 2 * math.ceil(aperture * float(fs) / c) + 1
+    return 2 * math.ceil(aperture(mics) * float(fs) / c) + 1
 
 
 def check_frame(
@@ -247,10 +254,8 @@ def check_frame(
     """
     need = min_frame(mics, fs, c)
     if frame < need:
-        m = np.asarray(mics, dtype=np.float64)
-        aperture = float(np.linalg.norm(m[:, None] - m[None], axis=-1).max())
         raise ValueError(
-            f"{flag} {frame} is too short for this array: its {aperture:.3g} m aperture"
+            f"{flag} {frame} is too short for this array: its {aperture(mics):.3g} m aperture"
             f" delays sound by up to {(need - 1) // 2} samples at {float(fs):g} Hz either way,"
             f" so a frame needs at least {need} samples; give {flag}"
             f" {max(1 << (need - 1).bit_length(), 16)} or more"
