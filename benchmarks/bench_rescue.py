@@ -8,7 +8,7 @@ Usage::
 
 Every scene is simulated by :mod:`vinejax.rescue.scenes` (pyroomacoustics image-source
 rooms, RT60 0.3 s, 8 x 7 x 3 m, diffuse + one directional noise source; speech is the
-committed espeak-ng calls of ``tests/data/rescue/``), deterministic in its seed, and
+committed espeak-ng calls of ``vinejax/rescue/speech/``), deterministic in its seed, and
 localized with the paper's circle (5 microphones on a 0.33 m ring), 2048-sample frames at
 44.1 kHz, the default grids (near field 3 m x 3 m at 5 cm, far field 1 degree).
 Impairments (the project's, :class:`vinejax.reproduce.Settings`): the localizer assumes

@@ -16,7 +16,7 @@ pytest.importorskip("pyroomacoustics")
 
 C = 343.0
 FS = 44100.0
-DATA = Path(__file__).parent / "data" / "rescue"
+DATA = Path(scenes.SPEECH_DIR)
 
 
 def _gcc_lag(x, y, fs, up=16):

@@ -4,7 +4,7 @@ Test and benchmark data for issue 15 that nobody here tuned: a reverberant room 
 pyroomacoustics (image-source method, RT60 0.3-0.6 s, through :mod:`vinejax.room`),
 diffuse plus directional noise at a stated SNR, and sources that sound like a rescue:
 
-* ``"speech"``: the committed espeak-ng calls of ``tests/data/rescue/`` (see its
+* ``"speech"``: the committed espeak-ng calls of ``vinejax/rescue/speech/`` (see its
   README), concatenated in a seeded order with seeded pauses;
 * ``"knock"``: groups of knocks, each a short click plus two damped resonances
   (impulse trains with a short resonant decay);
@@ -86,8 +86,9 @@ SOURCE_KINDS = ("white", "speech", "knock", "bursts")
 RESCUE_ROOM = (8.0, 7.0, 3.0)
 #: Sample rate of the committed speech clips (Hz).
 SPEECH_FS = 44100
-#: Where the speech clips live (a source checkout; pass ``folder=`` elsewhere).
-SPEECH_DIR = Path(__file__).resolve().parents[2] / "tests" / "data" / "rescue"
+#: Where the speech clips live: package data (``vinejax/rescue/speech/``), so they come with
+#: a plain install.
+SPEECH_DIR = Path(__file__).resolve().parent / "speech"
 #: Smallest distance (m) of a microphone or source to a wall when placing a scene.
 MARGIN = 0.5
 #: Sensible limits for the builders' arguments.

@@ -1,9 +1,9 @@
-"""Regenerate the committed speech clips of tests/data/rescue/ (issue 15's test data).
+"""Regenerate the committed speech clips of vinejax/rescue/speech/ (issue 15's test data).
 
 Nobody tuned these clips: they are what espeak-ng says for fixed phrases, resampled and
 normalised by the fixed recipe below. Run from anywhere::
 
-    python tests/data/rescue/make_speech.py            # rewrite the WAVs next to this file
+    python tests/data/rescue/make_speech.py            # rewrite vinejax/rescue/speech/*.wav
     python tests/data/rescue/make_speech.py --check    # compare with the committed ones
 
 Recipe per clip (see README.md): ``espeak-ng -v VOICE -s SPEED -w raw.wav TEXT`` (22.05 kHz,
@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+#: Where the clips live: inside the package, so a plain install ships them.
+OUT = HERE.parents[2] / "vinejax" / "rescue" / "speech"
 #: Output sample rate (Hz): the paper's 44.1 kHz.
 FS = 44100
 #: espeak-ng's native rate (Hz).
@@ -80,7 +82,9 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="compare with the committed WAVs")
-    ap.add_argument("--out", type=Path, default=HERE, help="output folder (default: here)")
+    ap.add_argument(
+        "--out", type=Path, default=OUT, help="output folder (default: vinejax/rescue/speech)"
+    )
     args = ap.parse_args(argv)
     if shutil.which("espeak-ng") is None:
         print("make_speech: espeak-ng is not installed (apt-get install espeak-ng)")
