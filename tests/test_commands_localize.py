@@ -453,3 +453,98 @@ def test_sidecar_constants_are_the_recorders():
 
     assert localize.SIDECAR_NAME == recorder.SIDECAR_NAME
     assert localize.SIDECAR_FORMAT == recorder.SIDECAR_FORMAT
+
+
+def _edge_floats(rng, n):
+    """float32 values that stress rounding: ties at 4 and 6 decimals, signs, zeros,
+    tiny and huge magnitudes, non-finite values, plus random ones."""
+    ties = np.array([1.03125, -1.03125, 0.00005, -0.00005, 2.5e-5, 0.015625, 1.5, -0.5])
+    special = [0.0, -0.0, np.nan, np.inf, -np.inf, 1e-30, -1e-30, 1e-45, 9.99995e10]
+    special += [1.2e11, -3e38, 3.4e38, 12345.6789, 0.99995, -0.99995, 0.00004999]
+    with np.errstate(invalid="ignore"):  # signalling NaNs among the random bit patterns
+        bits = np.frombuffer(rng.bytes(4 * n), np.float32).astype(np.float64)
+    rand = np.concatenate(
+        [
+            rng.standard_normal(n),
+            rng.uniform(-2, 2, n),
+            rng.uniform(0, 16, n),
+            np.round(rng.uniform(-3, 3, n), 4) + rng.choice([-5e-5, 5e-5, 0.0], n),
+            bits,  # any float32 bit pattern
+            rng.uniform(-2e-4, 2e-4, n),  # exponents in repr at 6 digits
+        ]
+    )
+    return np.concatenate([ties, special, rand]).astype(np.float32)
+
+
+def test_json_numbers_are_json_dumps_of_round():
+    from vinejax.commands.localize import json_numbers
+
+    rng = np.random.default_rng(3)
+    x = _edge_floats(rng, 20_000)
+    for digits in (0, 3, 4, 6):
+        want = [json.dumps(round(float(v), digits)) for v in x]
+        assert json_numbers(x, digits) == want, digits
+    y = rng.standard_normal(500)  # float64: the one-by-one path
+    assert json_numbers(y, 4) == [json.dumps(round(float(v), 4)) for v in y]
+    assert json_numbers(x[:12].reshape(3, 4), 4) == json_numbers(x[:12], 4)  # C order
+
+
+def _fake_result(rng, n, dim, *, far, gaps):
+    est = rng.standard_normal((n, dim)).astype(np.float32)
+    if far:
+        est /= np.linalg.norm(est, axis=1, keepdims=True)
+    if not far:
+        k = min(n, 20)
+        est[:k] = np.resize(_edge_floats(rng, 0), (k, dim))
+    valid = rng.random(n) > 0.2
+    reasons = ["ok" if v else 'the frame holds NaN or inf "samples" \u00b5' for v in valid]
+    gap = rng.integers(0, 3, n) * (rng.random(n) > 0.7) if gaps else None
+    times = np.arange(n) * 2048 / 44100.0 + (1e-7 * rng.random() if gaps else 0.0)
+    power = np.concatenate([_edge_floats(rng, 0), rng.uniform(0, 10, n)])[:n]
+    return pipeline.LocalizationResult(
+        estimates=est,
+        times=times,
+        power=power.astype(np.float32),
+        valid=valid,
+        reasons=reasons,
+        field="far" if far else "near",
+        grid=np.zeros((2, dim), np.float32),
+        gap_samples=gap,
+    )
+
+
+@pytest.mark.parametrize(
+    "dim,far,gaps,scored",
+    [
+        (2, False, False, False),
+        (3, False, True, True),
+        (2, True, True, False),
+        (3, True, False, True),
+    ],
+)
+def test_json_rows_are_the_bytes_of_json_dumps(dim, far, gaps, scored):
+    """--json output byte for byte: the fast rows against json.dumps of each frame's dict."""
+    from vinejax.commands.localize import frame_record, json_rows
+
+    rng = np.random.default_rng(dim + 2 * far + 4 * gaps)
+    n = 3000
+    res = _fake_result(rng, n, dim, far=far, gaps=gaps)
+    scores = detected = None
+    if scored:
+        scores = rng.standard_normal(n).astype(np.float32)
+        scores[:5] = [np.nan, np.inf, -np.inf, 0.00005, -0.0]
+        detected = rng.random(n) > 0.5
+    want = [json.dumps(frame_record(res, i, far, dim, scores, detected)) + "\n" for i in range(n)]
+    assert json_rows(res, far, dim, scores, detected) == want
+
+
+def test_json_output_is_written_in_blocks(monkeypatch, capsys):
+    from vinejax.commands import localize
+
+    res = _fake_result(np.random.default_rng(9), 10, 2, far=False, gaps=False)
+    monkeypatch.setattr(localize, "JSON_WRITE_ROWS", 3)  # 4 writes, the last one partial
+    args = build_parser("localize").parse_args(["localize", "x.wav", "--json"])
+    localize.print_frames(res, args, 2)
+    out = capsys.readouterr().out
+    assert out == "".join(localize.json_rows(res, False, 2))
+    assert len(out.splitlines()) == 10

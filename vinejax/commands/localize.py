@@ -536,42 +536,24 @@ def announce(plan: GridPlan, args, n_mics: int, n_frames: int) -> None:
 def print_frames(res, args, dim: int, scores=None, detected=None) -> None:
     """Per-frame rows (table or JSON); with ``scores``/``detected`` ``(L,)`` (the
     ``--false-alarm`` detector's), each row gains ``"score"`` and ``"detected"``."""
-    from vinejax import grids
-
     out = sys.stdout
     far = args.field == "far"
     scored = scores is not None
-    if not args.json:
-        cols = (
-            "azimuth_deg" + (" elevation_deg" if dim == 3 else "")
-            if far
-            else ("x_m      y_m" + ("      z_m" if dim == 3 else ""))
-        )
-        extra = f" {'score':>7} {'det':>3}" if scored else ""
-        print(f"{'frame':>6} {'t_s':>8} {'power':>7}{extra}  {cols}", file=out)
-    gap = res.gap_samples
+    if args.json:  # the bytes of json.dumps(frame_record(...)) per row, ~10x faster
+        lines = json_rows(res, far, dim, scores, detected)
+        for a in range(0, len(lines), JSON_WRITE_ROWS):
+            out.write("".join(lines[a : a + JSON_WRITE_ROWS]))
+        return
+    cols = (
+        "azimuth_deg" + (" elevation_deg" if dim == 3 else "")
+        if far
+        else ("x_m      y_m" + ("      z_m" if dim == 3 else ""))
+    )
+    extra = f" {'score':>7} {'det':>3}" if scored else ""
+    print(f"{'frame':>6} {'t_s':>8} {'power':>7}{extra}  {cols}", file=out)
     for i in range(len(res.times)):
-        est = res.estimates[i]
-        rec = {"frame": i, "t": round(float(res.times[i]), 6)}
-        if gap is not None and gap[i]:
-            rec["gap_samples"] = int(gap[i])
-        if not res.valid[i]:
-            rec.update(valid=False, reason=res.reasons[i])
-        else:
-            rec.update(valid=True, power=round(float(res.power[i]), 4))
-            if far:
-                rec["azimuth_deg"] = round(math.degrees(float(grids.azimuth_of(est))), 3)
-                if dim == 3:
-                    rec["elevation_deg"] = round(math.degrees(float(grids.elevation_of(est))), 3)
-            else:
-                rec["position"] = [round(float(v), 4) for v in est]
-        if scored:  # an invalid frame has no score and is never detected
-            ok = bool(res.valid[i]) and math.isfinite(float(scores[i]))
-            rec.update(score=round(float(scores[i]), 4) if ok else None)
-            rec.update(detected=ok and bool(detected[i]))
-        if args.json:
-            print(json.dumps(rec), file=out)
-        elif not rec["valid"]:
+        rec = frame_record(res, i, far, dim, scores, detected)
+        if not rec["valid"]:
             print(f"{i:6d} {rec['t']:8.3f}  not localized: {rec['reason']}", file=out)
         else:
             vals = (
@@ -588,3 +570,142 @@ def print_frames(res, args, dim: int, scores=None, detected=None) -> None:
                 + " ".join(f"{v:8.3f}" for v in vals),
                 file=out,
             )
+
+
+def frame_record(res, i: int, far: bool, dim: int, scores=None, detected=None) -> dict:
+    """Frame ``i``'s row as a dict (the table's values; ``--json`` prints
+    ``json.dumps`` of it, built faster by :func:`json_rows`)."""
+    from vinejax import grids
+
+    est = res.estimates[i]
+    gap = res.gap_samples
+    rec = {"frame": i, "t": round(float(res.times[i]), 6)}
+    if gap is not None and gap[i]:
+        rec["gap_samples"] = int(gap[i])
+    if not res.valid[i]:
+        rec.update(valid=False, reason=res.reasons[i])
+    else:
+        rec.update(valid=True, power=round(float(res.power[i]), 4))
+        if far:
+            rec["azimuth_deg"] = round(math.degrees(float(grids.azimuth_of(est))), 3)
+            if dim == 3:
+                rec["elevation_deg"] = round(math.degrees(float(grids.elevation_of(est))), 3)
+        else:
+            rec["position"] = [round(float(v), 4) for v in est]
+    if scores is not None:  # an invalid frame has no score and is never detected
+        ok = bool(res.valid[i]) and math.isfinite(float(scores[i]))
+        rec.update(score=round(float(scores[i]), 4) if ok else None)
+        rec.update(detected=ok and bool(detected[i]))
+    return rec
+
+
+#: rows of --json output written to stdout at once
+JSON_WRITE_ROWS = 4096
+
+
+def _json_float(v: float) -> str:
+    """``json.dumps(v)`` of a Python float (``NaN``, ``Infinity``, ``-Infinity`` as json)."""
+    return repr(v) if math.isfinite(v) else json.dumps(v)
+
+
+#: fraction digits of a value rounded to 4 decimals, trailing zeros stripped, by
+#: ``N % 10**4``: ``_FRAC4[1200] == "12"``, ``_FRAC4[0] == "0"`` (filled on first use)
+_FRAC: dict[int, list[str]] = {}
+
+
+def json_numbers(values, digits: int) -> list[str]:
+    """``json.dumps(round(float(v), digits))`` for each value of ``values`` (any shape,
+    flattened in C order), as strings.
+
+    float32 values take an exact shortcut: ``float64(v) * 10**digits`` is exact (a 24-bit
+    mantissa times ``5**digits``, at most 38 bits for ``digits <= 6``), so its round half
+    to even is the integer ``N`` that Python's correctly rounded ``round`` picks, and the
+    shortest repr of ``N / 10**digits`` (the float ``round`` returns) is that decimal
+    itself from 1e-4 to 1e11 (another decimal of at most ``digits`` places is
+    10**-digits away, more than its spacing; repr writes an exponent below 1e-4).
+    Other dtypes, non-finite values and those outside that range go through ``round``
+    and ``repr`` one by one."""
+    import numpy as np
+
+    a = np.asarray(values)
+    flat = a.reshape(-1)
+    if a.dtype != np.float32 or not 0 <= digits <= 6:
+        return [_json_float(round(float(v), digits)) for v in flat.tolist()]
+    x = flat.astype(np.float64)
+    scale = 10**digits
+    n = np.rint(x * scale)  # exact product, half to even: Python's round
+    odd = ~(np.abs(x) < 1e11)  # also NaN / inf
+    if digits > 4:  # below 1e-4 repr writes an exponent (5e-05)
+        odd |= (n != 0) & (np.abs(n) < 10 ** (digits - 4))
+    q, r = np.divmod(np.abs(np.where(odd, 0.0, n)).astype(np.int64), scale)
+    frac = _FRAC.get(digits)
+    if frac is None:
+        frac = _FRAC[digits] = [
+            (f"{k:0{digits}d}".rstrip("0") or "0") if digits else "0" for k in range(scale)
+        ]
+    sign = np.signbit(x).tolist()
+    out = [
+        f"{'-' if s else ''}{qi}.{frac[ri]}"
+        for s, qi, ri in zip(sign, q.tolist(), r.tolist(), strict=True)
+    ]
+    for i in np.flatnonzero(odd).tolist():
+        out[i] = _json_float(round(float(x[i]), digits))
+    return out
+
+
+def json_rows(res, far: bool, dim: int, scores=None, detected=None) -> list[str]:
+    """The ``--json`` rows of :func:`print_frames`: ``json.dumps(frame_record(res, i, ...))
+    + "\\n"`` for every frame ``i``, the same bytes, built from strings
+    (:func:`json_numbers`) instead of a dict and a ``json.dumps`` per frame (~20 us a
+    row, a quarter second of a 10 minute recording).
+
+    Keys in the order of the table's rows: ``frame``, ``t``, ``gap_samples`` (frames
+    spanning a gap), ``valid`` and ``reason`` or ``power`` and ``position`` (near field)
+    / ``azimuth_deg`` (and ``elevation_deg`` in 3D, far field), ``score`` and
+    ``detected`` (with ``scores``).
+    """
+    import numpy as np
+
+    from vinejax import grids
+
+    n = len(res.times)
+    times = [_json_float(round(t, 6)) for t in np.asarray(res.times, np.float64).tolist()]
+    valid = np.asarray(res.valid).astype(bool).tolist()
+    power = json_numbers(res.power, 4)
+    gap = None if res.gap_samples is None else np.asarray(res.gap_samples).tolist()
+    head = [f'{{"frame": {i}, "t": {times[i]}' for i in range(n)]
+    if far:
+        body = []
+        for i in range(n):
+            if not valid[i]:
+                body.append(None)
+                continue
+            est = res.estimates[i]
+            az = round(math.degrees(float(grids.azimuth_of(est))), 3)
+            part = f', "azimuth_deg": {_json_float(az)}'
+            if dim == 3:
+                el = round(math.degrees(float(grids.elevation_of(est))), 3)
+                part += f', "elevation_deg": {_json_float(el)}'
+            body.append(part)
+    else:
+        d = np.shape(res.estimates)[-1] if n else dim
+        pos = json_numbers(res.estimates, 4)
+        body = [f', "position": [{", ".join(pos[i * d : (i + 1) * d])}]' for i in range(n)]
+    if scores is not None:
+        sc = np.asarray(scores, np.float64).tolist()
+        det = np.asarray(detected).astype(bool).tolist()
+    rows = []
+    for i in range(n):
+        row = head[i]
+        if gap is not None and gap[i]:
+            row += f', "gap_samples": {int(gap[i])}'
+        if valid[i]:
+            row += f', "valid": true, "power": {power[i]}{body[i]}'
+        else:
+            row += f', "valid": false, "reason": {json.dumps(res.reasons[i])}'
+        if scores is not None:  # an invalid frame has no score and is never detected
+            ok = valid[i] and math.isfinite(sc[i])
+            score = _json_float(round(sc[i], 4)) if ok else "null"
+            row += f', "score": {score}, "detected": {"true" if ok and det[i] else "false"}'
+        rows.append(row + "}\n")
+    return rows
