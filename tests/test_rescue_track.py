@@ -400,3 +400,189 @@ def test_moving_source_track_error_and_switches():
     assert per_frame > 5.0  # the frames do have outliers at this SNR
     assert np.mean(err) <= 0.7 * per_frame, (np.mean(err), per_frame)
     assert switches <= 1
+
+
+# ----------------------------------------------------------------------------
+# the smoother, coasting through pauses, deaths, two sources (issue 15, T3)
+# ----------------------------------------------------------------------------
+
+
+def _numpy_kalman_moments(times, z, q, r, s0):
+    """The textbook filter of _numpy_kalman, keeping the predicted and filtered moments."""
+    d = z.shape[1]
+    x = np.concatenate([z[0], np.zeros(d)])
+    p = np.diag([r**2] * d + [s0**2] * d)
+    xf, pf, xp, pp, fs = [x.copy()], [p.copy()], [x.copy()], [p.copy()], [np.eye(2 * d)]
+    h = np.hstack([np.eye(d), np.zeros((d, d))])
+    for k in range(1, len(times)):
+        dt = times[k] - times[k - 1]
+        f = np.eye(2 * d)
+        f[:d, d:] = dt * np.eye(d)
+        qm = np.block([[q * dt**3 / 3 * np.eye(d), q * dt**2 / 2 * np.eye(d)],
+                       [q * dt**2 / 2 * np.eye(d), q * dt * np.eye(d)]])  # fmt: skip
+        x, p = f @ x, f @ p @ f.T + qm
+        xp.append(x.copy()), pp.append(p.copy()), fs.append(f)
+        if np.all(np.isfinite(z[k])):  # NaN row: no detection, the filter coasts
+            kg = p @ h.T @ np.linalg.inv(h @ p @ h.T + r**2 * np.eye(d))
+            x, p = x + kg @ (z[k] - h @ x), (np.eye(2 * d) - kg @ h) @ p
+        xf.append(x.copy()), pf.append(p.copy())
+    return xf, pf, xp, pp, fs
+
+
+def _numpy_rts(xf, pf, xp, pp, fs, wrap=False):
+    """Textbook Rauch-Tung-Striebel backward pass (numpy, no tracker code)."""
+    xs, ps = [None] * len(xf), [None] * len(xf)
+    xs[-1], ps[-1] = xf[-1], pf[-1]
+    for k in range(len(xf) - 2, -1, -1):
+        g = pf[k] @ fs[k + 1].T @ np.linalg.inv(pp[k + 1])
+        xs[k] = xf[k] + g @ (xs[k + 1] - xp[k + 1])
+        ps[k] = pf[k] + g @ (ps[k + 1] - pp[k + 1]) @ g.T
+    return xs, ps
+
+
+def test_smoother_matches_numpy_rts_near_field_with_gaps():
+    rng = np.random.default_rng(11)
+    times = np.cumsum(rng.uniform(0.02, 0.08, 80))
+    truth = np.array([0.3, -0.2]) + np.outer(times, [0.6, -0.3])
+    z = truth + rng.normal(0, 0.05, truth.shape)
+    z[[20, 21, 22, 50, 60, 79]] = np.nan  # coasting steps, the last one included
+    q, r, s0 = 0.2, 0.05, 1.5
+    tr = Tracker("near", birth_n=1, process_noise=q, measurement_noise=r, initial_speed=s0,
+                 gate=1 - 1e-9, keep_history=True)  # fmt: skip
+    for k, t in enumerate(times):
+        tr.update(t, None if np.isnan(z[k, 0]) else z[k : k + 1])
+    xs, ps = _numpy_rts(*_numpy_kalman_moments(times, z, q, r, s0))
+    path = tr.smoothed(1)
+    np.testing.assert_allclose(path.times, times)
+    np.testing.assert_allclose(path.positions, np.stack(xs)[:, :2], atol=1e-10)
+    np.testing.assert_allclose(path.velocities, np.stack(xs)[:, 2:], atol=1e-9)
+    np.testing.assert_allclose(path.position_covariances, np.stack(ps)[:, :2, :2], atol=1e-12)
+    # the smoother uses the later detections too: closer to the truth than the filter
+    _, filtered = tr.history(1)
+    ok = ~np.isnan(z[:, 0])
+    err_f = np.linalg.norm(filtered - truth, axis=1)[ok].mean()
+    err_s = np.linalg.norm(path.positions - truth, axis=1)[ok].mean()
+    assert err_s < 0.8 * err_f
+    with pytest.raises(ValueError, match="keep_history"):
+        Tracker("near").smoothed(1)
+    with pytest.raises(ValueError, match="no confirmed track"):
+        tr.smoothed(5)
+
+
+def test_smoother_on_the_circle_and_the_sphere_matches_unwrapped_rts():
+    """Across +-180 degrees the circle's smoother is the unwrapped RTS; on the equator the
+    sphere's tangent-plane smoother is the circle's."""
+    rng = np.random.default_rng(12)
+    times = np.arange(120) * 0.05
+    az = 2.8 + 0.9 * times + rng.normal(0, 0.02, times.shape)  # crosses +180 degrees
+    q, r, s0 = 0.3, 0.02, 1.0
+    kw = dict(birth_n=1, process_noise=q, measurement_noise=r, initial_speed=s0,
+              gate=1 - 1e-9, keep_history=True)  # fmt: skip
+    circle, sphere = Tracker("far", **kw), Tracker("far", **kw)
+    for k, t in enumerate(times):
+        u = np.array([np.cos(az[k]), np.sin(az[k])])
+        circle.update(t, u[None])
+        sphere.update(t, np.append(u, 0.0)[None])
+    xs, ps = _numpy_rts(*_numpy_kalman_moments(times, az[:, None], q, r, s0))
+    c, s = circle.smoothed(1), sphere.smoothed(1)
+    got = np.unwrap(np.arctan2(c.positions[:, 1], c.positions[:, 0]))
+    want = np.stack(xs)[:, 0]
+    np.testing.assert_allclose(got - 2 * np.pi * np.round((got[0] - want[0]) / (2 * np.pi)),
+                               want, atol=1e-9)  # fmt: skip
+    tangent = np.stack([-c.positions[:, 1], c.positions[:, 0]], 1)
+    np.testing.assert_allclose(np.sum(c.velocities * tangent, 1), np.stack(xs)[:, 1], atol=1e-8)
+    np.testing.assert_allclose(np.einsum("ki,kij,kj->k", tangent, c.position_covariances,
+                                         tangent), np.stack(ps)[:, 0, 0], atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(s.positions[:, :2], c.positions, atol=1e-8)
+    np.testing.assert_allclose(s.positions[:, 2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(s.velocities[:, :2], c.velocities, atol=1e-7)
+
+
+def _talker(times, az0, rate, talk, rng, sd=0.035):
+    """Unit-vector detections of a source at azimuth az0 + rate t (rad, rad/s; noise sd
+    rad, 2 degrees), present where ``talk``."""
+    a = az0 + rate * times + rng.normal(0, sd, times.shape)
+    z = np.stack([np.cos(a), np.sin(a)], 1)
+    return [z[k : k + 1] if talk[k] else None for k in range(len(times))]
+
+
+def _speech_gaps(times, rng, pauses=(0.3, 2.2)):
+    """Talk spurts of 0.4-1.2 s separated by silences drawn from ``pauses`` (s)."""
+    talk = np.zeros(times.shape, bool)
+    t = 0.0
+    while t < times[-1]:
+        n = rng.uniform(0.4, 1.2)
+        talk[(times >= t) & (times < t + n)] = True
+        t += n + rng.uniform(*pauses)
+    return talk
+
+
+def test_coasting_through_speech_pauses_keeps_the_id_and_a_stopped_source_dies():
+    """A talker walking around the array at 0.5 rad/s with pauses up to 2.2 s (the longest
+    gap between detected frames of bench_rescue's 60 s speech scene): one track id with
+    the far-field defaults; the former defaults (death by a 20-degree sigma, 2 s) lose it
+    in the pauses and give it new ids. When the talker stops for good, the track dies
+    within death_s (3 s) of silence: at 2.9 s, when its sigma passes max_sigma (60 deg)."""
+    times = np.arange(int(40 / 0.046)) * 0.046
+    ids_new, ids_old = set(), set()
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        dets = _talker(times, 0.5, 0.5, _speech_gaps(times, rng), rng)
+        new, old = Tracker("far"), Tracker("far", max_sigma=np.radians(20), death_s=2.0,
+                                            gate_sigma=np.inf)  # fmt: skip
+        for t, z in zip(times, dets, strict=True):
+            for tr, ids in ((new, ids_new), (old, ids_old)):
+                tr.update(t, z)
+                ids.update({(seed, i) for i in tr.last_ids if i > 0})
+    assert len(ids_new) == 3  # one id per scene
+    assert len(ids_old) > 6
+    tr = Tracker("far")
+    rng = np.random.default_rng(9)
+    for t, z in zip(times[:100], _talker(times[:100], 0.5, 0.5, np.ones(100, bool), rng),
+                    strict=True):  # fmt: skip
+        tr.update(t, z)
+    last = times[99]
+    assert [x.id for x in tr.update(last + 2.4, None)] == [1]  # coasting past 2.2 s
+    assert tr.update(last + 3.0, None) == []  # dead (sigma > max_sigma at 2.9 s)
+
+
+def test_two_intermittent_sources_keep_two_tracks():
+    """Two static talkers 60 degrees apart who speak in turn (one detection per frame, as a
+    per-frame SRP peak gives), the second starting while the first one's track coasts
+    through a pause: two tracks, each fed only by its own talker. Without the gate cap
+    (gate_sigma=inf) the coasting track's widening gate takes the new talker's
+    detections."""
+    times = np.arange(int(30 / 0.046)) * 0.046
+    for gate_sigma, want in ((None, True), (np.inf, False)):
+        clean = []
+        for seed in range(3):
+            rng = np.random.default_rng(seed)
+            # A talks, pauses; B starts while A's track coasts (1.4 s); then 1 s each in turn
+            turn = np.select([times < 3.0, times < 4.4], [0, 2], 1 - ((times - 4.4) // 1.0) % 2)
+            a = _talker(times, 0.2, 0.0, turn == 0, rng)
+            b = _talker(times, 0.2 + np.pi / 3, 0.0, turn == 1, rng)
+            tr = Tracker("far", gate_sigma=gate_sigma)
+            took = {}  # track id -> which talker's detections it took
+            for t, za, zb in zip(times, a, b, strict=True):
+                z = za if za is not None else zb
+                tr.update(t, z)
+                if z is not None and tr.last_ids[0] > 0:
+                    took.setdefault(int(tr.last_ids[0]), set()).add(za is not None)
+            clean.append(len(took) == 2 and all(len(v) == 1 for v in took.values()))
+        assert all(clean) if want else not all(clean), (gate_sigma, clean)
+
+
+def test_bad_times_and_positions_in_far_field():
+    tr = Tracker("far")
+    with pytest.raises(ValueError, match="t must be >= 0"):
+        tr.update(-0.5, None)
+    with pytest.raises(ValueError, match="unit direction vectors"):
+        tr.update(0.0, [[2.0, 1.0, 0.5]])  # a 3-D position given to a far-field tracker
+    with pytest.raises(ValueError, match="gate_sigma"):
+        Tracker("far", gate_sigma=-1.0)
+    tr.update(1.0, [[1.0, 0.0]])
+    with pytest.raises(ValueError, match="back in time"):
+        tr.update(0.9, None)
+    with pytest.raises(ValueError, match="finite"):
+        tr.update(1.1, [[np.nan, 1.0]])
+    assert tr.tracks(include_tentative=True)[0].hits == 1  # the bad calls changed nothing

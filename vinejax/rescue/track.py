@@ -28,9 +28,14 @@ confirmed track's detection).
 Birth and death: a detection that no track takes and that lies outside every confirmed
 track's gate starts a tentative track; it is confirmed (gets an id, ``active``) after
 ``birth_n`` hits, and dropped when silent for more than ``tentative_s``. A confirmed track
-coasts (prediction only) through silence and dies when silent for more than ``death_s``,
-or earlier when its position standard deviation passes ``max_sigma`` (a coasting track's
-widening gate would otherwise catch stray detections and keep it alive forever).
+coasts (prediction only) through silence (a talker's pauses) and dies when silent for
+more than ``death_s``, or earlier when its position standard deviation passes
+``max_sigma``. While it coasts its gate grows with the predicted covariance, capped at
+``gate_sigma`` (far field), so it takes its source back, with the same id, after a pause
+without catching detections far away.
+
+Offline, :meth:`Tracker.smoothed` runs the Rauch-Tung-Striebel smoother over a track's
+whole history (``keep_history=True``): every state then uses the detections after it too.
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
 
@@ -45,7 +50,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Track", "Tracker", "assign", "chi2_quantile", "wrap_angle"]
+__all__ = ["Track", "TrackPath", "Tracker", "assign", "chi2_quantile", "wrap_angle"]
 
 #: default process-noise spectral density (white acceleration): near m^2/s^3, far rad^2/s^3.
 #: Far: a walker at 1 m/s, 2 m away, whose angular rate may change by ~0.3 rad/s per
@@ -54,8 +59,19 @@ __all__ = ["Track", "Tracker", "assign", "chi2_quantile", "wrap_angle"]
 DEFAULT_PROCESS_NOISE = {"near": 1.0, "far": 0.1}
 #: default measurement standard deviation when a detection has no covariance: m / rad
 DEFAULT_MEASUREMENT_NOISE = {"near": 0.15, "far": math.radians(5.0)}
-#: default position standard deviation at which a track dies: m / rad
-DEFAULT_MAX_SIGMA = {"near": 0.5, "far": math.radians(20.0)}
+#: default position standard deviation at which a track dies: m / rad. Far: 60 degrees
+#: (the 99 % interval is then half the circle: the direction is lost); with the former
+#: 20 degrees a talker's track died within 1.2 s of silence and was reborn: 5 switches in
+#: the 60 s speech scene of benchmarks/bench_rescue.py (30 degrees: 3; 45 or more: 0).
+DEFAULT_MAX_SIGMA = {"near": 0.5, "far": math.radians(60.0)}
+#: default cap on the prediction's standard deviation inside the association gate: m / rad
+#: (None: the gate grows with the covariance until the track dies). Far: 20 degrees, the
+#: widest gate the former defaults ever used, so a track coasting through a pause does not
+#: take another source's detections 60 degrees away (tests/test_rescue_track.py).
+DEFAULT_GATE_SIGMA = {"near": None, "far": math.radians(20.0)}
+#: default silence (s) after which a confirmed track dies. Far: 3 s, longer than the
+#: longest gap between detected frames (2.2 s) of the 60 s speech scene of bench_rescue.
+DEFAULT_DEATH_S = {"near": 2.0, "far": 3.0}
 #: default standard deviation of a new track's velocity: m/s / rad/s
 DEFAULT_INITIAL_SPEED = {"near": 1.0, "far": 1.0}
 
@@ -256,12 +272,43 @@ def _move_on_sphere(u, e1, e2, step):
     return u2, e1, e2
 
 
+class _Step(NamedTuple):
+    """One update of a track, kept with ``keep_history`` (the smoother's input)."""
+
+    t: float
+    position: np.ndarray
+    x: np.ndarray  # filtered state (after this update's correction, if any)
+    p: np.ndarray
+    frame: tuple | None  # sphere: (u, e1, e2) of the filtered state; else None
+    x_pred: np.ndarray  # state predicted to t from the previous step (before correction)
+    p_pred: np.ndarray
+    frame_pred: tuple | None
+
+
+class TrackPath(NamedTuple):
+    """A track's states over time (:meth:`Tracker.smoothed`).
+
+    Attributes:
+        times: (L,) update times (s), from the track's first detection.
+        positions: (L, D) positions (m, or unit directions in far field).
+        velocities: (L, D) velocities (m/s, or rad/s tangent to the circle / sphere).
+        position_covariances: (L, D, D) covariances of ``positions`` (m^2; far field
+            rad^2 in the tangent plane, embedded in D dimensions), as
+            :attr:`Track.position_covariance`.
+    """
+
+    times: np.ndarray
+    positions: np.ndarray
+    velocities: np.ndarray
+    position_covariances: np.ndarray
+
+
 class _State:
     """One track's filter (mutable; the public view is :class:`Track`)."""
 
     __slots__ = (
         "x", "p", "t", "u", "e1", "e2", "born", "last_seen", "hits", "id", "score", "hist",
-        "rate", "rate_t",
+        "rate", "rate_t", "pred",
     )  # fmt: skip
 
     def __init__(self, x, p, t, score, u=None, e1=None, e2=None):
@@ -271,7 +318,8 @@ class _State:
         self.hits = 1
         self.id = -1  # given at confirmation
         self.score = score
-        self.hist: list | None = None  # [(t, position), ...] with keep_history
+        self.hist: list | None = None  # [_Step, ...] with keep_history
+        self.pred = None  # (x, p, frame) predicted to the last update time (keep_history)
         self.rate, self.rate_t = 1.0, t  # detections, decayed with time constant primary_s
 
 
@@ -330,11 +378,17 @@ class Tracker:
         gate: chi-square gate probability in (0, 1): a detection is a candidate for a
             track when its Mahalanobis distance is inside this quantile (default 0.99).
         birth_n: hits after which a tentative track is confirmed (default 3).
-        death_s: a confirmed track silent for longer than this dies (s, default 2).
+        death_s: a confirmed track silent for longer than this dies (s; default 2 near,
+            3 far: longer than a talker's pauses, see :data:`DEFAULT_DEATH_S`).
         max_sigma: a track whose position standard deviation (the square root of the
             largest eigenvalue of its position covariance) grows past this dies, whatever
-            ``death_s`` says (m near, rad far; default 0.5 m, 20 degrees): a track that
-            coasts with a wide gate would otherwise catch stray detections and never die.
+            ``death_s`` says (m near, rad far; default 0.5 m, 60 degrees).
+        gate_sigma: cap on the prediction's position standard deviation inside the
+            association gate and cost (m near, rad far; default none near, 20 degrees
+            far; ``math.inf``: no cap): a coasting track's gate grows with its covariance
+            up to this and no further, so it can take its source back after a pause
+            without catching detections far away (another source, clutter). The Kalman
+            update itself always uses the full covariance.
         tentative_s: a tentative track silent for longer than this is dropped
             (s, default 0.5).
         process_noise: white-acceleration spectral density q (near m^2/s^3, far
@@ -360,7 +414,7 @@ class Tracker:
         dim: int | None = None,
         gate: float = 0.99,
         birth_n: int = 3,
-        death_s: float = 2.0,
+        death_s: float | None = None,
         max_sigma: float | None = None,
         tentative_s: float = 0.5,
         process_noise: float | None = None,
@@ -370,6 +424,7 @@ class Tracker:
         max_distance: float | None = None,
         keep_history: bool = False,
         primary_s: float = 1.0,
+        gate_sigma: float | None = None,
     ) -> None:
         if field not in ("near", "far"):
             raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -392,7 +447,9 @@ class Tracker:
         self.dim = dim
         self.gate = g
         self.birth_n = int(birth_n)
-        self.death_s = _positive("death_s", death_s, "s")
+        self.death_s = _positive(
+            "death_s", DEFAULT_DEATH_S[field] if death_s is None else death_s, "s"
+        )
         self.max_sigma = _positive(
             "max_sigma", DEFAULT_MAX_SIGMA[field] if max_sigma is None else max_sigma, unit
         )
@@ -417,6 +474,11 @@ class Tracker:
         self.max_distance = (
             None if max_distance is None else _positive("max_distance", max_distance, unit)
         )
+        if gate_sigma is None:
+            gate_sigma = DEFAULT_GATE_SIGMA[field]
+        if gate_sigma is not None and gate_sigma == math.inf:
+            gate_sigma = None
+        self.gate_sigma = None if gate_sigma is None else _positive("gate_sigma", gate_sigma, unit)
         self._states: list[_State] = []
         self._next_id = 1
         self.t: float | None = None
@@ -453,9 +515,7 @@ class Tracker:
                     f"detections must be (K, D) with D 2 or 3, got shape {np.shape(detections)}"
                 )
         k = z.shape[0]
-        if k and self.dim is None:
-            self.dim = int(z.shape[1])
-        if k and z.shape[1] != self.dim:
+        if k and self.dim is not None and z.shape[1] != self.dim:
             raise ValueError(f"detections must be (K, {self.dim}) like before, got {z.shape}")
         if not np.all(np.isfinite(z)):
             raise ValueError("detections must be finite (drop invalid frames before tracking)")
@@ -489,6 +549,8 @@ class Tracker:
             sc = np.asarray(scores, dtype=np.float64).reshape(-1)
             if sc.shape != (k,):
                 raise ValueError(f"scores must be (K,) = ({k},), got shape {np.shape(scores)}")
+        if k and self.dim is None:  # only once the input passed every check
+            self.dim = int(z.shape[1])
         return z, cov, sc
 
     # -- per-space filter pieces ---------------------------------------------------------
@@ -649,6 +711,8 @@ class Tracker:
             raise ValueError(f"t must be a time in seconds, got {t!r}") from None
         if not math.isfinite(t):
             raise ValueError(f"t must be finite (s), got {t!r}")
+        if t < 0:
+            raise ValueError(f"t must be >= 0 s (time since the stream's start), got {t!r}")
         if self.t is not None and t < self.t:
             raise ValueError(f"t must not go back in time: {t} s after {self.t} s")
         z, cov, sc = self._check(detections, covariances, scores)
@@ -663,6 +727,9 @@ class Tracker:
             elif s.id > 0 and s.hist is not None:
                 self._dead_history[s.id] = s.hist
         self._states = alive
+        if self.keep_history:  # the predicted moments, for the smoother
+            for s in alive:
+                s.pred = (s.x.copy(), s.p.copy(), self._frame(s))
         k = z.shape[0]
         ids = np.full(k, -1, dtype=np.int64)
         if k:
@@ -707,7 +774,10 @@ class Tracker:
             for st in self._states:
                 if st.hist is None:
                     st.hist = []
-                st.hist.append((t, self._position(st)))
+                frame = self._frame(st)
+                pred = st.pred if st.pred is not None else (st.x.copy(), st.p.copy(), frame)
+                st.hist.append(_Step(t, self._position(st), st.x.copy(), st.p.copy(), frame, *pred))
+                st.pred = None
         return sorted(self.tracks(), key=lambda tr: tr.id)
 
     def primary(self) -> Track | None:
@@ -734,14 +804,102 @@ class Tracker:
         ``vinejax.rescue.listen.delay_and_sum(x, mics, fs, tracker.history(i), ...)``
         listens along the track.
         """
+        hist = self._hist(track_id, "history")
+        return np.array([h.t for h in hist]), np.stack([h.position for h in hist])
+
+    def smoothed(self, track_id: int) -> TrackPath:
+        """A confirmed track's path smoothed over all its updates (Rauch-Tung-Striebel).
+
+        The fixed-interval smoother of the track's constant-velocity filter: each state
+        uses every detection the track took, before and after it (offline only: a live
+        stream can only filter). Run backwards over the kept filtered and predicted
+        moments, ``G_k = P_k F_k^T P_{k+1|k}^-1``, ``x^s_k = x_k + G_k (x^s_{k+1} -
+        x_{k+1|k})``, ``P^s_k = P_k + G_k (P^s_{k+1} - P_{k+1|k}) G_k^T``; on the circle
+        the azimuth difference is wrapped, on the sphere the differences are taken in the
+        predicted state's tangent basis (logarithmic map) and added back with the
+        filtered state's (exponential map), as the filter does.
+
+        Needs ``keep_history=True``. The last state is the filter's; states after the
+        track's last detection (coasting to its death) are predictions smoothed back.
+
+        Returns:
+            :class:`TrackPath` at the times of :meth:`history`.
+        """
+        hist = self._hist(track_id, "smoothed")
+        md = self._mdim()
+        n = len(hist)
+        xs, ps, frs = [None] * n, [None] * n, [None] * n
+        xs[-1], ps[-1], frs[-1] = hist[-1].x, hist[-1].p, hist[-1].frame
+        eye = np.eye(2 * md)
+        for k in range(n - 2, -1, -1):
+            h, nxt = hist[k], hist[k + 1]
+            dt = nxt.t - h.t
+            f = _cv_matrices(dt, md, self.process_noise)[0] if dt > 0 else eye
+            g = np.linalg.solve(nxt.p_pred, f @ h.p).T  # P_k F^T P_pred^-1 (symmetric P)
+            delta = self._state_diff(xs[k + 1], frs[k + 1], nxt.x_pred, nxt.frame_pred)
+            xs[k], frs[k] = self._state_add(h.x, h.frame, g @ delta)
+            pk = h.p + g @ (ps[k + 1] - nxt.p_pred) @ g.T
+            ps[k] = 0.5 * (pk + pk.T)
+        pos, vel, pcov = [], [], []
+        for x, p, fr in zip(xs, ps, frs, strict=True):
+            a, b, c = self._moments(x, p, fr)
+            pos.append(a)
+            vel.append(b)
+            pcov.append(c)
+        return TrackPath(
+            np.array([h.t for h in hist]), np.stack(pos), np.stack(vel), np.stack(pcov)
+        )
+
+    def _hist(self, track_id: int, what: str) -> list:
         if not self.keep_history:
-            raise ValueError("history needs Tracker(..., keep_history=True)")
+            raise ValueError(f"{what} needs Tracker(..., keep_history=True)")
         hist = self._dead_history.get(track_id)
         if hist is None:
             hist = next((s.hist for s in self._states if s.id == track_id), None)
         if not hist:
             raise ValueError(f"no confirmed track with id {track_id!r}")
-        return np.array([h[0] for h in hist]), np.stack([h[1] for h in hist])
+        return hist
+
+    def _frame(self, st: _State) -> tuple | None:
+        return (st.u.copy(), st.e1.copy(), st.e2.copy()) if self.space == "sphere" else None
+
+    def _state_diff(self, x, frame, x_ref, frame_ref) -> np.ndarray:
+        """``x - x_ref`` in the reference state's coordinates (tangent basis on the sphere)."""
+        if self.space == "cartesian":
+            return x - x_ref
+        if self.space == "circle":
+            return np.array([wrap_angle(float(x[0] - x_ref[0])), x[1] - x_ref[1]])
+        u, e1, e2 = frame
+        ur, r1, r2 = frame_ref
+        c = float(np.clip(np.dot(u, ur), -1.0, 1.0))
+        r = u - c * ur
+        nr = float(np.linalg.norm(r))
+        y = np.zeros(3) if nr < 1e-15 else math.acos(c) * r / nr
+        w = x[2] * e1 + x[3] * e2  # velocity at u, in the reference basis transported to u
+        _, t1, t2 = _move_on_sphere(ur, r1, r2, y)
+        return np.array([y @ r1, y @ r2, w @ t1 - x_ref[2], w @ t2 - x_ref[3]])
+
+    def _state_add(self, x, frame, dx) -> tuple[np.ndarray, tuple | None]:
+        if self.space == "cartesian":
+            return x + dx, None
+        if self.space == "circle":
+            return np.array([wrap_angle(float(x[0] + dx[0])), x[1] + dx[1]]), None
+        u, e1, e2 = frame
+        u, e1, e2 = _move_on_sphere(u, e1, e2, dx[0] * e1 + dx[1] * e2)
+        return np.array([0.0, 0.0, x[2] + dx[2], x[3] + dx[3]]), (u, e1, e2)
+
+    def _moments(self, x, p, frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, position covariance) in Cartesian coordinates."""
+        if self.space == "cartesian":
+            d = self.dim
+            return x[:d].copy(), x[d:].copy(), p[:d, :d].copy()
+        if self.space == "circle":
+            a, w = float(x[0]), float(x[1])
+            tan = np.array([-math.sin(a), math.cos(a)])
+            return np.array([math.cos(a), math.sin(a)]), w * tan, p[0, 0] * np.outer(tan, tan)
+        u, e1, e2 = frame
+        e = np.stack([e1, e2])
+        return u.copy(), x[2] * e1 + x[3] * e2, e.T @ p[:2, :2] @ e
 
     def _position(self, st: _State) -> np.ndarray:
         if self.space == "cartesian":
@@ -754,21 +912,32 @@ class Tracker:
         md = self._mdim()
         cost = np.full((len(group), z.shape[0]), np.inf)
         cache = {}
+        cap2 = None if self.gate_sigma is None else self.gate_sigma**2
         for i, st in enumerate(group):
             s_base = st.p[:md, :md]  # H P H^T with H = [I 0]
+            s_gate = s_base  # the prediction's part of the gate, capped at gate_sigma^2
+            if cap2 is not None:
+                big = self._sigma2(st)
+                if big > cap2:
+                    s_gate = s_base * (cap2 / big)
             shared = None  # without per-detection covariances S is the same for all
             if cov is None:
                 shared = _inv_logdet(s_base + self._r_default)
+                shared_gate = shared if s_gate is s_base else _inv_logdet(s_gate + self._r_default)
             for j in np.nonzero(free)[0]:
                 y = self._innovation(st, z[j])
                 if self.max_distance is not None and np.linalg.norm(y) > self.max_distance:
                     continue
                 if shared is None:
-                    s_inv, logdet = _inv_logdet(s_base + self._meas_cov(st, z[j], cov[j]))
+                    r = self._meas_cov(st, z[j], cov[j])
+                    s_inv, logdet = _inv_logdet(s_base + r)
+                    g_inv, g_logdet = (
+                        (s_inv, logdet) if s_gate is s_base else _inv_logdet(s_gate + r)
+                    )
                 else:
-                    s_inv, logdet = shared
-                d2 = float(y @ s_inv @ y)
+                    (s_inv, logdet), (g_inv, g_logdet) = shared, shared_gate
+                d2 = float(y @ g_inv @ y)
                 if d2 <= self._gate_d2:
-                    cost[i, j] = d2 + logdet
-                    cache[i, j] = (y, s_inv)
+                    cost[i, j] = d2 + g_logdet
+                    cache[i, j] = (y, s_inv)  # the update uses the full innovation covariance
         return cost, cache
