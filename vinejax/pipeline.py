@@ -354,10 +354,17 @@ def run_localizer(
     batch = max(1, int(batch))
     n_batches = -(-starts.size // batch)
     out: list = [None] * n_batches
+    import threading
+
+    local = threading.local()  # one input buffer per worker thread, reused batch by batch
 
     def one(i: int) -> None:
         s = starts[i * batch : (i + 1) * batch]
-        chunk = np.zeros((batch, m, frame), np.float32)  # one compiled shape
+        chunk = getattr(local, "chunk", None)
+        if chunk is None:
+            chunk = local.chunk = np.zeros((batch, m, frame), np.float32)  # one compiled shape
+        elif s.size < batch:
+            chunk[s.size :] = 0.0  # the padding of the last batch: silent frames
         lo, hi = int(s[0]), int(s[-1]) + frame
         ordered = bool(np.all(np.diff(s) >= 0))
         if frames_of is not None and ordered and hi - lo <= 2 * s.size * frame:
@@ -373,7 +380,8 @@ def run_localizer(
                 block = read(int(a), int(a) + frame)
                 chunk[j] = block if rows is None else block[rows]
         est = loc(chunk)  # numpy straight to the jitted call (no jnp.asarray program)
-        out[i] = tuple(np.asarray(est[k])[: s.size] for k in (0, 2, 3, 4))
+        # copied out before the buffer takes the next batch (the call has finished then)
+        out[i] = tuple(np.array(est[k])[: s.size] for k in (0, 2, 3, 4))
         if on_batch is not None:
             on_batch(int(s.size))
 

@@ -252,12 +252,14 @@ class WavStream:
             view = raw.reshape(s.size, frame, self.channels).transpose(0, 2, 1)
         else:
             view = np.lib.stride_tricks.sliding_window_view(raw, frame, axis=0)[s - lo]
-        out[...] = view[:, cols]  # exact for 8/16-bit (and float), as astype for 32-bit
+        if raw.dtype.kind == "i":  # one pass: float32(x) * 2**-(bits - 1), as wav_to_float
+            scale = np.float32(2.0 ** -(8 * raw.dtype.itemsize - 1))
+            np.multiply(view[:, cols], scale, out=out, dtype=np.float32, casting="unsafe")
+            return out
+        out[...] = view[:, cols]  # exact for 8-bit (and float)
         if raw.dtype.kind == "u":
             out -= np.float32(128.0)
             out *= np.float32(1 / 128)
-        elif raw.dtype.kind == "i":
-            out *= np.float32(2.0 ** -(8 * raw.dtype.itemsize - 1))
         return out
 
     def read_block(self, start: int, stop: int) -> np.ndarray:
