@@ -281,6 +281,36 @@ def test_two_sources_in_one_window(scene, capsys, cache):
         assert err < 0.1
 
 
+def test_sources_rows_of_windows_without_a_source_are_the_windows(
+    scene, capsys, cache, monkeypatch
+):
+    """With --sources the windows judged detected are not estimated by integrate (their
+    sources are find_sources'): the first source of a detected window is the window's
+    accumulated estimate, and a window in which not even the strongest peak is a source
+    reports the window's own estimate and region, those of --integrate alone (every
+    window once find_sources is made to find nothing: integrate runs again unskipped)."""
+    d, _ = scene
+    argv = [d / "calls.wav", "--mics", d / "mics.json", *SMALL, "--integrate", 8 * N / FS]
+    alone, _ = _rows(argv, capsys)
+    rows, _ = _rows([*argv, "--sources", "2"], capsys)
+    first = [r for r in rows if r["source"] == 0]
+    assert (
+        [r["detected"] for r in alone]
+        == [r["detected"] for r in first]
+        == [True, False, True, False]
+    )
+    for a, b in zip(alone, first, strict=True):
+        if a["detected"]:
+            np.testing.assert_allclose(b["position"], a["position"], atol=1e-6)
+        else:
+            assert b == {**a, "source": 0}
+    from vinejax.rescue import sources
+
+    monkeypatch.setattr(sources, "find_sources", lambda *args, **kw: [])
+    rows, _ = _rows([*argv, "--sources", "2"], capsys)
+    assert rows == [{**a, "source": 0, "detected": False} for a in alone]
+
+
 def test_a_walking_source_gives_one_track(scene, capsys, cache, tmp_path):
     d, path = scene
     argv = [d / "walk.wav", "--mics", d / "mics.json", *SMALL, "--track"]

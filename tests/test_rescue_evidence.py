@@ -147,6 +147,34 @@ def test_invalid_frames_never_enter_an_accumulated_map(engine, scenes):
     assert np.isfinite(w.estimate).all() and np.isfinite(w.region.covariance).all()
 
 
+def test_skip_detected_leaves_the_other_windows_unchanged(engine, scenes):
+    """``skip_detected`` (``localize --sources``: find_sources estimates those windows):
+    windows judged detected get no estimate nor region, the others exactly the estimate
+    and region they get without it (the random draws are made for every window)."""
+    from vinejax.rescue.detect import Detector
+
+    x = scenes[0][N_COVER : N_COVER + 4].reshape(-1, MICS.shape[0], N)
+    ev = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine)
+    det = np.zeros(32, bool)
+    det[0:8] = True  # 8 of 8: detected at a 5 % per-frame rate
+    det[9] = True  # 1 of 8: not detected (P(>= 1) = 0.34), but accumulated
+    det[16:24] = True
+    det[26:28] = True  # 2 of 8: not detected (P(>= 2) = 0.06)
+    ev = ev._replace(detected=det, detector=Detector(0.0, 0.05, "peak", "test", 100))
+    kw = dict(window_s=F * N / FS, bootstrap=30, seed=4)
+    full, skip = E.integrate(ev, **kw), E.integrate(ev, skip_detected=True, **kw)
+    assert [w.detected for w in full] == [True, False, True, False]
+    assert [w.n_detected for w in skip] == [8, 1, 8, 2]
+    for a, b in zip(full, skip, strict=True):
+        same = ("t0", "t1", "score", "detected", "n_frames")
+        assert [getattr(a, k) for k in same] == [getattr(b, k) for k in same]
+        if a.detected:
+            assert b.estimate is None and b.region is None
+        else:
+            np.testing.assert_array_equal(b.estimate, a.estimate)
+            np.testing.assert_array_equal(b.region.covariance, a.region.covariance)
+
+
 def test_window_with_nothing_detected_has_no_estimate(engine):
     x = np.zeros((6, MICS.shape[0], N), np.float32)
     ev = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine)

@@ -210,3 +210,56 @@ def test_bad_input(tmp_path):
         write_listen(tmp_path / "a.wav", np.zeros((2, 10)), FS)
     with pytest.raises(ValueError, match="whole positive"):
         write_listen(tmp_path / "a.wav", y, 44100.5)
+
+
+def _das_blocks_reference(x, mics, fs, times, pos, field, block=2048, c=343.0):
+    """A plain float64 transcription of the documented block delay-and-sum (one block and
+    one microphone at a time): Hann block at the middle of a zero buffer of ``nfft``
+    (a power of two holding the block and twice the largest delay plus 8 samples), its
+    spectrum times ``exp(j w tau_m)``, the mean over microphones back in time, overlap-
+    added at hop ``block / 2``; the target at each block's centre."""
+    import math
+
+    m_count, n_t = x.shape
+    hop = block // 2
+    span = np.max(np.linalg.norm(mics[:, None] - mics[None], axis=-1))
+    pad = int(math.ceil(span / c * fs)) + 8
+    nfft = 1 << (block + 2 * pad - 1).bit_length()
+    off = (nfft - block) // 2
+    w = np.fft.rfftfreq(nfft, 1.0 / fs) * 2 * np.pi
+    win = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)
+    xp = np.pad(np.asarray(x, np.float64), ((0, 0), (block, 2 * block)))
+    out = np.zeros(xp.shape[1] + 2 * nfft)
+    for k, s0 in enumerate(range(0, n_t + block, hop)):
+        aim = target_at((s0 + block / 2 - block) / fs, times, pos, field)
+        tau = beam_delays(mics, aim, field, c)
+        acc = np.zeros(w.size, complex)
+        for m in range(m_count):
+            buf = np.zeros(nfft)
+            buf[off : off + block] = xp[m, s0 : s0 + block] * win
+            acc += np.fft.rfft(buf) * np.exp(1j * w * tau[m])
+        out[k * hop : k * hop + nfft] += np.fft.irfft(acc / m_count, n=nfft)
+    return out[off + block : off + block + n_t]
+
+
+@pytest.mark.parametrize("field", ["near", "far"])
+def test_track_output_equals_the_block_by_block_reference(field):
+    """A track (positions changing every block) over more blocks than one jitted call
+    takes (and a padded last call): the output equals the float64 transcription to
+    float32 precision (measured 1.8e-7 of the signal's rms, 8.7e-7 at most; the float32
+    phases of the steering before gave 3e-6 and 1.7e-5)."""
+    rng = np.random.default_rng(5)
+    n_t = 66 * 1024 + 300  # 68 blocks of 2048 at hop 1024: two calls of 64
+    x = rng.standard_normal((len(MICS), n_t)).astype(np.float32)
+    times = np.linspace(0.0, n_t / FS, 7)
+    ang = np.linspace(0.3, 2.5, 7)
+    if field == "near":
+        pos = np.stack([1.2 * np.cos(ang), 0.8 * np.sin(ang)], -1)
+    else:
+        pos = direction(ang)
+    y = delay_and_sum(x, MICS, FS, pos, times=times, field=field)
+    ref = _das_blocks_reference(x, MICS, FS, times, pos, field)
+    assert y.shape == (n_t,)
+    rms = np.sqrt(np.mean(ref**2))
+    assert np.sqrt(np.mean((y - ref) ** 2)) < 1e-6 * rms
+    assert np.max(np.abs(y - ref)) < 5e-6 * rms

@@ -628,8 +628,7 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
     windows, found = [], []
     if args.integrate is not None:
         try:
-            windows = integrate(ev, window_s=args.integrate, level=level, return_map=False)
-            found = [_window_sources(ev, win, args, level) for win in windows]
+            windows, found = _windows(ev, args, level, integrate)
         except ValueError as exc:
             raise CommandError(str(exc)) from None
 
@@ -669,17 +668,42 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
     return 0
 
 
-def _window_sources(ev, win, args, level: float) -> list[dict]:
-    """The estimates of one window: the accumulated one, or up to ``--sources`` K."""
-    if win.estimate is None:
+def _windows(ev, args, level: float, integrate) -> tuple[list, list[list[dict]]]:
+    """``(windows, found)``: the ``--integrate`` windows and each one's estimates.
+
+    With ``--sources`` the windows judged detected are not estimated by ``integrate``
+    (``skip_detected``): :func:`vinejax.rescue.sources.find_sources` estimates their
+    sources with regions of its own, and the window's own bootstrap region would not be
+    reported. A window in which not even the strongest peak is a source reports the
+    window's estimate and region, as ``integrate`` computes them without skipping (the
+    same random draws: recomputed only if such a window was skipped)."""
+    sources = args.sources is not None
+    windows = integrate(ev, window_s=args.integrate, level=level, skip_detected=sources)
+    full = []
+    found = []
+    for w, win in enumerate(windows):
+        items = _window_sources(ev, win, args, level)
+        if items is None:  # no source: the window's own estimate, not detected
+            if win.estimate is None:  # skipped: the windows as integrate gives them
+                full = full or integrate(ev, window_s=args.integrate, level=level)
+                win = full[w]
+            items = [_item(win.estimate, win.region, win.score, False)]
+        found.append(items)
+    return windows, found
+
+
+def _window_sources(ev, win, args, level: float) -> list[dict] | None:
+    """The estimates of one window: the accumulated one, or up to ``--sources`` K (None:
+    not even the strongest peak is a source)."""
+    if win.n_detected == 0:
         return []
     if args.sources is None:
         return [_item(win.estimate, win.region, win.score, win.detected)]
     from vinejax.rescue.sources import find_sources
 
     found = find_sources(ev, win, k_max=args.sources, level=level)
-    if not found:  # not even the strongest peak is a source: report it, not detected
-        return [_item(win.estimate, win.region, win.score, False)]
+    if not found:
+        return None
     return [_item(s.estimate, s.region, s.score, s.detected, s.n_detected) for s in found]
 
 
@@ -760,7 +784,7 @@ def _listen(args, signals, mics, fs, ev, windows, found, wav_t, wav_history, las
         target = est
         what = why if not (args.track or args.integrate) else f"{why} (no track / window found)"
     try:
-        y = delay_and_sum(signals, mics, fs, target, field=args.field)
+        y = delay_and_sum(signals, mics, fs, target, field=args.field, cache=True)
         folder = os.path.dirname(os.path.abspath(args.listen))
         os.makedirs(folder, exist_ok=True)
         write_listen(args.listen, y, fs)

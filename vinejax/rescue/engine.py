@@ -92,6 +92,18 @@ def activity_score(maps, num_pairs: int, statistic: str = DEFAULT_STATISTIC):
     return (mx - mean) / xp.maximum(std, 1e-12 * num_pairs + 1e-30)
 
 
+@functools.lru_cache(maxsize=1)
+def source_tag() -> str:
+    """SHA-256 (16 hex digits) of this module's source, part of the keys of the engine's
+    executables on disk: :mod:`vinejax.localizer_cache`'s own source digest covers
+    :mod:`vinejax.srp` and the modules it names, not :mod:`vinejax.rescue`, so without
+    it an edited engine would load the executables of the one before."""
+    import hashlib
+
+    with open(__file__, "rb") as fh:
+        return hashlib.sha256(fh.read()).hexdigest()[:16]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class EvidenceEngine:
     """One geometry's jitted evidence functions (build with :func:`make_engine`).
@@ -345,11 +357,11 @@ class EvidenceEngine:
         return np.asarray(est, np.float64)
 
     def _call(self, name: str, jitted, args: tuple):
-        """``jitted()(*args)``; with :attr:`cache` and one input, the executable compiled
-        for its shape is kept in :mod:`vinejax.localizer_cache` (a repeated run traces
-        nothing) and in the engine. Several inputs are not kept on disk: the cache checks
-        an entry it reads by running it on one zero array of its example's shape."""
-        if not self.cache or len(args) != 1:
+        """``jitted()(*args)``; with :attr:`cache`, the executable compiled for the
+        inputs' shapes is kept in :mod:`vinejax.localizer_cache` (a repeated run traces
+        and compiles nothing) and in the engine; the inputs go to it as one tuple (a
+        pytree: the cache checks an entry it reads by running it on zeros of each)."""
+        if not self.cache:
             return jitted()(*args)
         shapes = tuple((tuple(int(v) for v in np.shape(a)), str(np.asarray(a).dtype)) for a in args)
         memo = (name, shapes)
@@ -357,16 +369,19 @@ class EvidenceEngine:
         if fn is None:
             from vinejax import localizer_cache
 
-            what = f"rescue.EvidenceEngine.{name}{shapes} statistic={self.statistic!r}"
+            what = (
+                f"rescue.EvidenceEngine.{name}{shapes} as one tuple,"
+                f" statistic={self.statistic!r}, engine {source_tag()}"
+            )
             key = localizer_cache.localizer_key(
                 self.mics, self.grid, self.fs, f"{what} {self.config!r}", frame_len=self.frame,
                 batching=self.batching, batch_shape=shapes[0][0],
             )  # fmt: skip
-            example = jax.ShapeDtypeStruct(shapes[0][0], np.dtype(shapes[0][1]))
+            example = tuple(jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in shapes)
             f = jitted()  # built outside the trace (its constants are concrete arrays)
-            fn, _ = localizer_cache.cached_compile(lambda: f, key, example)
+            fn, _ = localizer_cache.cached_compile(lambda: lambda a: f(*a), key, example)
             self._compiled[memo] = fn
-        return fn(args[0])
+        return fn(tuple(args))
 
     def run(self, frames, *, with_map: bool = True) -> dict[str, np.ndarray]:
         """Evidence of a batch of frames ``(B, M, N)`` (numpy float32).
@@ -393,7 +408,10 @@ class EvidenceEngine:
         if fn is None:
             from vinejax import localizer_cache
 
-            what = f"rescue.EvidenceEngine.run(with_map={with_map}, statistic={self.statistic!r})"
+            what = (
+                f"rescue.EvidenceEngine.run(with_map={with_map}, statistic={self.statistic!r}),"
+                f" engine {source_tag()}"
+            )
             key = localizer_cache.localizer_key(
                 self.mics, self.grid, self.fs, f"{what} {self.config!r}", frame_len=self.frame,
                 batching=self.batching, batch_shape=memo[1],

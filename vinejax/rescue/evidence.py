@@ -443,6 +443,18 @@ def mic_covariance(engine: EvidenceEngine, estimate: np.ndarray, sigma: float) -
     return float(sigma) ** 2 * (g @ g.T)
 
 
+def _window_draws(
+    rng, engine: EvidenceEngine, n_used: int, n_max: int, bootstrap: int, sd: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The random draws of one window's region, in :func:`estimate_window`'s order:
+    bootstrap weights ``(1 + bootstrap, n_max)`` and microphone position errors
+    ``(1 + bootstrap, M, D)`` (m, standard deviation ``sd``; row 0 none)."""
+    w = _bootstrap_weights(rng, n_used, n_max, int(bootstrap))
+    dmics = sd * rng.standard_normal((w.shape[0], *engine.mics.shape))
+    dmics[0] = 0.0
+    return w, dmics
+
+
 def _bootstrap_weights(rng, n_used: int, n_max: int, bootstrap: int) -> np.ndarray:
     """``(1 + bootstrap, n_max)``: row 0 all ones (the window's own sum), then resamplings
     with replacement of the ``n_used`` frames; zero columns pad to ``n_max``."""
@@ -451,6 +463,13 @@ def _bootstrap_weights(rng, n_used: int, n_max: int, bootstrap: int) -> np.ndarr
     if bootstrap:
         w[1:, :n_used] = rng.multinomial(n_used, np.full(n_used, 1.0 / n_used), size=bootstrap)
     return w
+
+
+def _mic_model(engine: EvidenceEngine, mic_model: str | None) -> str:
+    model = DEFAULT_MIC_MODEL[engine.field] if mic_model is None else mic_model
+    if model not in MIC_MODELS:
+        raise ValueError(f"mic_model must be one of {MIC_MODELS} or None, got {mic_model!r}")
+    return model
 
 
 def estimate_window(
@@ -487,14 +506,10 @@ def estimate_window(
     if n_max > n:
         gccs = np.concatenate([gccs, np.zeros((n_max - n, *gccs.shape[1:]), np.float32)])
     rng = np.random.default_rng(0) if rng is None else rng
-    w = _bootstrap_weights(rng, n, n_max, int(bootstrap))
-    model = DEFAULT_MIC_MODEL[engine.field] if mic_model is None else mic_model
-    if model not in MIC_MODELS:
-        raise ValueError(f"mic_model must be one of {MIC_MODELS} or None, got {mic_model!r}")
+    model = _mic_model(engine, mic_model)
     # "bootstrap": each resampling also draws the microphones' position error (row 0: none)
     sd = float(mic_sigma) if model == "bootstrap" else 0.0
-    dmics = sd * rng.standard_normal((w.shape[0], *engine.mics.shape))
-    dmics[0] = 0.0
+    w, dmics = _window_draws(rng, engine, n, n_max, bootstrap, sd)
     est = engine.weighted_peaks(w, gccs, start, dmics.astype(np.float32))
     centre, boot = est[0], est[1:]
     dim = centre.size
@@ -533,7 +548,8 @@ class WindowEstimate(NamedTuple):
     Attributes:
       t0, t1: window start and end (s).
       estimate: ``(D,)`` position (m) or unit vector from the accumulated map of the
-        window's valid, detected frames (sub-grid refined); None when none was detected.
+        window's valid, detected frames (sub-grid refined); None when none was detected
+        (and, with ``integrate(skip_detected=True)``, for a window judged detected).
       region: :class:`Region` at the requested level, or None with the estimate.
       score: mean activity score of the window's valid frames (``-inf`` if none).
       detected: whether the window holds a source: its ``n_detected`` detections are
@@ -609,6 +625,7 @@ def integrate(
     window_false_alarm: float = 0.01,
     seed: int = 0,
     return_map: bool = False,
+    skip_detected: bool = False,
 ) -> list[WindowEstimate]:
     """Accumulated estimates over consecutive windows of the evidence.
 
@@ -629,6 +646,11 @@ def integrate(
       window_false_alarm: false-alarm rate of a window's detection (binomial test).
       seed: bootstrap seed.
       return_map: keep each window's accumulated map.
+      skip_detected: leave the windows judged detected unestimated (``estimate``,
+        ``region`` and ``map`` None), for a caller that estimates their sources itself
+        (:func:`vinejax.rescue.sources.find_sources`, ``vinejax localize --sources``):
+        their bootstrap is not computed. The random draws are made for every window
+        as without it, so the other windows' regions are the same.
 
     Returns:
       one :class:`WindowEstimate` per window holding at least one frame.
@@ -641,6 +663,7 @@ def integrate(
     _region_kind(region, evidence.engine.field, evidence.engine.mics.shape[1])
     if not 0 < float(window_false_alarm) < 1:
         raise ValueError(f"window_false_alarm must be in (0, 1), got {window_false_alarm!r}")
+    sd = float(mic_sigma) if _mic_model(evidence.engine, mic_model) == "bootstrap" else 0.0
     windows = window_indices(evidence, window_s, hop_s)
     n_max = max(idx.size for _, _, idx in windows)
     rng = np.random.default_rng(seed)
@@ -655,7 +678,9 @@ def integrate(
         else:
             det = window_detected(used.size, idx.size, p, float(window_false_alarm))
         est = reg = amap = None
-        if used.size:
+        if used.size and det and skip_detected:  # the caller estimates it: same draws
+            _window_draws(rng, evidence.engine, used.size, n_max, bootstrap, sd)
+        elif used.size:
             est, reg, amap = estimate_window(
                 evidence.engine,
                 evidence.gccs[used],

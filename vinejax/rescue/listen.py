@@ -25,10 +25,12 @@ reads back with :func:`vinejax.wavio.read_wav`).
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import os
 import wave
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -139,6 +141,7 @@ def delay_and_sum(
     method: str = "das",
     noise=None,
     loading: float = 1e-2,
+    cache: bool = False,
 ) -> np.ndarray:
     """Beamformer output aimed at a fixed target or a track.
 
@@ -157,6 +160,8 @@ def delay_and_sum(
         method: ``"das"`` (delay-and-sum) or ``"mvdr"`` (see the module docstring).
         noise: ``(M, Tn)`` noise-only samples for MVDR's covariance (default: the signals).
         loading: MVDR diagonal loading, a fraction of the mean noise power per bin.
+        cache: keep the compiled block kernel of a track (delay-and-sum) on disk
+            (:mod:`vinejax.localizer_cache`), so that a repeated command compiles nothing.
 
     Returns:
         ``(T,)`` float64 output, in the units of ``signals`` (a source at the target keeps
@@ -252,23 +257,12 @@ def delay_and_sum(
     # padded signal, which starts ``block`` before the first sample)
     n_piece = -(-nfft // hop)
     rows = np.zeros((len(starts) + n_piece, hop))
-    das_track = fixed is None and r_inv is None
-    if das_track:  # the common case (--listen on a track): FFTs in one jitted call
-        kernel = _track_kernel(m_count, block, nfft)
-        win_j, freqs32 = win32, freqs.astype(np.float32)
+    if fixed is None and r_inv is None:  # the common case (--listen on a track)
+        cycles = tau * (fs / nfft) - off / nfft  # the delays and the offset, per bin
+        kernel = _track_kernel(m_count, block, nfft, bool(cache))
+        _track_blocks(rows, blocks[:, : len(starts)], win32, cycles, kernel, hop, n_piece)
+        return rows.reshape(-1)[off + block : off + block + n_t]
     for idx in chunks:
-        if das_track:
-            b = len(idx)
-            blk = np.swapaxes(blocks[:, idx], 0, 1)
-            tb = tau[idx].astype(np.float32)
-            if b < _CHUNK:  # one compiled shape: pad the last chunk
-                blk = np.concatenate([blk, np.zeros((_CHUNK - b, *blk.shape[1:]), blk.dtype)])
-                tb = np.concatenate([tb, np.zeros((_CHUNK - b, m_count), np.float32)])
-            yt = np.asarray(kernel(blk, win_j, tb, freqs32, at_off), np.float64)[:b]
-            yt = np.pad(yt, ((0, 0), (0, n_piece * hop - nfft))).reshape(b, n_piece, hop)
-            for j in range(n_piece):
-                rows[idx + j] += yt[:, j]
-            continue
         z = spectra(idx)  # (b, M, F)
         # steering d_m = exp(-j w tau_m): the target as received at mic m
         if fixed is not None:
@@ -296,20 +290,92 @@ def delay_and_sum(
 _CHUNK = 64
 
 
+#: steering factor split of :func:`_track_blocks`: bin ``f = _SPLIT a + b``
+_SPLIT = 64
+
+
+def _track_blocks(rows, blocks, win, cycles, kernel, hop: int, n_piece: int) -> None:
+    """Delay-and-sum of every block aimed at its own delays, added into ``rows``.
+
+    Block ``k`` of ``blocks (M, K, block)`` is windowed, Fourier transformed on ``nfft``
+    points, steered by ``exp(2j pi f cycles[k, m])`` per bin ``f`` (``cycles (K, M)``:
+    the delay in cycles per bin, with the buffer offset folded in), averaged over the
+    microphones and transformed back; its ``nfft`` samples are added to ``rows[k:k +
+    n_piece]`` (``(K + n_piece, hop)``: overlap-add in hop-long pieces). XLA's FFT, in
+    ``_CHUNK`` blocks per call of ``kernel`` (:func:`_track_kernel`: one compiled shape;
+    XLA's FFT ran ~2x numpy's here, and numpy's complex products ~3x slower than XLA's
+    fused ones). The steering is the product
+    of two small tables (``exp(2j pi cycles (_SPLIT a))`` and ``exp(2j pi cycles b)``,
+    float64 phases, then complex64): one complex product per bin instead of a cosine and
+    a sine, and phases exact to float64 instead of float32's ~1e-5 rad at the top bins.
+    """
+    n_blocks = blocks.shape[1]
+    nfft, n_bins = kernel.nfft, kernel.nfft // 2 + 1
+    coarse = np.arange(-(-n_bins // _SPLIT)) * _SPLIT
+    fine = np.arange(_SPLIT)
+    width = n_piece * hop
+    for i in range(0, n_blocks, _CHUNK):
+        b = min(_CHUNK, n_blocks - i)
+        blk = np.swapaxes(blocks[:, i : i + b], 0, 1)
+        cyc = cycles[i : i + b, :, None]
+        hi = np.exp((2j * np.pi) * cyc * coarse).astype(np.complex64)  # (b, M, A)
+        lo = np.exp((2j * np.pi) * cyc * fine).astype(np.complex64)  # (b, M, _SPLIT)
+        if b < _CHUNK:  # one compiled shape: pad the last chunk
+            extra = ((0, _CHUNK - b), (0, 0), (0, 0))
+            blk, hi, lo = np.pad(blk, extra), np.pad(hi, extra), np.pad(lo, extra)
+        yt = np.asarray(kernel((blk, win, hi, lo)), np.float64)[:b]
+        if width > nfft:
+            yt = np.pad(yt, ((0, 0), (0, width - nfft)))
+        yt = yt.reshape(b, n_piece, hop)
+        for j in range(n_piece):
+            rows[i + j : i + j + b] += yt[:, j]
+
+
+class _Kernel(NamedTuple):
+    """A compiled :func:`_track_kernel` and its FFT length."""
+
+    fn: object
+    nfft: int
+
+    def __call__(self, args):
+        return self.fn(args)
+
+
 @functools.lru_cache(maxsize=8)
-def _track_kernel(m_count: int, block: int, nfft: int):
-    """Jitted delay-and-sum of ``_CHUNK`` blocks ``(b, M, block)`` aimed per block (delays
-    ``tau (b, M)`` s): ``(b, nfft)`` output buffers (XLA's FFT: ~2.5x numpy's here)."""
+def _track_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _Kernel:
+    """Compiled delay-and-sum of ``_CHUNK`` blocks ``(b, M, block)`` steered by the tables
+    of :func:`_track_blocks`: ``(b, nfft)`` output buffers. The input is one tuple
+    ``(blocks, win, hi, lo)``; with ``cache`` the executable is kept on disk
+    (:mod:`vinejax.localizer_cache`, keyed by this module's source too)."""
     import jax
     import jax.numpy as jnp
 
-    def run(blocks, win, tau, freqs, at_off):
-        z = jnp.fft.rfft(blocks * win, n=nfft, axis=-1)  # (b, M, F)
-        ph = (2 * jnp.pi) * tau[:, :, None] * freqs  # conj(d) = exp(j w tau)
-        y = jnp.mean(z * jax.lax.complex(jnp.cos(ph), jnp.sin(ph)), axis=1)
-        return jnp.fft.irfft(y * at_off, n=nfft, axis=-1)
+    from vinejax import localizer_cache
 
-    return jax.jit(run)
+    n_bins = nfft // 2 + 1
+    n_coarse = -(-n_bins // _SPLIT)
+
+    def run(args):
+        blocks, win, hi, lo = args
+        z = jnp.fft.rfft(blocks * win, n=nfft, axis=-1)  # (b, M, F)
+        steer = (hi[..., :, None] * lo[..., None, :]).reshape(*hi.shape[:2], -1)[..., :n_bins]
+        return jnp.fft.irfft(jnp.mean(z * steer, axis=1), n=nfft, axis=-1)
+
+    example = (
+        jax.ShapeDtypeStruct((_CHUNK, m_count, block), np.float32),
+        jax.ShapeDtypeStruct((block,), np.float32),
+        jax.ShapeDtypeStruct((_CHUNK, m_count, n_coarse), np.complex64),
+        jax.ShapeDtypeStruct((_CHUNK, m_count, _SPLIT), np.complex64),
+    )
+    with open(__file__, "rb") as fh:
+        tag = hashlib.sha256(fh.read()).hexdigest()[:16]
+    key = localizer_cache.localizer_key(
+        np.zeros((m_count, 2), np.float32), np.zeros((1, 2), np.float32), 1.0,
+        f"rescue.listen track kernel nfft={nfft} split={_SPLIT} listen {tag}",
+        frame_len=block, batching="listen", batch_shape=(_CHUNK, m_count, block),
+    )  # fmt: skip
+    fn, _ = localizer_cache.cached_compile(lambda: run, key, example, use_cache=cache)
+    return _Kernel(fn, nfft)
 
 
 def fast_length(n: int) -> int:
