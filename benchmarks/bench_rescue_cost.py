@@ -6,8 +6,19 @@ simulate_signals` with :func:`vinejax.rescue.scenes.speech_signal`) is localized
 `vinejax localize` commands (subprocesses, wall time), alternating:
 
 * ``plain``: ``vinejax localize REC60.wav --mics M.json --json``;
-* ``all``: the same with ``--integrate 2 --sources 2 --track --listen OUT.wav``;
-* ``all_figure``: ``all`` with ``--figure OUT.png`` as well (matplotlib).
+* each option alone: ``detect`` (``--false-alarm 0.01``), ``integrate`` (``--integrate
+  2``), ``sources`` (``--integrate 2 --sources 2``), ``track`` (``--track``), ``listen``
+  (``--listen OUT.wav``: aimed at the whole recording's accumulated estimate);
+* ``all``: ``--integrate 2 --sources 2 --track --listen OUT.wav`` (the beamformer aimed
+  at the windows' estimates: a moving target, block by block);
+* ``all_figure``: ``all`` with ``--figure OUT.png`` as well (matplotlib; the budget is
+  about the options' computation, the figure is reported beside it).
+
+Python's bytecode: the machine this runs on sets ``PYTHONDONTWRITEBYTECODE=1``, so every
+command would compile every vinejax module from source (~5 ms per 1000 lines, more for
+the rescue options, which import more modules); an installed package runs from cached
+bytecode. The commands run with it (a private ``PYTHONPYCACHEPREFIX`` folder, filled by
+the warm-up runs); ``--no-bytecode`` keeps the environment's setting.
 
 Caches are warm, as a user's second run finds them (this is what the budget is about):
 one untimed run of each variant first fills the compiled-localizer cache (compiled
@@ -20,7 +31,9 @@ changes the user's. The figure is the median of ``--repeat`` runs of each varian
 (default 3), and the ratio is median(variant) / median(plain).
 
 Run: ``python benchmarks/bench_rescue_cost.py`` (writes
-``benchmarks/results/rescue/cost.md`` and ``cost.json``; ``--no-write`` only prints).
+``benchmarks/results/rescue/cost.md`` and ``cost.json``; ``--no-write`` only prints;
+``--only all,plain`` runs some variants; the load average is recorded before and after
+every run).
 """
 
 from __future__ import annotations
@@ -69,15 +82,25 @@ def write_recording(folder: Path, seconds: float = 60.0, seed: int = 4242) -> tu
     return wav, mf
 
 
-def run_cli(argv: list[str], env: dict[str, str]) -> float:
-    """Wall time (s) of ``python -m vinejax localize ARGV``; raises on a failed run."""
+def _env(env: dict[str, str]) -> dict[str, str]:
+    """The environment of a command: ours plus ``env`` (a value None removes a name)."""
+    out = {**os.environ, **{k: v for k, v in env.items() if v is not None}}
+    for k, v in env.items():
+        if v is None:
+            out.pop(k, None)
+    return out
+
+
+def run_cli(argv: list[str], env: dict[str, str], cwd: Path = ROOT) -> float:
+    """Wall time (s) of ``python -m vinejax localize ARGV`` run in the source tree ``cwd``
+    (``python -m`` imports the package from there); raises on a failed run."""
     t = time.perf_counter()
     p = subprocess.run(
         [sys.executable, "-m", "vinejax", "localize", *argv],
         capture_output=True,
         text=True,
-        cwd=ROOT,
-        env={**os.environ, **env},
+        cwd=cwd,
+        env=_env(env),
     )
     dt = time.perf_counter() - t
     if p.returncode != 0:
@@ -93,11 +116,16 @@ STAGES = {
     ("localize.py", "_load_mics"): "reading the microphones (imports JAX)",
     ("pipeline.py", "localize"): "per-frame localize (plain only)",
     ("localize_rescue.py", "run"): "rescue layer, all of it",
+    ("localize_rescue.py", "cached_detector"): "  detector (calibration read from disk)",
+    ("engine.py", "make_engine"): "  evidence engine (lag table, checks)",
     ("evidence.py", "frame_evidence"): "  evidence pass (replaces localize)",
     ("evidence.py", "integrate"): "  --integrate windows (estimate + bootstrap region)",
     ("localize_rescue.py", "_window_sources"): "  --sources per window",
+    ("engine.py", "weighted_peaks"): "    of which bootstrap peaks (windows and sources)",
+    ("engine.py", "maps"): "    of which maps of summed / suppressed GCCs",
     ("track.py", "update"): "  --track updates",
     ("localize_rescue.py", "_listen"): "  --listen (delay-and-sum + WAV)",
+    ("listen.py", "delay_and_sum"): "    of which delay-and-sum",
     ("localize_rescue.py", "_figure"): "  --figure",
 }
 
@@ -113,7 +141,7 @@ def breakdown(argv: list[str], env: dict[str, str], folder: Path) -> dict[str, f
         capture_output=True,
         text=True,
         cwd=ROOT,
-        env={**os.environ, **env},
+        env=_env(env),
     )
     if p.returncode != 0:
         raise RuntimeError(f"profiled run failed: {p.stderr[-600:]}")
@@ -131,38 +159,75 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per variant (default 3)")
     ap.add_argument("--seconds", type=float, default=60.0, help="recording length (s)")
     ap.add_argument("--no-figure", action="store_true", help="skip the --figure variant")
+    ap.add_argument("--only", default=None, help="comma-separated variants (plain is always run)")
+    ap.add_argument(
+        "--no-bytecode",
+        action="store_true",
+        help="keep the environment's PYTHONDONTWRITEBYTECODE (every run compiles the source)",
+    )
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="a source tree of the code before (e.g. `git archive REV | tar -x -C DIR`): every"
+        " variant is run in it too, alternating with this tree's runs (own caches)",
+    )
     ap.add_argument("--no-write", action="store_true", help="print only")
     args = ap.parse_args(argv)
+    if str(ROOT) not in sys.path:  # this tree's vinejax, not an installed copy
+        sys.path.insert(0, str(ROOT))
 
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         wav, mics = write_recording(folder, args.seconds)
-        env = {
+        env: dict = {
             "VINEJAX_CACHE_DIR": str(folder / "cache"),
             "VINEJAX_DETECTOR_CACHE": str(folder / "detectors"),
         }
+        if not args.no_bytecode:  # as an installed package runs: from cached bytecode
+            env.update(PYTHONDONTWRITEBYTECODE=None, PYTHONPYCACHEPREFIX=str(folder / "pyc"))
         base = [str(wav), "--mics", str(mics), "--json"]
         rescue = ["--integrate", "2", "--sources", "2", "--track"]
         variants = {
             "plain": base,
+            "detect": [*base, "--false-alarm", "0.01"],
+            "integrate": [*base, "--integrate", "2"],
+            "sources": [*base, "--integrate", "2", "--sources", "2"],
+            "track": [*base, "--track"],
+            "listen": [*base, "--listen", str(folder / "alone.wav")],
             "all": [*base, *rescue, "--listen", str(folder / "out.wav")],
         }
         if not args.no_figure:
             variants["all_figure"] = [
                 *variants["all"], "--figure", str(folder / "out.png")
             ]  # fmt: skip
-        warm = {k: run_cli(v, env) for k, v in variants.items()}  # fills both caches
+        if args.only:
+            keep = {"plain", *args.only.split(",")}
+            variants = {k: v for k, v in variants.items() if k in keep}
+        trees = {"": (ROOT, env)}
+        if args.baseline is not None:  # the code before, with caches of its own
+            benv = {
+                **env,
+                "VINEJAX_CACHE_DIR": str(folder / "base_cache"),
+                "VINEJAX_DETECTOR_CACHE": str(folder / "base_detectors"),
+            }
+            trees["base "] = (args.baseline.resolve(), benv)
+        runs = {p + k: (v, e, d) for k, v in variants.items() for p, (d, e) in trees.items()}
+        warm = {k: run_cli(*r) for k, r in runs.items()}  # fills the caches
         print("warm-up (cold caches):", {k: round(v, 2) for k, v in warm.items()}, flush=True)
-        times: dict[str, list[float]] = {k: [] for k in variants}
+        times: dict[str, list[float]] = {k: [] for k in runs}
+        loads: list[float] = []
         for _ in range(args.repeat):  # alternating: a load drift hits every variant alike
-            for k, v in variants.items():
-                times[k].append(run_cli(v, env))
+            for k, r in runs.items():
+                loads.append(os.getloadavg()[0])
+                times[k].append(run_cli(*r))
                 print(f"  {k}: {times[k][-1]:.2f} s", flush=True)
-        parts = {k: breakdown(variants[k], env, folder) for k in ("plain", "all")}
+        loads.append(os.getloadavg()[0])
+        parts = {k: breakdown(variants[k], env, folder) for k in ("plain", "all") if k in variants}
     load_end = os.getloadavg()
     med = {k: statistics.median(v) for k, v in times.items()}
-    ratio = {k: med[k] / med["plain"] for k in med}
+    ratio = {k: med[k] / med[("base plain" if k.startswith("base ") else "plain")] for k in med}
     head = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
     ).stdout.strip()
@@ -176,9 +241,12 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_count": os.cpu_count(),
         "loadavg_start": [round(v, 2) for v in load_start],
         "loadavg_end": [round(v, 2) for v in load_end],
+        "loadavg_1min_per_run": [round(v, 2) for v in loads],
+        "bytecode": not args.no_bytecode,
         "seconds_of_audio": args.seconds,
         "repeat": args.repeat,
         "commands": {k: "vinejax localize " + " ".join(v) for k, v in variants.items()},
+        "baseline_tree": None if args.baseline is None else str(args.baseline),
         "warmup_s": warm,
         "runs_s": times,
         "median_s": med,
@@ -197,19 +265,33 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"{args.seconds:g} s recording, paper circle (5 mics), speech at 1 m, 0 dB diffuse noise,"
         " 44.1 kHz; caches warm (compiled executables, JAX compilation cache, detector"
-        " calibration: the first run of a geometry calibrates for ~10-20 s once, not counted).",
+        " calibration: the first run of a geometry calibrates for ~10-20 s once, not counted);"
+        + (
+            " Python from cached bytecode (a private PYTHONPYCACHEPREFIX)."
+            if res["bytecode"]
+            else " PYTHONDONTWRITEBYTECODE as set (every run compiles the source)."
+        )
+        + f" 1-min load before each run: {min(loads):.1f}-{max(loads):.1f}.",
         "",
         "| variant | command | runs (s) | median (s) | ratio to plain |",
         "|---|---|---|---|---|",
     ]
-    for k in variants:
+    for name in times:
+        k = name.removeprefix("base ")
         cmd = res["commands"][k].replace(str(ROOT) + "/", "").replace(tmp, "TMP")
-        runs = ", ".join(f"{t:.2f}" for t in times[k])
-        lines.append(f"| {k} | `{cmd}` | {runs} | {med[k]:.2f} | {ratio[k]:.2f}x |")
-    ok = all(r <= BUDGET for r in ratio.values())
+        cell = ", ".join(f"{t:.2f}" for t in times[name])
+        lines.append(f"| {name} | `{cmd}` | {cell} | {med[name]:.2f} | {ratio[name]:.2f}x |")
+    options = {k: r for k, r in ratio.items() if k != "all_figure" and not k.startswith("base ")}
+    ok = all(r <= BUDGET for r in options.values())
     lines += [
         "",
-        f"Budget {BUDGET}x: {'met' if ok else 'NOT met'} (worst {max(ratio.values()):.2f}x).",
+        f"Budget {BUDGET}x for the options (every variant but all_figure):"
+        f" {'met' if ok else 'NOT met'} (worst {max(options.values()):.2f}x)."
+        + (
+            f" With --figure (matplotlib) {ratio['all_figure']:.2f}x."
+            if "all_figure" in ratio
+            else ""
+        ),
         "Warm-up runs (cold caches, not counted): "
         + ", ".join(f"{k} {v:.1f} s" for k, v in warm.items()),
         "",
@@ -222,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|",
     ]
     for label in STAGES.values():
-        a, b = parts["plain"].get(label), parts["all"].get(label)
+        a, b = parts.get("plain", {}).get(label), parts.get("all", {}).get(label)
         if a is None and b is None:
             continue
         fa = "" if a is None else f"{a:.2f}"
