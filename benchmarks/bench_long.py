@@ -3,7 +3,7 @@ batches on every core, peak memory of an hour-long file.
 
     python benchmarks/bench_long.py                 # 60 s + 10 min + 1 h files, ~5 min
     python benchmarks/bench_long.py --no-hour       # without the 1 h file (1.6 GB on disk)
-    python benchmarks/bench_long.py --base /tmp/base  # also the tree in /tmp/base (cold)
+    python benchmarks/bench_long.py --base /tmp/base  # also the tree in /tmp/base
 
 Every contender runs in a fresh process, as a user runs it, and the contenders of one
 file are interleaved round by round (``--runs``, default 3; medians reported), so a
@@ -16,9 +16,17 @@ machine whose load changes meanwhile affects them alike:
   frame like the CLI; its start-up (numpy, the lag table) included.
 - ``vinejax warm``: ``python -m vinejax localize REC --mics MICS --json`` with the
   localizer cache and JAX's compilation cache filled by an earlier run.
+- ``vinejax warm, fast exit``: the same command through ``vinejax.cli.main`` and then
+  ``os._exit`` after flushing stdout and stderr (no interpreter teardown: what a CLI
+  entry point that exits that way would save).
 - ``vinejax cold``: the same with ``VINEJAX_COMPILATION_CACHE=0`` (no cache at all).
-- ``base cold`` (with ``--base``): the tree in that folder (e.g. ``git worktree add
-  /tmp/base HEAD`` before the change), cold; its output is compared with this tree's.
+- ``base warm`` / ``base cold`` (with ``--base``): the tree in that folder (e.g. ``git
+  worktree add /tmp/base HEAD`` before the change), with its own cache folder filled
+  by an earlier run / without caches; its output is compared with this tree's.
+
+After the rounds, ``--runs`` more warm runs go through a wrapper that timestamps the
+command's stages (imports, inputs, localizer load, frames, JSON rows, interpreter
+start and teardown), wall and CPU seconds each (``stages (vinejax warm)``).
 
 The 1 h, 5-channel, 44.1 kHz int16 file (1.59 GB) is localized warm once; the peak
 resident memory of that process (``ru_maxrss`` of the child) is reported; the file
@@ -170,6 +178,16 @@ def _cli(wav: Path) -> list[str]:
     ]
 
 
+#: the command as ``vinejax.cli.main`` runs it, then ``os._exit`` once stdout and stderr
+#: are flushed: what skipping the interpreter's teardown would save (the GC and module
+#: teardown of a process that loaded JAX: ~0.2 s of CPU here), for a CLI entry point
+#: that did so
+_FAST_EXIT = (
+    "import os, sys; from vinejax.cli import main; rc = main(sys.argv[1:]);"
+    " sys.stdout.flush(); sys.stderr.flush(); os._exit(rc)"
+)
+
+
 def compare_file(wav: Path, runs: int, cache: Path, base: Path | None) -> dict:
     warm = _env(ROOT, VINEJAX_CACHE_DIR=str(cache))
     cold = _env(ROOT, VINEJAX_COMPILATION_CACHE="0")
@@ -180,9 +198,13 @@ def compare_file(wav: Path, runs: int, cache: Path, base: Path | None) -> dict:
     contenders = {
         "numpy reference": (ref, _env(ROOT)),
         "vinejax warm": (_cli(wav), warm),
+        "vinejax warm, fast exit": ([sys.executable, "-c", _FAST_EXIT, *_cli(wav)[3:]], warm),
         "vinejax cold": (_cli(wav), cold),
     }
     if base is not None:
+        base_warm = _env(base, VINEJAX_CACHE_DIR=str(cache.with_name("cache-base")))
+        _timed(_cli(wav), base_warm)  # fills the base tree's own caches
+        contenders["base warm"] = (_cli(wav), base_warm)
         contenders["base cold"] = (_cli(wav), _env(base, VINEJAX_COMPILATION_CACHE="0"))
     rows: dict = {k: [] for k in contenders}
     for r in range(runs):
@@ -231,6 +253,111 @@ def compare_file(wav: Path, runs: int, cache: Path, base: Path | None) -> dict:
         summary["output_identical_to_base"] = p.stdout == out.read_text()
     out.unlink()
     return summary
+
+
+_STAGES = """
+import json, os, sys, time
+t0, c0 = time.perf_counter(), time.process_time()
+marks = []
+
+def mark(name):
+    marks.append((name, time.perf_counter() - t0, time.process_time() - c0))
+
+import vinejax.cli as cli
+from vinejax.commands import localize as L
+
+def timed(mod, name, label):
+    f = getattr(mod, name)
+
+    def g(*a, **k):
+        r = f(*a, **k)
+        mark(label)
+        return r
+
+    setattr(mod, name, g)
+
+def starting(mod, name, label):
+    f = getattr(mod, name)
+
+    def g(*a, **k):
+        mark(label)
+        return f(*a, **k)
+
+    setattr(mod, name, g)
+
+read_wav = L._read_wav
+
+def after_read(*a):
+    r = read_wav(*a)
+    import vinejax.localizer_cache as LC
+    import vinejax.pipeline as P  # JAX is loaded by now: no XLA flag changes
+
+    starting(P, "compiled_localizer", "inputs: WAV header, pipeline import, grid, checks")
+    timed(P, "compiled_localizer", "localizer: cache key, load, run-once check")
+    timed(P, "run_localizer", "frames: read + localize on the worker threads")
+    return r
+
+L._read_wav = after_read
+timed(L, "_load_mics", "imports: jax, numpy, vinejax (geometry loads JAX)")
+starting(L, "print_frames", "results to rows (gaps, reasons)")
+timed(L, "print_frames", "JSON rows written")
+mark("python start-up, vinejax.cli, argparse")
+sys.argv = ["vinejax", *sys.argv[1:]]
+rc = cli.main()
+sys.stdout.flush()
+mark("exit")
+print("STAGES " + json.dumps(marks), file=sys.stderr)
+sys.exit(rc)
+"""
+
+
+def stages(wav: Path, env: dict, runs: int) -> dict:
+    """Where the time of a warm ``vinejax localize`` of ``wav`` goes: wall and CPU seconds
+    per stage (the command run through a wrapper that timestamps its steps; the
+    interpreter's own start before the wrapper runs is the rest of the child's total);
+    the medians of ``runs`` runs per stage."""
+    rows: dict = {}
+    totals = []
+    for _ in range(runs):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        p = subprocess.run(
+            [sys.executable, "-c", _STAGES, *_cli(wav)[3:]],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if p.returncode:
+            raise RuntimeError(f"stages run failed: {p.stderr[-2000:]}")
+        cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        line = [x for x in p.stderr.splitlines() if x.startswith("STAGES ")][-1]
+        marks = json.loads(line[len("STAGES ") :])
+        prev_w = prev_c = 0.0
+        for name, w, c in marks:
+            rows.setdefault(name, []).append((w - prev_w, c - prev_c))
+            prev_w, prev_c = w, c
+        rows.setdefault("interpreter start before the wrapper, exit", []).append(
+            (wall - prev_w, cpu - prev_c)
+        )
+        totals.append((wall, cpu, os.getloadavg()[0]))
+    out = {
+        name: {
+            "wall_s": statistics.median(v[0] for v in vs),
+            "cpu_s": statistics.median(v[1] for v in vs),
+        }
+        for name, vs in rows.items()
+    }
+    out["total"] = {
+        "wall_s": statistics.median(t[0] for t in totals),
+        "cpu_s": statistics.median(t[1] for t in totals),
+        "load": [t[2] for t in totals],
+    }
+    for name, v in out.items():
+        print(f"    {name:55s} {v['wall_s']:6.3f} s wall {v['cpu_s']:6.3f} s cpu")
+    return out
 
 
 def engine(wav: Path) -> dict:
@@ -355,13 +482,17 @@ def main() -> None:
             wav = sub / "rec.wav"
             write_recording(wav, seconds)
             res[label] = compare_file(wav, args.runs, cache, args.base)
+            print(f"  {label}: stages of a warm run (median of {args.runs})")
+            res[label]["stages (vinejax warm)"] = stages(
+                wav, _env(ROOT, VINEJAX_CACHE_DIR=str(cache)), args.runs
+            )
             s = res[label]
             print(
                 f"{label}: "
                 + ", ".join(
                     f"{k} {v['median_wall_s']:.2f} s ({v['x_numpy_wall']:.2f}x numpy)"
                     for k, v in s.items()
-                    if isinstance(v, dict)
+                    if isinstance(v, dict) and "x_numpy_wall" in v
                 )
             )
             if args.engine and label == "10 min":
