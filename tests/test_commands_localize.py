@@ -548,3 +548,18 @@ def test_json_output_is_written_in_blocks(monkeypatch, capsys):
     out = capsys.readouterr().out
     assert out == "".join(localize.json_rows(res, False, 2))
     assert len(out.splitlines()) == 10
+
+
+def test_the_wav_file_is_closed_on_success_and_on_error(rec, capsys):
+    import gc
+    import warnings
+
+    d, _ = rec
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        ok = [d / "a.wav", "--mics", d / "mics.json", *SMALL, "--json"]
+        assert _run(ok, capsys)[0] == 0
+        bad = [d / "a.wav", "--mics", d / "mics.json", *SMALL, "--band", "9000", "9500"]
+        assert _run(bad, capsys)[0] == 2  # refused after the WAV was opened
+        gc.collect()
+    assert not [w for w in seen if issubclass(w.category, ResourceWarning)]

@@ -381,6 +381,15 @@ def _plan_grid_file(spec: str, field: str, dim: int) -> GridPlan:
 
 
 def run(args: argparse.Namespace) -> int:
+    opened: list = []  # the WAV stream, closed however the command ends
+    try:
+        return _run(args, opened)
+    finally:
+        for stream in opened:
+            stream.close()
+
+
+def _run(args: argparse.Namespace, opened: list) -> int:
     from vinejax.cli import CommandError, prefer_fast_compilation
 
     if not long_recording(args.recording, args.frame, args.hop):
@@ -391,6 +400,8 @@ def run(args: argparse.Namespace) -> int:
     wav_path, meta, side = _locate(args.recording)
     mics = _load_mics(args, meta, side)
     fs, signals, missing = _read_wav(wav_path)
+    if hasattr(signals, "close"):
+        opened.append(signals)
     from vinejax import grids, pipeline
     from vinejax.arraycheck import check_array, check_frame
     from vinejax.wavio import TruncatedWavWarning
