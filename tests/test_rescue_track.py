@@ -557,8 +557,9 @@ def test_two_intermittent_sources_keep_two_tracks():
         clean = []
         for seed in range(3):
             rng = np.random.default_rng(seed)
-            # A talks, pauses; B starts while A's track coasts (1.4 s); then 1 s each in turn
-            turn = np.select([times < 3.0, times < 4.4], [0, 2], 1 - ((times - 4.4) // 1.0) % 2)
+            # A talks, pauses; B starts while A's track coasts (1.9 s); then 1 s each in turn
+            turn = np.select([times < 3.0, times < 4.9, times < 5.4], [0, 2, 1],
+                             ((times - 5.4) // 1.0) % 2)  # fmt: skip
             a = _talker(times, 0.2, 0.0, turn == 0, rng)
             b = _talker(times, 0.2 + np.pi / 3, 0.0, turn == 1, rng)
             tr = Tracker("far", gate_sigma=gate_sigma)

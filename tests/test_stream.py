@@ -200,6 +200,26 @@ def test_former_smoothing_still_works_and_bad_input(scene):
     assert s.tracker.max_distance == 0.3
 
 
+def test_live_loop_survives_a_device_restart_and_nan_samples(scene, stream):
+    """Device time going backwards (the Teensy restarted: sample index back to 0) and NaN
+    samples never raise out of push(): the ring and the tracker start afresh (the tracker
+    refuses times going back), NaN frames are invalid and never reach the tracker."""
+    mics, x = scene
+    stream.reset()
+    stream.tracker.reset()
+    a = stream.push(x, 50_000)
+    tid = a[-1].track_id
+    assert tid > 0
+    bad = x.copy()
+    bad[2, 100:200] = np.nan
+    b = stream.push(bad[:, :4096], 0)  # index back to 0, and a NaN burst in one channel
+    assert [o.start_index for o in b] == [0, 1024, 2048]
+    assert [o.valid for o in b] == [False, True, True]  # the frame holding NaN samples
+    assert all(o.track_id == -1 for o in b) and stream.tracker.t == b[-1].time_s  # tentative
+    c = stream.push(x[:, 4096:], 4096)
+    assert all(o.valid for o in c) and c[-1].track_id > tid  # a new track after the restart
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="pty")
 def test_emulator_to_live_localizer_finds_source(scene, stream):
     from vinejax.hw.emulator import ArraySource, DeviceEmulator

@@ -7,7 +7,8 @@ estimate over time with a constant-velocity Kalman tracker
 (:class:`vinejax.rescue.track.Tracker`: gating, birth, death, assignment; in far
 field on the circle or sphere). Invalid frames (silent, non-finite), and with a
 calibrated ``detector`` the frames it rejects, never update a track: the tracks only
-coast through them. The tracked estimate is the primary track's
+coast through them (in far field for up to 3 s, longer than a talker's pauses: the
+tracker's defaults). The tracked estimate is the primary track's
 (:meth:`~vinejax.rescue.track.Tracker.primary`). A discontinuity in the device sample
 index (lost packets) empties the ring so that no frame ever spans a gap.
 
@@ -36,9 +37,11 @@ class StreamEstimate(NamedTuple):
         start_index: device sample index of the frame's first sample.
         time_s: ``start_index / fs``, seconds of device time.
         estimate: (D,) raw estimate (position in m, or unit direction); 0 if invalid.
-        smoothed: (D,) tracked estimate: the position of the primary track (the confirmed
-            track with the most detections, then the oldest) at this frame's time;
-            ``estimate`` itself while no track is confirmed or without a tracker.
+        smoothed: (D,) tracked estimate: the position of the primary track
+            (:meth:`~vinejax.rescue.track.Tracker.primary`: the highest recent detection
+            rate) filtered up to this frame (a live stream can only filter; offline,
+            ``Tracker.smoothed`` also uses later frames); ``estimate`` itself while no
+            track is confirmed or without a tracker.
         power: SRP peak value (pair units, in [-P, P]).
         valid: False for silent / non-finite frames.
         outlier: a valid estimate that no confirmed track took while one exists (outside

@@ -72,6 +72,10 @@ DEFAULT_GATE_SIGMA = {"near": None, "far": math.radians(20.0)}
 #: default silence (s) after which a confirmed track dies. Far: 3 s, longer than the
 #: longest gap between detected frames (2.2 s) of the 60 s speech scene of bench_rescue.
 DEFAULT_DEATH_S = {"near": 2.0, "far": 3.0}
+#: default chi-square gate probability. Far: 0.95; on four 60 s moving speech scenes whose
+#: detections hold 30-36 % outliers (reflections, the directional noise source), 0.99 gave
+#: 4, 2, 2 and 11 track switches, 0.95 gave 2, 2, 2 and 4 (no change on cleaner scenes).
+DEFAULT_GATE = {"near": 0.99, "far": 0.95}
 #: default standard deviation of a new track's velocity: m/s / rad/s
 DEFAULT_INITIAL_SPEED = {"near": 1.0, "far": 1.0}
 
@@ -98,11 +102,14 @@ def _chi2_cdf(x: float, dof: int) -> float:
         return 1.0 - math.exp(-x / 2)
     if dof == 3:
         return math.erf(math.sqrt(x / 2)) - math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
-    raise ValueError(f"dof must be 1, 2 or 3, got {dof!r}")
+    if dof in (4, 6):  # even dof: 1 - exp(-x/2) sum_{k < dof/2} (x/2)^k / k!
+        h = x / 2
+        return 1.0 - math.exp(-h) * sum(h**k / math.factorial(k) for k in range(dof // 2))
+    raise ValueError(f"dof must be 1, 2, 3, 4 or 6, got {dof!r}")
 
 
 def chi2_quantile(prob: float, dof: int) -> float:
-    """Quantile of the chi-square distribution with ``dof`` in (1, 2, 3) degrees of freedom.
+    """Quantile of the chi-square distribution with ``dof`` in (1, 2, 3, 4, 6) degrees of freedom.
 
     Closed-form CDFs inverted by bisection (no SciPy): ``chi2_quantile(0.99, 2) = 9.21``.
     """
@@ -376,7 +383,8 @@ class Tracker:
             ``D = 2`` on the circle, ``D = 3`` on the sphere).
         dim: D (2 or 3); default: taken from the first non-empty detections.
         gate: chi-square gate probability in (0, 1): a detection is a candidate for a
-            track when its Mahalanobis distance is inside this quantile (default 0.99).
+            track when its Mahalanobis distance is inside this quantile (default 0.99
+            near, 0.95 far: see :data:`DEFAULT_GATE`).
         birth_n: hits after which a tentative track is confirmed (default 3).
         death_s: a confirmed track silent for longer than this dies (s; default 2 near,
             3 far: longer than a talker's pauses, see :data:`DEFAULT_DEATH_S`).
@@ -412,7 +420,7 @@ class Tracker:
         field: str = "near",
         *,
         dim: int | None = None,
-        gate: float = 0.99,
+        gate: float | None = None,
         birth_n: int = 3,
         death_s: float | None = None,
         max_sigma: float | None = None,
@@ -431,7 +439,7 @@ class Tracker:
         if dim is not None and dim not in (2, 3):
             raise ValueError(f"dim must be 2, 3 or None (from the detections), got {dim!r}")
         try:
-            g = float(gate)
+            g = float(DEFAULT_GATE.get(field, 0.99) if gate is None else gate)
         except (TypeError, ValueError):
             g = float("nan")
         if not 0.0 < g < 1.0:
