@@ -367,14 +367,40 @@ def _both_within(ests, truth, tol_deg: float) -> bool:
 
 
 def section_track(ctx: Context) -> dict:
-    """A source at 1 m/s on a 2 m circle: track error vs per-frame error, switches."""
+    """A source at 1 m/s on a 2 m circle: track error vs per-frame error, switches.
+
+    Per scene: the live reading (the Kalman filter, what ``vinejax live`` and the filtered
+    ``--track`` path give), the offline reading (``Tracker.smoothed``: the RTS smoother
+    over each track), track switches (CLEAR-MOT association: the track matched to the
+    source at the previous detected frame stays matched while within 20 deg, else the
+    nearest within 20 deg; the former reading, the nearest track at every frame, beside
+    it), and the error budget: the far-field azimuth bias that the microphone position
+    error alone gives (noise-free TDOAs of the scene's real microphones fitted with the
+    nominal ones), a bias that follows the azimuth and that no tracker following a walker
+    can average away, against the per-frame error.
+    """
     from vinejax.rescue import Tracker, scenes
+
+    def mic_bias_deg(true_mics, az):
+        """Azimuth (deg) the nominal array fits to the true array's noise-free TDOAs,
+        minus the true azimuth, at azimuths ``az`` (rad): least squares on a 0.01 deg grid."""
+        i, j = np.triu_indices(len(ctx.mics), 1)
+        cand = np.radians(np.arange(0.0, 360.0, 0.01))
+        nom = np.stack([np.cos(cand), np.sin(cand)], 1) @ (ctx.mics[j] - ctx.mics[i]).T
+        real = np.stack([np.cos(az), np.sin(az)], 1) @ (true_mics[j] - true_mics[i]).T
+        best = np.array([np.argmin(((nom - r) ** 2).sum(1)) for r in real])
+        return np.degrees(np.angle(np.exp(1j * (cand[best] - az))))
+
+    def switches(ids):
+        ids = [k for k in ids if k > 0]
+        return sum(1 for a, b in zip(ids, ids[1:], strict=False) if a != b), len(set(ids))
 
     out = []
     t_start = time.perf_counter()
     for kind in ctx.args.track_kinds:
         seed = 9000 + (kind == "speech")
         t0 = time.perf_counter()
+        true_mics = ctx.true_mics(seed)
         sc = scenes.moving_scene(
             radius=2.0,
             speed=1.0,
@@ -383,7 +409,7 @@ def section_track(ctx: Context) -> dict:
             kind=kind,
             snr_db=ctx.args.track_snr,
             seed=seed,
-            mics=ctx.true_mics(seed),
+            mics=true_mics,
             step_m=ctx.args.track_step,
             **ctx.scene_kw(),
         )
@@ -391,10 +417,11 @@ def section_track(ctx: Context) -> dict:
         ev = ctx.evidence(sc.signals, "far")
         truth = sc.directions[0]  # (L, 2) at frame centres
         centre_t = ev.times + ev.frame_s / 2
-        tracker = Tracker("far", dim=2)
-        track_err, frame_err, assoc_ids = [], [], []
+        tracker = Tracker("far", dim=2, keep_history=True)
+        track_err, frame_err, assoc_ids, near_ids, matched = [], [], [], [], []
         prim_err, prim_frame_err, prim_ids, prim_all = [], [], [], []
-        n_det = 0
+        n_det, prev = 0, None
+        cpu = time.process_time()
         for i in range(ev.times.size):
             det = bool(ev.detected[i] and ev.valid[i])
             z = ev.estimates[i][None] if det else None
@@ -409,27 +436,40 @@ def section_track(ctx: Context) -> dict:
                 prim_ids.append(prim.id)
                 prim_err.append(float(_angle(prim.position, truth[i])))
                 prim_frame_err.append(float(_angle(ev.estimates[i], truth[i])))
-            if not tracks:
-                assoc_ids.append(-1)
-                continue
             errs = np.array([_angle(tr.position, truth[i]) for tr in tracks])
-            j = int(np.argmin(errs))
-            if errs[j] > 20.0:  # no track on the source (MOT-style association gate)
+            near = int(np.argmin(errs)) if tracks else -1
+            near_ids.append(tracks[near].id if tracks and errs[near] <= 20.0 else -1)
+            j = next((k for k, tr in enumerate(tracks) if tr.id == prev and errs[k] <= 20.0), near)
+            if j < 0 or errs[j] > 20.0:  # no track on the source (20 deg association gate)
                 assoc_ids.append(-1)
                 continue
-            assoc_ids.append(tracks[j].id)
+            prev = tracks[j].id
+            assoc_ids.append(prev)
+            matched.append((i, prev))
             track_err.append(float(errs[j]))
             frame_err.append(float(_angle(ev.estimates[i], truth[i])))
-        ids = [k for k in assoc_ids if k > 0]
-        switches = sum(1 for a, b in zip(ids, ids[1:], strict=False) if a != b)
-        all_frame = _angle(ev.estimates[ev.detected & ev.valid], truth[ev.detected & ev.valid])
+        tracker_cpu_s = time.process_time() - cpu
+        paths = {tid: tracker.smoothed(tid) for tid in {tid for _, tid in matched}}
+        smooth_err = [
+            float(_angle(paths[tid].positions[np.searchsorted(paths[tid].times, centre_t[i])],
+                         truth[i]))
+            for i, tid in matched
+        ]  # fmt: skip
+        sw, n_ids = switches(assoc_ids)
+        sw_near, _ = switches(near_ids)
+        use = ev.detected & ev.valid
+        all_frame = _angle(ev.estimates[use], truth[use])
+        bias = np.abs(mic_bias_deg(true_mics, np.arctan2(truth[use, 1], truth[use, 0])))
         te = float(np.mean(track_err)) if track_err else None
+        se = float(np.mean(smooth_err)) if smooth_err else None
         fe = float(np.mean(frame_err)) if frame_err else None
         ratio = te / fe if te is not None and fe else None
+        s_ratio = se / fe if se is not None and fe else None
         p_te = float(np.mean(prim_err)) if prim_err else None
         p_fe = float(np.mean(prim_frame_err)) if prim_frame_err else None
         p_ratio = p_te / p_fe if p_te is not None and p_fe else None
         p_switches = sum(1 for a, b in zip(prim_ids, prim_ids[1:], strict=False) if a != b)
+        allowed = max(1, math.floor(ctx.args.track_seconds / 60.0))
         row = {
             "primary_track_error_deg": p_te,
             "primary_per_frame_error_same_frames_deg": p_fe,
@@ -444,22 +484,30 @@ def section_track(ctx: Context) -> dict:
             "detected_frames": n_det,
             "frames_with_track_on_source": len(track_err),
             "track_error_deg": te,
+            "smoothed_track_error_deg": se,
             "per_frame_error_same_frames_deg": fe,
             "per_frame_error_all_detected_deg": float(np.mean(all_frame)),
+            "per_frame_outliers_over_10deg": float(np.mean(all_frame > 10.0)),
             "ratio_track_per_frame": ratio,
-            "track_switches": switches,
-            "distinct_track_ids_on_source": len(set(ids)),
+            "ratio_smoothed_per_frame": s_ratio,
+            "track_switches": sw,
+            "track_switches_nearest_reading": sw_near,
+            "distinct_track_ids_on_source": n_ids,
+            "mic_error_bias_deg": float(np.mean(bias)),
+            "mic_error_bias_over_per_frame": float(np.mean(bias) / np.mean(all_frame)),
+            "tracker_cpu_ms_per_frame": 1e3 * tracker_cpu_s / max(ev.times.size, 1),
             "render_s": render_s,
             "verdict_error": _verdict(ratio is not None and ratio <= 0.7),
-            "verdict_switches": _verdict(
-                switches <= max(1, math.floor(ctx.args.track_seconds / 60.0))
-            ),
+            "verdict_error_smoothed": _verdict(s_ratio is not None and s_ratio <= 0.7),
+            "verdict_switches": _verdict(sw <= allowed),
         }
         out.append(row)
         print(
-            f"  track {kind:6s}: track {te} deg vs per-frame {fe} deg (x{ratio}),"
-            f" {switches} switches, {len(track_err)}/{n_det} frames on a track; primary"
-            f" track {p_te} deg vs {p_fe} deg (x{p_ratio}), {p_switches} switches",
+            f"  track {kind:6s}: filter {te} deg, smoothed {se} deg vs per-frame {fe} deg"
+            f" (x{ratio}, x{s_ratio}), {sw} switches ({sw_near} nearest reading),"
+            f" {len(track_err)}/{n_det} frames on a track; mic-error bias"
+            f" {row['mic_error_bias_deg']:.2f} deg; primary track {p_te} deg vs {p_fe} deg"
+            f" (x{p_ratio}), {p_switches} switches",
             flush=True,
         )
     return {"rows": out, "seconds": time.perf_counter() - t_start}
@@ -679,26 +727,36 @@ def _markdown(res: dict) -> str:
             "",
             "Requirement: track error <= 0.7x per-frame error; <= 1 track switch in 60 s.",
             "",
-            "Two readings: the track nearest the truth at each detected frame (MOT-style"
-            " association within 20 deg; switches = changes of its id) and the tracker's"
-            " `primary()` track (what `vinejax localize --track` reports, no truth used).",
+            "Readings: the filter (live: `vinejax live`, the filtered `--track` path) and the"
+            " RTS smoother over each whole track (offline, `Tracker.smoothed`), both on the"
+            " track matched to the source (CLEAR-MOT: the previous frame's match is kept while"
+            " within 20 deg, else the nearest track within 20 deg; switches = changes of its"
+            " id; in brackets the former reading, the nearest track at every frame), and the"
+            " tracker's `primary()` track (what `vinejax localize --track` reports, no truth"
+            " used). Error budget: the azimuth bias that the microphone position error alone"
+            " gives (noise-free TDOAs of the scene's microphones fitted with the nominal"
+            " array), mean over the same frames: it follows the azimuth, so a tracker that"
+            " follows a walker cannot average it away.",
             "",
-            "| source | SNR | seconds | frames on a track / detected | track error |"
-            " per-frame error (same frames) | ratio | switches | verdicts |"
+            "| source | SNR | seconds | frames on a track / detected | per-frame error"
+            " (same frames) | filter error (ratio) | smoothed error (ratio) | switches |"
+            " mic-error bias (/ per-frame) | verdicts filter / smoothed / switches |"
             " primary: error / per-frame / ratio / switches |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in tr["rows"]:
-            te = r["track_error_deg"]
             fe = r["per_frame_error_same_frames_deg"]
-            ratio = r["ratio_track_per_frame"]
+            ratio, s_ratio = r["ratio_track_per_frame"], r.get("ratio_smoothed_per_frame")
             lines.append(
                 f"| {r['kind']} | {r['snr_db']:g} dB | {r['seconds']:g} |"
                 f" {r['frames_with_track_on_source']}/{r['detected_frames']} |"
-                f" {'-' if te is None else f'{te:.2f} deg'} |"
-                f" {'-' if fe is None else f'{fe:.2f} deg'} |"
-                f" {'-' if ratio is None else f'{ratio:.2f}'} | {r['track_switches']} |"
-                f" {r['verdict_error']} / {r['verdict_switches']} |"
+                f" {_fmt(fe)} | {_fmt(r['track_error_deg'])} ({_fmt(ratio, '')}) |"
+                f" {_fmt(r.get('smoothed_track_error_deg'))} ({_fmt(s_ratio, '')}) |"
+                f" {r['track_switches']} ({r.get('track_switches_nearest_reading', '-')}) |"
+                f" {_fmt(r.get('mic_error_bias_deg'))}"
+                f" ({_fmt(r.get('mic_error_bias_over_per_frame'), '')}) |"
+                f" {r['verdict_error']} / {r.get('verdict_error_smoothed', '-')} /"
+                f" {r['verdict_switches']} |"
                 f" {_fmt(r['primary_track_error_deg'])} / "
                 f"{_fmt(r['primary_per_frame_error_same_frames_deg'])} /"
                 f" {_fmt(r['primary_ratio'], '')} / {r['primary_switches']} |"
