@@ -1,4 +1,5 @@
-"""Detection (vinejax.rescue.detect): a threshold calibrated on noise only, and its power.
+"""Detection (vinejax.rescue.detect): thresholds calibrated on noise only (simulated or a
+recording), their power, the level-rise term.
 
 One small geometry (the paper's circle, 16 kHz, 512-sample frames, 10 cm near grid):
 the engine compiles once for the module.
@@ -28,15 +29,60 @@ def engine():
 
 @pytest.fixture(scope="module")
 def detector(engine):
-    return D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, seconds=32.0, seed=0)
+    # 2000 frames: the level-rise floor is shared by 31 frames, so the rate's quantile
+    # needs more frames than a per-frame statistic (held-out rates over 6 seeds of 1000
+    # calibration frames: 0.4-3.2 %; of 2000: 0.95-1.9 %)
+    kw = {"seconds": 64.0, "seed": 0, "next_sources": 0}  # next sources: test_rescue_sources
+    return D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, **kw)
 
 
 def test_calibrated_false_alarm_rate_holds_on_fresh_noise(engine, detector):
     assert detector.false_alarm == 0.01 and detector.statistic == "peak"
-    assert detector.n_frames == 1000 and "directional" in detector.calibration
-    fresh = D.score_frames(engine, D.noise_frames(MICS, FS, 1000, N, seed=123))
-    rate = float(np.mean(D.detect(fresh, detector)))
+    assert detector.n_frames == 2000 and "directional" in detector.calibration
+    assert detector.calibration.startswith("simulated:") and detector.floor_frames == 31
+    fresh, levels = D.score_levels(engine, D.noise_frames(MICS, FS, 2000, N, seed=123))
+    rate = float(np.mean(D.detect(fresh, detector, levels)))
+    assert 0.003 <= rate <= 0.025, rate  # 1 % +- 3 sd (calibration and test)
+    # the union of the two tests: each alone flags fewer
+    alone = np.mean(D.detect(fresh, detector._replace(rise_db=None)))
+    assert alone < rate
+
+
+#: machinery the simulated calibration does not know: two sources elsewhere, 0.6 of the
+#: noise power (two, as the default: simulate_frames compiled once)
+MACHINE = {"noise_sources": ((1.2, -0.6), (0.3, 1.0)), "noise_source_fraction": 0.6}
+
+
+def test_calibration_on_a_noise_recording_holds_its_rate_on_held_out_noise(engine, detector):
+    """A noise-only recording of the site (another realisation than the held-out noise)
+    sets the rate there; the simulated calibration does not know this machinery."""
+    rec = D.noise_frames(MICS, FS, 1000, N, seed=1, **MACHINE)
+    held, levels = D.score_levels(engine, D.noise_frames(MICS, FS, 1000, N, seed=2, **MACHINE))
+    signals = rec.transpose(1, 0, 2).reshape(MICS.shape[0], -1)  # (M, T) as recorded
+    det = D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, noise=signals, next_sources=0)
+    assert det.calibration.startswith("recording: 1000 frames") and det.n_frames == 1000
+    rate = float(np.mean(D.detect(held, det, levels)))
     assert 0.001 <= rate <= 0.025, rate
+    assert np.mean(D.detect(held, detector, levels)) > 0.5  # the simulated one: wrong here
+    assert D.Detector.from_dict(det.to_dict()) == det
+
+
+def test_level_rise_is_a_running_minimum():
+    rng = np.random.default_rng(3)
+    x = rng.normal(0.0, 1.0, 40)
+    x[[5, 6, 20]] = np.nan  # frames that are not valid: out of the floor, never risen
+    w = 7
+    want = np.full(x.size, -np.inf)
+    for i in range(x.size):
+        past = [v for v in x[max(0, i - w + 1) : i + 1] if np.isfinite(v)]
+        if np.isfinite(x[i]):
+            want[i] = x[i] - min(past)
+    np.testing.assert_allclose(D.level_rise(x, w), want)
+    s = rng.normal(size=500)
+    r = rng.normal(size=500)
+    ts, tr, q = D.union_thresholds(s, r, 0.02)
+    union = np.mean((s > ts) | (r > tr))
+    assert 0.01 <= q <= 0.02 and 0.015 <= union <= 0.02, (q, union)
 
 
 def _source_frames(signal, db, key):
@@ -58,10 +104,10 @@ def test_a_0_db_source_is_detected_in_at_least_90_percent_of_frames(engine, dete
     f = np.fft.rfftfreq(N, 1 / FS)
     spec[:, (f < 300) | (f > 3400)] = 0
     band = np.fft.irfft(spec, n=N, axis=-1).astype(np.float32)
-    white = D.score_frames(engine, _source_frames(white, 0.0, key))  # one compiled shape
-    limited = D.score_frames(engine, _source_frames(band, 0.0, key))
-    for scores in (white, limited):
-        assert np.mean(D.detect(scores, detector)) >= 0.9
+    white = D.score_levels(engine, _source_frames(white, 0.0, key))  # one compiled shape
+    limited = D.score_levels(engine, _source_frames(band, 0.0, key))
+    for scores, levels in (white, limited):  # continuous: the score's threshold finds it
+        assert np.mean(D.detect(scores, detector, levels)) >= 0.9
 
 
 def test_scores_match_the_statistic_of_the_maps(engine):
@@ -72,6 +118,11 @@ def test_scores_match_the_statistic_of_the_maps(engine):
     want = np.max(m, axis=-1) / engine.num_pairs
     np.testing.assert_allclose(out["score"][:8], want, rtol=1e-5)
     assert np.all(out["score"][8:] == -np.inf)  # silent padding: not valid, never detected
+    # the in-band level: 10 log10 of the mean |rfft|^2 over channels and band bins
+    spec = np.fft.rfft(x.astype(np.float64), axis=-1)[..., engine._bins]
+    level = 10 * np.log10(np.mean(np.abs(spec) ** 2, axis=(1, 2)))
+    np.testing.assert_allclose(out["level"][:8], level, atol=1e-3)
+    assert np.all(np.isnan(out["level"][8:]))
     c = activity_score(m, engine.num_pairs, "contrast")
     np.testing.assert_allclose(c, (m.max(-1) - m.mean(-1)) / m.std(-1), rtol=1e-5)
 
@@ -116,3 +167,39 @@ def test_bad_input_is_named(engine):
         D.Detector.from_dict({"threshold": 1, "false_alarm": 0.01, "statistic": "x"})
     with pytest.raises(ValueError, match="noise_sources must be"):
         D.noise_frames(MICS, FS, 4, N, noise_sources=[[1.0, 2.0, 3.0, 4.0]])
+    rec = np.random.default_rng(0).standard_normal((MICS.shape[0], 60 * N)).astype(np.float32)
+    kw = {"grid": GRID, "engine": engine}
+    with pytest.raises(ValueError, match="noise recording gives 60 noise frames, too few"):
+        D.calibrate_detector(MICS, FS, noise=rec, **kw)
+    with pytest.raises(ValueError, match="noise has 4 channels but mics lists 5"):
+        D.calibrate_detector(MICS, FS, noise=rec[:4], **kw)
+    frames = rec.reshape(MICS.shape[0], 60, N).transpose(1, 0, 2)  # (L, M, N) frames
+    with pytest.raises(ValueError, match="noise has 4 channels but mics lists 5"):
+        D.calibrate_detector(MICS, FS, noise=frames[:, :4], **kw)
+    with pytest.raises(ValueError, match="noise recording gives 60 noise frames, too few"):
+        D.calibrate_detector(MICS, FS, noise=frames, **kw)
+    with pytest.raises(ValueError, match="noise frames have 256 samples, the engine takes 512"):
+        D.calibrate_detector(MICS, FS, noise=frames[..., :256], **kw)
+    bad = np.tile(rec, (1, 3))
+    bad[2, 7 * N + 3] = np.nan
+    with pytest.raises(ValueError, match="noise has NaN or inf samples in 1 of 180 frames"):
+        D.calibrate_detector(MICS, FS, noise=bad, **kw)
+    with pytest.raises(ValueError, match="shorter than one 512-sample frame"):
+        D.calibrate_detector(MICS, FS, noise=rec[:, :100], **kw)
+    with pytest.raises(ValueError, match=r"noise must be \(M, T\) samples or"):
+        D.calibrate_detector(MICS, FS, noise=rec[0], **kw)
+    with pytest.raises(ValueError, match="false_alarm must be a rate in"):
+        D.calibrate_detector(MICS, FS, noise=rec, false_alarm=1.0, **kw)
+    with pytest.raises(ValueError, match="floor_s must be a positive duration"):
+        D.calibrate_detector(MICS, FS, floor_s=0.0, **kw)
+    with pytest.raises(ValueError, match="next_sources must be an integer >= 0"):
+        D.calibrate_detector(MICS, FS, next_sources=-1, **kw)
+    rise = D.Detector(0.5, 0.01, "peak", "test", 100, 1.0, 5)
+    with pytest.raises(ValueError, match="pass the frames' levels"):
+        D.detect([1.0], rise)
+    with pytest.raises(ValueError, match="levels must have the scores' shape"):
+        D.detect([1.0, 2.0], rise, [1.0])
+    with pytest.raises(ValueError, match="rise_db but floor_frames < 1"):
+        D.Detector.from_dict({**rise.to_dict(), "floor_frames": 0})
+    with pytest.raises(ValueError, match="floor_frames must be an integer >= 1"):
+        D.level_rise([1.0], 0)

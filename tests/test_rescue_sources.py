@@ -31,7 +31,8 @@ GRID = grids.azimuth_grid(2.0)
 @pytest.fixture(scope="module")
 def setup():
     eng = make_engine(MICS, GRID, FS, frame=N, field="far")
-    det = D.calibrate_detector(MICS, FS, grid=GRID, engine=eng, seconds=24.0, seed=1)
+    kw = {"seconds": 24.0, "seed": 1, "next_sources": 2}  # k_max 3-4: the last repeats
+    det = D.calibrate_detector(MICS, FS, grid=GRID, engine=eng, **kw)
     rng = np.random.default_rng(2)
     az1 = rng.uniform(-math.pi, math.pi, W)
     az2 = az1 + math.radians(60.0)
@@ -95,7 +96,9 @@ def test_one_source_stops_after_one_and_noise_gives_none(setup):
         found = S.find_sources(ev, (k * F * N / FS, (k + 1) * F * N / FS), k_max=3, bootstrap=50)
         counts.append(len(found))
         assert found and _az_err(found[0].estimate, az1[k]) <= 5.0
-    assert sum(c == 1 for c in counts) >= W - 1, counts
+    # the stop rule's stated rate: a spurious second source in window_false_alarm = 1 %
+    # of windows; 2 or more of 12 would have probability 0.6 % at that rate
+    assert sum(c >= 2 for c in counts) <= 1 and sum(c == 1 for c in counts) >= W - 1, counts
     noise = D.noise_frames(MICS, FS, 256, N, seed=9)[:F]  # the calibration's compiled shape
     evn = E.evidence_from_frames(noise, MICS, FS, grid=GRID, engine=setup[0], detector=setup[1])
     assert S.find_sources(evn, (0.0, 1.0), k_max=4) == []

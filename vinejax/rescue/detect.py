@@ -1,19 +1,38 @@
 """Is anyone there? A per-frame activity score and a threshold for a stated false-alarm rate.
 
 The score of a frame is a statistic of its SRP map (:func:`activity_score`; default
-``"contrast"``: the SRP peak against the map's own spread, ``(max - mean) / std``).
-A :class:`Detector` is a threshold on it, calibrated by :func:`calibrate_detector`:
+``"peak"``: the mean pair coherence at the SRP peak). A :class:`Detector` detects a frame
+when its score is above a threshold OR (by default, ``floor_s``) when the frame's in-band
+level rose above its floor by more than ``rise_db`` (:func:`level_rise`: the level
+against its running minimum over the last second, as speech-presence detectors track a
+noise floor; the level is computed in the same jitted pass,
+:func:`vinejax.rescue.engine.band_level`). The two thresholds are calibrated together
+by :func:`calibrate_detector` so that their union flags ``false_alarm`` of the frames of
+noise-only input:
 
-1. simulate ``seconds`` of noise only, no source (:func:`vinejax.simulate.simulate_frames`
-   with the source term switched off): a diffuse field (sin x / x coherence) plus
-   directional noise sources (default :data:`DEFAULT_NOISE_SOURCES`, the lab's two ducts
-   of :class:`vinejax.reproduce.Settings`, carrying :data:`DEFAULT_NOISE_FRACTION` of the
-   ambient power) and microphone self-noise 16 dB below the ambient;
-2. score every frame with the same jitted pass that scores a recording
-   (:class:`vinejax.rescue.engine.EvidenceEngine` for the same microphones, grid,
-   band and frame length);
-3. take the empirical ``1 - false_alarm`` quantile as the threshold: a frame is
-   detected when its score is strictly above it.
+* a noise-only recording of the site (``noise=``: the robot holds still, nobody calls),
+  when there is one: the detector then knows the site's machinery and reverberation;
+* else (the default) ``seconds`` of simulated noise only
+  (:func:`vinejax.simulate.simulate_frames` with the source term switched off): a diffuse
+  field (sin x / x coherence) plus directional noise sources (default
+  :data:`DEFAULT_NOISE_SOURCES`, the lab's two ducts of :class:`vinejax.reproduce.Settings`,
+  carrying :data:`DEFAULT_NOISE_FRACTION` of the ambient power) and microphone
+  self-noise 16 dB below the ambient.
+
+Every frame is scored with the same jitted pass that scores a recording
+(:class:`vinejax.rescue.engine.EvidenceEngine` for the same microphones, grid, band and
+frame length) and the levels' rise is run over the noise in order, as it is in use. The
+detector also keeps the per-frame thresholds of a further source once ``k`` found sources
+are suppressed (:attr:`Detector.next_thresholds`, the stop rule of
+:func:`vinejax.rescue.find_sources`).
+
+Why the rise term (measured, ``benchmarks/bench_rescue.py --sections evidence``): in a
+reverberant room (RT60 0.3 s) PHAT map statistics of a 0 dB voice and of the room's own
+noise overlap (the reverberant voice spreads its coherence), so the score's threshold
+alone detected 49-60 % of the active frames; a voice raises the in-band level over the
+floor of the pauses between calls whatever the reverberation. The rise cannot see a
+source that never pauses (continuous for longer than the floor window): the score's
+threshold finds those.
 
 The threshold belongs to the geometry it was calibrated on (the map statistic depends on
 the array, grid and band); :func:`detect` applies it. A window of ``n`` frames of which
@@ -57,17 +76,41 @@ DEFAULT_NOISE_SOURCES = ((-2.0, 2.5), (3.0, -1.0))
 DEFAULT_NOISE_FRACTION = 0.3
 #: microphone self-noise below the ambient (dB), as reproduce.Settings
 SENSOR_BELOW_AMBIENT_DB = 16.0
+#: window (s) of the level floor of the detector's level-rise term (minimum statistics
+#: over the last second; measured in benchmarks/bench_evidence.py --only detector)
+DEFAULT_FLOOR_S = 1.0
+#: further-source thresholds a calibration computes (Detector.next_thresholds)
+DEFAULT_NEXT_SOURCES = 3
+#: the looser per-frame rate of the window test (window_test; bench_rescue --sections two)
+DEFAULT_WINDOW_RATE = 0.2
 
 
 class Detector(NamedTuple):
-    """A threshold on the activity score, calibrated for a per-frame false-alarm rate.
+    """A threshold on the activity score (and on the level's rise), calibrated for a
+    per-frame false-alarm rate.
 
     Attributes:
       threshold: frames with ``score > threshold`` are detected.
       false_alarm: the per-frame false-alarm rate it was calibrated for (on noise only).
       statistic: the activity statistic (:data:`STATISTICS`).
-      calibration: what it was calibrated on (one line, for reports).
+      calibration: what it was calibrated on (one line, for reports): starts with
+        ``"recording:"`` (a noise-only recording) or ``"simulated:"``.
       n_frames: calibration frames.
+      rise_db: with a level-rise term, frames whose in-band level is more than
+        ``rise_db`` above its floor (:func:`level_rise`) are detected too (the union
+        of the two tests has the rate ``false_alarm`` on the calibration noise); None:
+        the score's threshold alone.
+      floor_frames: frames of the level's running minimum (0 without a rise term).
+      next_thresholds: per-frame score thresholds for a further source once ``k = 1,
+        2, ...`` found sources are suppressed (:func:`vinejax.rescue.find_sources`): the
+        ``1 - false_alarm`` quantile of the score of the calibration noise with the GCC
+        suppressed around ``k`` random directions (``suppress_s`` wide), i.e. the null
+        "only the found sources and the noise" (the found sources' bands removed, the
+        noise's own peaks kept); empty: ``threshold`` for every source.
+      suppress_s: the suppression half-width (s) the next thresholds were calibrated with.
+      window_rate: a looser per-frame rate of the window test (:func:`window_test`;
+        None: none), and window_thresholds: the score's thresholds at that rate once
+        ``k = 0, 1, 2, ...`` sources are suppressed (the same nulls).
     """
 
     threshold: float
@@ -75,6 +118,26 @@ class Detector(NamedTuple):
     statistic: str
     calibration: str
     n_frames: int
+    rise_db: float | None = None
+    floor_frames: int = 0
+    next_thresholds: tuple[float, ...] = ()
+    suppress_s: float | None = None
+    window_rate: float | None = None
+    window_thresholds: tuple[float, ...] = ()
+
+    def window_threshold(self, k: int) -> float | None:
+        """Per-frame threshold at :attr:`window_rate` after ``k >= 0`` suppressions (the
+        last calibrated one beyond them), None without a window rate."""
+        if self.window_rate is None or not self.window_thresholds:
+            return None
+        return float(self.window_thresholds[min(int(k), len(self.window_thresholds) - 1)])
+
+    def next_threshold(self, k: int) -> float:
+        """Per-frame score threshold for a further source after ``k >= 1`` suppressions
+        (the last calibrated one beyond them; :attr:`threshold` when none were)."""
+        if not self.next_thresholds:
+            return float(self.threshold)
+        return float(self.next_thresholds[min(int(k), len(self.next_thresholds)) - 1])
 
     def to_dict(self) -> dict:
         """JSON-able copy."""
@@ -84,6 +147,12 @@ class Detector(NamedTuple):
             "statistic": self.statistic,
             "calibration": self.calibration,
             "n_frames": int(self.n_frames),
+            "rise_db": None if self.rise_db is None else float(self.rise_db),
+            "floor_frames": int(self.floor_frames),
+            "next_thresholds": [float(v) for v in self.next_thresholds],
+            "suppress_s": None if self.suppress_s is None else float(self.suppress_s),
+            "window_rate": None if self.window_rate is None else float(self.window_rate),
+            "window_thresholds": [float(v) for v in self.window_thresholds],
         }
 
     @classmethod
@@ -91,12 +160,19 @@ class Detector(NamedTuple):
         """The detector of a :meth:`to_dict` copy (e.g. cached per geometry by a command, so
         the calibration runs once). Raises ValueError naming a missing or bad field."""
         try:
+            rise = d.get("rise_db")
             det = cls(
                 float(d["threshold"]),
                 float(d["false_alarm"]),
                 str(d["statistic"]),
                 str(d.get("calibration", "")),
                 int(d.get("n_frames", 0)),
+                None if rise is None else float(rise),
+                int(d.get("floor_frames", 0)),
+                tuple(float(v) for v in d.get("next_thresholds", ())),
+                None if d.get("suppress_s") is None else float(d["suppress_s"]),
+                None if d.get("window_rate") is None else float(d["window_rate"]),
+                tuple(float(v) for v in d.get("window_thresholds", ())),
             )
         except KeyError as e:
             raise ValueError(f"detector dict lacks {e.args[0]!r}") from None
@@ -107,15 +183,49 @@ class Detector(NamedTuple):
                 f"detector statistic must be one of {STATISTICS}, got {det.statistic!r}"
             )
         _check_rate("false_alarm", det.false_alarm)
+        if det.rise_db is not None and det.floor_frames < 1:
+            raise ValueError(f"detector dict has rise_db but floor_frames < 1: {d!r}")
         return det
 
 
-def detect(scores, detector: Detector) -> np.ndarray:
-    """``(L,)`` bool: frames whose score is above the detector's threshold (NaN: False)."""
+def level_rise(levels, floor_frames: int) -> np.ndarray:
+    """Rise (dB) of each frame's in-band level above its floor: ``(L,) -> (L,)``.
+
+    The floor of frame ``i`` is the minimum of the levels of frames
+    ``i - floor_frames + 1 .. i`` (causal minimum statistics, as speech-presence
+    detectors track a noise floor: the quiet frames between calls set it); frames that
+    are not valid (NaN level) are left out of it. A NaN level gives ``-inf``.
+    """
+    x = np.asarray(levels, np.float64).reshape(-1)
+    w = int(floor_frames)
+    if w < 1:
+        raise ValueError(f"floor_frames must be an integer >= 1, got {floor_frames!r}")
+    finite = np.isfinite(x)
+    padded = np.concatenate([np.full(w - 1, np.inf), np.where(finite, x, np.inf)])
+    floor = np.lib.stride_tricks.sliding_window_view(padded, w).min(axis=-1)
+    return np.where(finite, x - floor, -np.inf)
+
+
+def detect(scores, detector: Detector, levels=None) -> np.ndarray:
+    """``(L,)`` bool: frames whose score is above the detector's threshold (NaN: False),
+    or, for a detector with a level-rise term, whose in-band level ``levels (L,)`` (dB,
+    consecutive frames; :func:`vinejax.rescue.engine.band_level`) rose above its floor by
+    more than ``rise_db`` (:func:`level_rise`)."""
     if not isinstance(detector, Detector):
         raise ValueError(f"detector must be a Detector, got {type(detector).__name__}")
     s = np.asarray(scores, np.float64)
-    return np.isfinite(s) & (s > detector.threshold)
+    out = np.isfinite(s) & (s > detector.threshold)
+    if detector.rise_db is None:
+        return out
+    if levels is None:
+        raise ValueError(
+            "detector has a level-rise term (rise_db): pass the frames' levels (dB, the"
+            " evidence pass's 'level')"
+        )
+    lv = np.asarray(levels, np.float64)
+    if lv.shape != s.shape:
+        raise ValueError(f"levels must have the scores' shape {s.shape}, got {lv.shape}")
+    return out | (level_rise(lv, detector.floor_frames) > detector.rise_db)
 
 
 def window_detected(n_detected: int, n_frames: int, false_alarm: float, alpha: float) -> bool:
@@ -133,6 +243,26 @@ def window_detected(n_detected: int, n_frames: int, false_alarm: float, alpha: f
         return True
     tail = sum(math.comb(n, j) * p**j * (1 - p) ** (n - j) for j in range(k, n + 1))
     return tail < alpha
+
+
+def window_test(detections, n_frames: int, alpha: float) -> int | None:
+    """Whether a window holds a source, from per-frame detections at several rates.
+
+    ``detections``: ``[(detected (n,) bool, per-frame rate), ...]`` (e.g. the detector's
+    own decision at ``false_alarm`` and the score above :meth:`Detector.window_threshold`
+    at :attr:`Detector.window_rate`). The window passes when any one of them passes
+    :func:`window_detected` at ``alpha / len(detections)`` (Bonferroni: a noise-only
+    window passes with probability below ``alpha`` when frames are independent). A few
+    strong frames (a call) pass the strict rate, many weak ones (a steady source whose
+    coherence two sources or reverberation share) the loose one. Returns the index of the
+    first test that passes, or None.
+    """
+    tests = list(detections)
+    a = float(alpha) / max(len(tests), 1)
+    for j, (det, rate) in enumerate(tests):
+        if window_detected(int(np.sum(det)), int(n_frames), float(rate), a):
+            return j
+    return None
 
 
 def calibration_key(engine: EvidenceEngine) -> str:
@@ -212,17 +342,109 @@ def noise_frames(
     return np.concatenate(out)[: int(n_frames)]
 
 
-def score_frames(engine: EvidenceEngine, frames, batch: int = 64) -> np.ndarray:
-    """Activity scores ``(L,)`` of frames ``(L, M, N)`` by the engine's pass (fixed batches)."""
+def score_levels(engine: EvidenceEngine, frames, batch: int = 64, *, gcc: bool = False):
+    """Activity scores ``(L,)`` and in-band levels ``(L,)`` (dB; NaN where not valid) of
+    frames ``(L, M, N)`` by the engine's pass (fixed batches); with ``gcc``, also the
+    frames' window GCCs ``(L, P, W)``."""
     frames = np.asarray(frames, np.float32)
-    out = []
+    keys = ("score", "level", "gcc") if gcc else ("score", "level")
+    parts: dict[str, list] = {k: [] for k in keys}
     for i in range(0, frames.shape[0], batch):
         chunk = frames[i : i + batch]
         pad = batch - chunk.shape[0]
         if pad:
             chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), np.float32)])
-        out.append(engine.run(chunk, with_map=False)["score"][: batch - pad])
+        out = engine.run(chunk, with_map=False)
+        for k in keys:
+            parts[k].append(out[k][: batch - pad])
+    return tuple(np.concatenate(parts[k]) for k in keys)
+
+
+def score_frames(engine: EvidenceEngine, frames, batch: int = 64) -> np.ndarray:
+    """Activity scores ``(L,)`` of frames ``(L, M, N)`` by the engine's pass (fixed batches)."""
+    return score_levels(engine, frames, batch)[0]
+
+
+def suppressed_scores(
+    engine: EvidenceEngine, gccs, k: int, width_s: float, rng, statistic: str
+) -> np.ndarray:
+    """Scores ``(L,)`` of frames' GCCs ``(L, P, W)`` with each frame's GCC suppressed
+    around ``k`` distinct random grid directions / points (``width_s`` half-width,
+    :meth:`EvidenceEngine.suppression_mask`): the null of a further source's score."""
+    g = np.asarray(gccs, np.float32)
+    n_grid = engine.grid.shape[0]
+    masks = np.empty(g.shape, np.float32)
+    for i in range(g.shape[0]):
+        pts = engine.grid[rng.choice(n_grid, size=min(int(k), n_grid), replace=False)]
+        masks[i] = engine.suppression_mask(pts, width_s)
+    out = []
+    for i in range(0, g.shape[0], 256):  # maps in chunks (G values per frame)
+        out.append(np.asarray(activity_score(engine.maps(g[i : i + 256] * masks[i : i + 256]),
+                                             engine.num_pairs, statistic)))  # fmt: skip
     return np.concatenate(out)
+
+
+def union_thresholds(scores, rises, false_alarm: float) -> tuple[float, float, float]:
+    """Thresholds ``(t_score, t_rise, q)`` on two statistics of the same noise-only frames
+    such that ``score > t_score or rise > t_rise`` holds in at most a ``false_alarm`` share
+    of them: each is the empirical ``1 - q`` quantile of its statistic, with the largest
+    ``q`` in ``[p / 2, p]`` (bisection) whose union rate is at most ``p``."""
+    s = np.asarray(scores, np.float64)
+    r = np.asarray(rises, np.float64)
+    p = float(false_alarm)
+
+    def at(q):
+        ts = float(np.quantile(s, 1.0 - q, method="higher"))
+        tr = float(np.quantile(r, 1.0 - q, method="higher"))
+        return ts, tr, float(np.mean((s > ts) | (r > tr)))
+
+    lo, hi = p / 2.0, p
+    ts, tr, rate = at(hi)
+    if rate <= p:
+        return ts, tr, hi
+    best = (*at(lo)[:2], lo)
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        ts, tr, rate = at(mid)
+        if rate <= p:
+            lo, best = mid, (ts, tr, mid)
+        else:
+            hi = mid
+    return best
+
+
+def _noise_recording(noise, engine: EvidenceEngine) -> np.ndarray:
+    """Frames ``(L, M, N)`` float32 of a noise-only recording: ``(M, T)`` samples (framed
+    without overlap) or ``(L, M, N)`` consecutive frames. Raises ValueError naming the
+    problem (shape, channels, NaN/inf samples)."""
+    from vinejax.pipeline import frame_signal
+
+    x = np.asarray(noise)
+    m, n = engine.mics.shape[0], engine.frame
+    if x.ndim not in (2, 3) or not np.issubdtype(x.dtype, np.number):
+        raise ValueError(
+            f"noise must be (M, T) samples or (L, M, N) frames of a noise-only recording, got"
+            f" shape {x.shape}"
+        )
+    if x.shape[-2 if x.ndim == 3 else 0] != m:
+        got = x.shape[-2 if x.ndim == 3 else 0]
+        raise ValueError(
+            f"noise has {got} channels but mics lists {m} microphones: record the noise with"
+            " the same array (channel k is microphone k)"
+        )
+    if x.ndim == 3 and x.shape[-1] != n:
+        raise ValueError(f"noise frames have {x.shape[-1]} samples, the engine takes {n}")
+    if x.ndim == 2:
+        if x.shape[1] < n:
+            raise ValueError(f"noise has {x.shape[1]} samples, shorter than one {n}-sample frame")
+        x = frame_signal(x, n, n)
+    bad = ~np.all(np.isfinite(x), axis=(1, 2))
+    if np.any(bad):
+        raise ValueError(
+            f"noise has NaN or inf samples in {int(bad.sum())} of {x.shape[0]} frames (first"
+            f" frame {int(np.flatnonzero(bad)[0])}): cut them out of the recording"
+        )
+    return np.asarray(x, np.float32)
 
 
 def calibrate_detector(
@@ -239,8 +461,14 @@ def calibrate_detector(
     noise_sources=DEFAULT_NOISE_SOURCES,
     noise_source_fraction: float = DEFAULT_NOISE_FRACTION,
     engine: EvidenceEngine | None = None,
+    noise=None,
+    floor_s: float | None = DEFAULT_FLOOR_S,
+    next_sources: int = DEFAULT_NEXT_SOURCES,
+    suppress_s: float | None = None,
+    window_rate: float | None = DEFAULT_WINDOW_RATE,
 ) -> Detector:
-    """Threshold for a per-frame false-alarm rate on simulated noise-only input.
+    """Threshold for a per-frame false-alarm rate on noise-only input: a recording of the
+    site with nobody calling (``noise``) or, by default, simulated noise.
 
     Args:
       mics: ``(M, D)`` microphone positions (m); grid: ``(G, D)`` candidates.
@@ -248,58 +476,130 @@ def calibrate_detector(
       config: :class:`vinejax.srp.LocalizerConfig` of the evidence pass.
       false_alarm: per-frame false-alarm rate in (0, 1) (default 1 %).
       seconds: noise simulated (the quantile's precision: ``sqrt(p (1 - p) / L)``;
-        90 s = 1938 frames of 2048 at 44.1 kHz gives 1 % +- 0.23 %).
+        90 s = 1938 frames of 2048 at 44.1 kHz gives 1 % +- 0.23 %); not used with
+        ``noise``.
       seed: random seed of the simulation.
       frame: samples per frame.
       statistic: activity statistic (:data:`STATISTICS`).
       noise_sources, noise_source_fraction: the directional noise (see :func:`noise_frames`).
       engine: an already built engine for this geometry (skips building one; its
         microphones, grid, sample rate and frame are the ones calibrated).
+      noise: a noise-only recording made with this array where it is used (the robot
+        holding still, nobody calling): ``(M, T)`` samples at ``fs`` or ``(L, M, N)``
+        consecutive frames; calibrates on it instead of the simulation. It needs at least
+        ``1 / false_alarm`` frames (10x that for a precise quantile) and no NaN/inf.
+      floor_s: window (s) of the level's running-minimum floor of the level-rise term
+        (:func:`level_rise`, :data:`DEFAULT_FLOOR_S`); None: the score's threshold
+        alone (no rise term).
+      next_sources: how many further-source thresholds to calibrate
+        (:attr:`Detector.next_thresholds`, for :func:`vinejax.rescue.find_sources`;
+        0: none, every source then uses ``threshold``).
+      suppress_s: GCC suppression half-width (s) of those thresholds (default
+        ``1 / f_max``, :func:`vinejax.rescue.sources.default_suppression`).
+      window_rate: the looser per-frame rate of the window test (:func:`window_test`,
+        :data:`DEFAULT_WINDOW_RATE`; must be above ``false_alarm``), or None.
 
     Returns:
-      :class:`Detector`; its threshold is the ``1 - false_alarm`` empirical quantile.
+      :class:`Detector`. Without a rise term its threshold is the ``1 - false_alarm``
+      empirical quantile of the scores; with one, the score's and the rise's thresholds
+      are their ``1 - q`` quantiles for the ``q`` at which their union flags at most
+      ``false_alarm`` of the calibration frames (:func:`union_thresholds`).
 
     Raises:
-      ValueError: a rate outside (0, 1), fewer than ``1 / false_alarm`` frames (too few
-        noise seconds to estimate the quantile), a bad geometry (named).
+      ValueError: a rate outside (0, 1), too few noise frames for the rate, a bad
+        noise recording (channels, NaN), a bad geometry (named).
     """
     p = _check_rate("false_alarm", false_alarm)
-    try:
-        secs = float(seconds)
-    except (TypeError, ValueError):
-        secs = math.nan
-    if not (math.isfinite(secs) and secs > 0):
-        raise ValueError(f"seconds must be a positive duration (s), got {seconds!r}")
+    if noise is None:
+        try:
+            secs = float(seconds)
+        except (TypeError, ValueError):
+            secs = math.nan
+        if not (math.isfinite(secs) and secs > 0):
+            raise ValueError(f"seconds must be a positive duration (s), got {seconds!r}")
+    if floor_s is not None:
+        try:
+            fl = float(floor_s)
+        except (TypeError, ValueError):
+            fl = math.nan
+        if not (math.isfinite(fl) and fl > 0):
+            raise ValueError(f"floor_s must be a positive duration (s) or None, got {floor_s!r}")
     if engine is None:
         engine = make_engine(mics, grid, fs, config, frame=frame, statistic=statistic)
     elif engine.statistic != statistic:
         raise ValueError(f"statistic {statistic!r} differs from the engine's {engine.statistic!r}")
-    n = int(secs * engine.fs // engine.frame)
+    if noise is not None:
+        frames = _noise_recording(noise, engine)
+        n = frames.shape[0]
+    else:
+        n = int(secs * engine.fs // engine.frame)
     if n * p < 1.0:
         need = math.ceil(engine.frame / (p * engine.fs) * 10) / 10
+        what = "noise recording" if noise is not None else f"seconds={seconds!r}"
         raise ValueError(
-            f"seconds={seconds!r} gives {n} noise frames, too few for a {p:g} false-alarm"
+            f"{what} gives {n} noise frames, too few for a {p:g} false-alarm"
             f" quantile: give at least {need:g} s (10x that for a precise one)"
         )
-    frames = noise_frames(
-        engine.mics,
-        engine.fs,
-        n,
-        engine.frame,
-        seed=seed,
-        noise_sources=noise_sources,
-        noise_source_fraction=noise_source_fraction,
-    )
-    scores = score_frames(engine, frames)
-    scores = scores[np.isfinite(scores)]
-    threshold = float(np.quantile(scores, 1.0 - p, method="higher"))
-    k = 0 if noise_sources is None else len(noise_sources)
-    what = (
-        f"{n} frames ({n * engine.frame / engine.fs:.1f} s) of simulated noise only: diffuse"
-        f" field + {k} directional sources ({noise_source_fraction:g} of the power) + sensor"
-        f" noise {SENSOR_BELOW_AMBIENT_DB:g} dB below, seed {seed}; statistic {statistic}"
-    )
-    return Detector(threshold, p, statistic, what, n)
+    if noise is None:
+        frames = noise_frames(
+            engine.mics,
+            engine.fs,
+            n,
+            engine.frame,
+            seed=seed,
+            noise_sources=noise_sources,
+            noise_source_fraction=noise_source_fraction,
+        )
+    if isinstance(next_sources, bool) or int(next_sources) != next_sources or next_sources < 0:
+        raise ValueError(f"next_sources must be an integer >= 0, got {next_sources!r}")
+    width = 1.0 / engine.fmax if suppress_s is None else suppress_s
+    if not (np.isscalar(width) and math.isfinite(width) and width > 0):
+        raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
+    if window_rate is not None:
+        wr = _check_rate("window_rate", window_rate)
+        if wr <= p:
+            raise ValueError(f"window_rate must be above false_alarm ({p:g}), got {window_rate!r}")
+    scores, levels, gccs = score_levels(engine, frames, gcc=True)
+    ok = np.isfinite(scores)
+    if ok.sum() * p < 1.0:
+        raise ValueError(
+            f"noise has {int(ok.sum())} valid (not silent) frames of {n}, too few for a {p:g}"
+            " false-alarm quantile: give a longer recording"
+        )
+    secs_used = n * engine.frame / engine.fs
+    if noise is not None:
+        what = f"recording: {n} frames ({secs_used:.1f} s) of a noise-only recording"
+    else:
+        k = 0 if noise_sources is None else len(noise_sources)
+        what = (
+            f"simulated: {n} frames ({secs_used:.1f} s) of simulated noise only: diffuse"
+            f" field + {k} directional sources ({noise_source_fraction:g} of the power) +"
+            f" sensor noise {SENSOR_BELOW_AMBIENT_DB:g} dB below, seed {seed}"
+        )
+    what += f"; statistic {statistic}"
+    rng = np.random.default_rng([int(seed), 31])
+    nulls = [scores[ok]] + [
+        suppressed_scores(engine, gccs[ok], k, width, rng, statistic)
+        for k in range(1, int(next_sources) + 1)
+    ]  # the score with 0, 1, 2, ... random directions suppressed
+
+    def quantile(x, rate):
+        return float(np.quantile(x, 1.0 - rate, method="higher"))
+
+    nxt = tuple(quantile(x, p) for x in nulls[1:])
+    sup = float(width) if nxt else None
+    loose = () if window_rate is None else tuple(quantile(x, float(window_rate)) for x in nulls)
+    wrate = None if window_rate is None else float(window_rate)
+    if floor_s is None:
+        threshold = float(np.quantile(scores[ok], 1.0 - p, method="higher"))
+        return Detector(threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose)
+    w = max(1, round(float(floor_s) * engine.fs / engine.frame))
+    rises = level_rise(levels, w)
+    threshold, rise_db, q = union_thresholds(scores[ok], rises[ok], p)
+    what += f" or level rise over a {w}-frame floor (each at {q:.3g})"
+    return Detector(threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose)
 
 
-__all__ += ["noise_frames", "score_frames", "calibration_key"]
+__all__ += ["noise_frames", "score_frames", "score_levels", "calibration_key"]
+__all__ += ["level_rise", "union_thresholds", "suppressed_scores", "window_test"]
+__all__ += ["DEFAULT_FLOOR_S", "DEFAULT_NEXT_SOURCES", "DEFAULT_WINDOW_RATE"]

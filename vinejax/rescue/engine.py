@@ -9,7 +9,9 @@ table, :func:`~vinejax.srp.lagwindow.gcc_window`, lag lookup and refinement as
 * :meth:`EvidenceEngine.run`: a fixed-shape batch of frames ``(B, M, N)`` -> per
   frame the localizer's :class:`~vinejax.srp.Estimate` fields (the same numbers as
   ``make_localizer``), the window GCC of every pair ``(B, P, L)``, the SRP map
-  ``(B, G)`` and the activity score ``(B,)``;
+  ``(B, G)``, the activity score ``(B,)`` and the in-band level ``(B,)`` (dB,
+  :func:`band_level`: the detector's level-rise term; one mean over the band's spectra
+  already computed, ~1 % of the pass, ``benchmarks/bench_evidence.py --only cost``);
 * :meth:`EvidenceEngine.maps`: maps of (summed, reweighted or suppressed) window GCCs;
 * :meth:`EvidenceEngine.peaks`: refined maxima of maps (always sub-grid refined).
 
@@ -90,6 +92,16 @@ def activity_score(maps, num_pairs: int, statistic: str = DEFAULT_STATISTIC):
     mean = xp.mean(maps, axis=-1)
     std = xp.std(maps, axis=-1)
     return (mx - mean) / xp.maximum(std, 1e-12 * num_pairs + 1e-30)
+
+
+def band_level(spec):
+    """In-band level (dB) of a frame's spectra ``(..., M, K)`` (the band's rfft bins):
+    ``10 log10(mean |X|^2)`` over the channels and bins, ``(...)``; a silent frame gives
+    -300 dB, not -inf. The detector's level-rise term tracks its floor over time
+    (:func:`vinejax.rescue.detect.level_rise`). Traceable; numpy or JAX."""
+    xp = np if isinstance(spec, np.ndarray) else jnp
+    power = xp.mean(xp.real(spec) ** 2 + xp.imag(spec) ** 2, axis=(-1, -2))
+    return 10.0 * xp.log10(power + 1e-30)
 
 
 @functools.lru_cache(maxsize=1)
@@ -174,6 +186,8 @@ class EvidenceEngine:
         interp, table, field = self.config.interp, self._table, self.field
         rtable, stat, p = self._frame_rtable, self.statistic, self.num_pairs
 
+        k0, k1 = int(bins[0]), int(bins[-1]) + 1  # the band (bins are contiguous)
+
         def one(frame):
             status = fast_status(frame)
             spec = spectra(sanitize(frame).astype(jnp.float32))
@@ -182,7 +196,9 @@ class EvidenceEngine:
             est = finish_fast(m, grid, status, field, rtable, False, not scan)
             score = activity_score(m, p, stat)
             score = jnp.where(est.valid, score, -jnp.inf)
-            out = (est.estimate, est.index, est.power, est.valid, est.status, score, gw)
+            level = band_level(spec[..., k0:k1])
+            level = jnp.where(est.valid, level, jnp.nan)
+            out = (est.estimate, est.index, est.power, est.valid, est.status, score, gw, level)
             return (*out, m) if with_map else out
 
         if scan:  # one frame after the other: compiles faster (make_localizer's "scan")
@@ -359,7 +375,7 @@ class EvidenceEngine:
     def _call(self, name: str, jitted, args: tuple):
         """``jitted()(*args)``; with :attr:`cache`, the executable compiled for the
         inputs' shapes is kept in :mod:`vinejax.localizer_cache` (a repeated run traces
-        and compiles nothing) and in the engine; the inputs go to it as one tuple (a
+        and compiles nothing) and in the engine; several inputs go to it as one tuple (a
         pytree: the cache checks an entry it reads by running it on zeros of each)."""
         if not self.cache:
             return jitted()(*args)
@@ -389,14 +405,15 @@ class EvidenceEngine:
         Returns:
           dict of numpy arrays: ``estimate (B, D)``, ``index (B,)``, ``power (B,)``,
           ``valid (B,)``, ``status (B,)`` (as :func:`vinejax.srp.make_localizer`),
-          ``score (B,)`` (``-inf`` where not valid), ``gcc (B, P, L)`` and, with
+          ``score (B,)`` (``-inf`` where not valid), ``gcc (B, P, L)``, ``level (B,)``
+          (in-band level, dB, :func:`band_level`; NaN where not valid) and, with
           ``with_map``, ``map (B, G)``.
         """
         if self.cache:
             out = self._cached_run(with_map, np.shape(frames))(frames)
         else:
             out = (self._run if with_map else self._run_nomap)(frames)
-        keys = ("estimate", "index", "power", "valid", "status", "score", "gcc", "map")
+        keys = ("estimate", "index", "power", "valid", "status", "score", "gcc", "level", "map")
         return {k: np.asarray(v) for k, v in zip(keys, out, strict=False)}
 
     def _cached_run(self, with_map: bool, shape: tuple[int, ...]):

@@ -205,7 +205,8 @@ def evidence_from_frames(
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     valid = cat["valid"].astype(bool)
     scores = np.where(valid, cat["score"], -np.inf)
-    det = valid.copy() if detector is None else valid & detect(scores, detector)
+    levels = np.where(valid, cat["level"], np.nan)  # in-band level (dB): the rise term
+    det = valid.copy() if detector is None else valid & detect(scores, detector, levels)
     return FrameEvidence(
         times=times,
         estimates=cat["estimate"],

@@ -634,6 +634,7 @@ def _assemble(
     speed,
     orbit,
     keep,
+    noise_seed=None,
 ):
     """Scale sources and noise to the stated SNR and build the :class:`Scene`."""
     m_count = mics.shape[0]
@@ -652,6 +653,9 @@ def _assemble(
     p_noise = 10 ** (-snr / 10)
     rng_dir = np.random.default_rng([seed, 2])
     noise_pos = _noise_positions(noise_k, mics, room, rng_dir, MARGIN) if noise_k else None
+    nseed = seed if noise_seed is None else noise_seed
+    if noise_seed is not None:  # the same site (room, poses), another noise realisation
+        rng_dir = np.random.default_rng([nseed, 2, 1])
     directional = np.zeros((m_count + 1, n))
     if noise_k and frac > 0:
         for k in range(noise_k):
@@ -664,11 +668,11 @@ def _assemble(
         dfrac = 1.0 - frac
     else:
         dfrac = 1.0
-    diffuse = _diffuse(np.random.default_rng([seed, 3]), points, fs, n, c)
+    diffuse = _diffuse(np.random.default_rng([nseed, 3]), points, fs, n, c)
     diffuse *= math.sqrt(dfrac * p_noise / np.mean(diffuse**2))
     noise = diffuse + directional
     if sensor_db is not None:  # self-noise of each microphone (none at the centre)
-        sensor = np.random.default_rng([seed, 4]).standard_normal((m_count, n))
+        sensor = np.random.default_rng([nseed, 4]).standard_normal((m_count, n))
         noise[:m_count] += math.sqrt(p_noise * 10 ** (-sensor_db / 10)) * sensor
     total = noise[:m_count] + sum(r for r in received)
 
@@ -772,6 +776,7 @@ def static_scene(
     max_order: int | None = None,
     c: float = SPEED_OF_SOUND,
     keep_components: bool = False,
+    noise_seed: int | None = None,
 ) -> Scene:
     """One or more static sources in a reverberant room with diffuse + directional noise.
 
@@ -796,6 +801,10 @@ def static_scene(
       max_order: image-source order (default Sabine's; a low order makes tests fast).
       c: speed of sound (m/s) of the diffuse coherence (pyroomacoustics uses 343).
       keep_components: keep the separate components (see :class:`Scene`).
+      noise_seed: None (the noise follows ``seed``) or the seed of the noise signals
+        alone (diffuse, directional, sensor): the same site (room, poses, noise source
+        positions, source) heard at another time, e.g. a noise-only calibration
+        recording of the site (``components["noise"]``) made apart from the scene.
 
     Returns:
       The :class:`Scene`.
@@ -803,6 +812,8 @@ def static_scene(
     Raises:
       ValueError: naming the bad argument (shapes, ranges, a scene that does not fit).
     """
+    if noise_seed is not None:
+        noise_seed = _check_seed(noise_seed)
     m, fs, frame, hop, seconds, snr, frac = _check_common(
         mics, fs, frame, hop, seconds, snr_db, rt60, noise_source_fraction, room_dim
     )
@@ -860,6 +871,7 @@ def static_scene(
         speed=0.0,
         orbit=None,
         keep=keep_components,
+        noise_seed=noise_seed,
     )
 
 

@@ -5,11 +5,19 @@ As ODAS does: once a source is found at ``x``, each pair's GCC is set to zero wi
 EvidenceEngine.suppression_mask`), in every frame of the window, and the maps are
 recomputed from the suppressed GCCs (the map is linear in them). Each frame is then
 scored and detected again with the window's :class:`~vinejax.rescue.detect.Detector`;
-the next source is reported only when the window's count of detections passes the
-binomial test of :func:`~vinejax.rescue.detect.window_detected`, so the search stops
+the next source is reported only when the window's counts of detections pass
+:func:`~vinejax.rescue.detect.window_test` (binomial tests at the detector's rate and at
+its looser ``window_rate``, Bonferroni at ``window_false_alarm``), so the search stops
 at the first peak that is not detected (or at ``k_max``). Each source is accumulated
 over the frames in which it was detected and gets its own score and calibrated region
 (:func:`vinejax.rescue.evidence.estimate_window`).
+
+The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
+the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
+next_threshold` (calibrated on the detector's noise with the GCC suppressed around
+``k`` random directions: the found sources' TDOA bands removed, the noise's own peaks,
+machinery included, kept); the first source uses the evidence pass's decision (score
+or level rise).
 """
 
 from __future__ import annotations
@@ -19,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vinejax.rescue.detect import Detector, activity_score, detect, window_detected
+from vinejax.rescue.detect import Detector, activity_score, detect, window_test
 from vinejax.rescue.evidence import (
     DEFAULT_MIC_SIGMA,
     FrameEvidence,
@@ -110,7 +118,9 @@ def find_sources(
         :func:`vinejax.rescue.evidence.integrate`.
       suppress_s: half-width (s) of the suppression around each found TDOA
         (default :func:`default_suppression`).
-      window_false_alarm: the binomial test's false-alarm rate per source.
+      window_false_alarm: the window test's false-alarm rate per source
+        (:func:`~vinejax.rescue.detect.window_test`): the stated rate at which a window
+        with ``k`` sources reports a ``k + 1``-th.
       seed: bootstrap seed.
 
     Returns:
@@ -149,10 +159,26 @@ def find_sources(
         else:
             maps = evidence.frame_maps(valid) if k == 0 else eng.maps(gccs * mask)
             scores = activity_score(maps, eng.num_pairs, detector.statistic)
-        det = detect(scores, detector)
-        n_det = int(det.sum())
-        if not window_detected(n_det, idx.size, detector.false_alarm, float(window_false_alarm)):
+        if k == 0 and detector == evidence.detector:
+            det = evidence.detected[valid]  # score or level rise, as the evidence decided
+        elif k == 0:
+            if detector.rise_db is not None:
+                raise ValueError(
+                    "detector has a level-rise term but is not the evidence's: pass it to"
+                    " frame_evidence (which keeps the levels) or leave detector=None"
+                )
+            det = detect(scores, detector)
+        else:  # the null of a further source: the found ones suppressed, noise kept
+            det = np.isfinite(scores) & (scores > detector.next_threshold(k))
+        tests = [(det, detector.false_alarm)]
+        loose = detector.window_threshold(k)
+        if loose is not None:  # many weak frames (window_test)
+            tests.append((np.isfinite(scores) & (scores > loose), detector.window_rate))
+        passed = window_test(tests, idx.size, float(window_false_alarm))
+        if passed is None:
             break
+        det = tests[passed][0]
+        n_det = int(det.sum())
         est, reg, _ = estimate_window(
             eng,
             (gccs * mask)[det],
