@@ -186,3 +186,16 @@ def test_search_options_are_refused_for_the_exhaustive_search():
     x = np.zeros((4, 1024), np.float32)
     with pytest.raises(ValueError, match="search_options only apply"):
         vinejax.localize(x, _circle(), FS, frame=256, search_options={"levels": 2})
+
+
+def test_aligned_zeros_are_aligned_zeros_of_any_shape():
+    for shape, dtype, align in (
+        ((3, 4, 256), np.float32, 4096),
+        ((7,), np.int16, 64),
+        ((5, 2), np.float64, 128),
+    ):
+        a = pipeline.aligned_zeros(shape, dtype, align)
+        assert a.shape == shape and a.dtype == dtype and a.flags.c_contiguous
+        assert a.ctypes.data % align == 0 and not a.any()
+        a[...] = 1  # writable, its own memory
+        assert a.sum() == a.size

@@ -44,6 +44,7 @@ __all__ = [
     "default_grid",
     "localize",
     "run_localizer",
+    "aligned_zeros",
     "default_workers",
     "compiled_localizer",
     "clear_compiled",
@@ -361,8 +362,8 @@ def run_localizer(
     def one(i: int) -> None:
         s = starts[i * batch : (i + 1) * batch]
         chunk = getattr(local, "chunk", None)
-        if chunk is None:
-            chunk = local.chunk = np.zeros((batch, m, frame), np.float32)  # one compiled shape
+        if chunk is None:  # one compiled shape; aligned: XLA reads it in place, no copy
+            chunk = local.chunk = aligned_zeros((batch, m, frame), np.float32)
         elif s.size < batch:
             chunk[s.size :] = 0.0  # the padding of the last batch: silent frames
         lo, hi = int(s[0]), int(s[-1]) + frame
@@ -392,6 +393,25 @@ def run_localizer(
     else:
         _run_threads(one, n_batches, workers)
     return tuple(np.concatenate(p) for p in zip(*out, strict=True))
+
+
+#: alignment (bytes) of the input buffers of :func:`run_localizer`: XLA:CPU takes a numpy
+#: input aligned to 64 bytes in place, one less aligned is copied at every call (a 10 MB
+#: batch: 1-3 ms, ~0.1 s of CPU over a 10 minute recording); a page to be safe
+INPUT_ALIGN = 4096
+
+
+def aligned_zeros(shape, dtype=np.float32, align: int = INPUT_ALIGN) -> np.ndarray:
+    """Zeros of ``shape`` and ``dtype`` whose data starts at a multiple of ``align`` bytes.
+
+    numpy aligns its allocations to 16 bytes only; XLA:CPU reads a host array passed to
+    a compiled call in place only when it is aligned to 64 (otherwise it copies it).
+    """
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    raw = np.zeros(n + align, np.uint8)
+    off = (-raw.ctypes.data) % align
+    return raw[off : off + n].view(dtype).reshape(shape)
 
 
 def _run_threads(task, n_tasks: int, workers: int) -> None:
