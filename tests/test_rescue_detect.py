@@ -135,10 +135,16 @@ def test_calibration_key_names_the_geometry(engine):
 
 
 def test_window_detection_is_a_binomial_test():
-    # 43 frames at 1 %: P(>= 2) = 0.069, P(>= 3) = 0.0097
+    # 43 frames at 1 %: P(>= 2) = 0.069, P(>= 3) = 0.0092
     assert not D.window_detected(2, 43, 0.01, 0.01)
     assert D.window_detected(3, 43, 0.01, 0.01)
     assert not D.window_detected(0, 43, 0.01, 0.5)
+    # several rates, Bonferroni: 3 of 43 at 1 % passes 0.01 but not 0.005 (P = 0.0092);
+    # 20 of 43 at a loose 20 % passes (P(>= 20) = 8e-5), 14 does not (P = 0.036)
+    strict, loose = np.arange(43) < 3, np.arange(43) < 20
+    assert D.window_test([(strict, 0.01)], 43, 0.01) == 0
+    assert D.window_test([(strict, 0.01), (loose, 0.2)], 43, 0.01) == 1
+    assert D.window_test([(strict, 0.01), (np.arange(43) < 14, 0.2)], 43, 0.01) is None
     det = D.Detector(0.5, 0.01, "peak", "test", 100)
     assert D.Detector.from_dict(det.to_dict()) == det
     np.testing.assert_array_equal(
