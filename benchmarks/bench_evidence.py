@@ -15,9 +15,11 @@ Sections (all in one process, ratios against a baseline run in the same process)
   Both wall clock and process CPU time (the machine is shared: CPU time is the
   robust figure).
 * ``detector``: per-frame detection rate at the 1 % false-alarm threshold of each
-  statistic (``peak``, ``contrast``) for a white source at -5 and 0 dB (diffuse +
-  directional + sensor noise), near field and far field, and the false-alarm rate
-  on fresh noise.
+  statistic (``peak``, ``contrast``, and ``peak+rise``: the default detector, the score
+  or the level's rise above its floor) for a continuous white source at -5 and 0 dB
+  (diffuse + directional + sensor noise; free field: benchmarks/bench_rescue.py has the
+  room and speech), near field and far field, and the false-alarm rate on fresh noise.
+  ``cost`` also times the level-rise term's share of the evidence pass.
 * ``regions``: coverage of the nominal 90 % region over windows of 16 frames, each
   a new static scene (source at 0.5-1.5 m / any azimuth) heard by its own perturbed
   array (1.5 cm per coordinate; the localizer assumes the nominal one), diffuse +
@@ -114,8 +116,24 @@ def cost(mics, grid) -> dict:
         for _ in range(reps):
             eng.run(batch)
 
+    # the detector's level-rise term in the pass: one mean over the band's spectra
+    # (the pass computes the spectra anyway); timed alone on the same batch
+    from vinejax.rescue.engine import band_level
+    from vinejax.srp.core import spectra
+
+    k0, k1 = int(eng._bins[0]), int(eng._bins[-1]) + 1
+    spec = jax.block_until_ready(jax.jit(spectra)(batch))
+    lvl = jax.jit(lambda x: band_level(x[..., k0:k1]))
+    jax.block_until_ready(lvl(spec))
+
+    def loop_level():
+        for _ in range(reps):
+            jax.block_until_ready(lvl(spec))
+
     _, wl, cl = _timed(loop_loc)
     _, we, ce = _timed(loop_ev)
+    _, wlv, clv = _timed(loop_level)
+    out["level_term_share_of_evidence_pass"] = {"cpu": clv / ce, "wall": wlv / we}
     f = reps * 64
     out["steady_frames_per_s"] = {
         "localizer_wall": f / wl,
@@ -149,19 +167,23 @@ def detector(mics) -> dict:
     fresh = D.noise_frames(mics, FS, 1000, N, seed=77)
     for field, grid in (("near", grids.near_grid_2d(3.0, 0.05)), ("far", grids.azimuth_grid(1.0))):
         src = np.array([1.0, 0.5], np.float32) if field == "near" else simulate.direction(0.7)
-        for stat in ("peak", "contrast"):
+        for stat, floor in (("peak", None), ("contrast", None), ("peak", D.DEFAULT_FLOOR_S)):
             eng = make_engine(mics, grid, FS, field=field, statistic=stat)
-            det = D.calibrate_detector(mics, FS, grid=grid, engine=eng, statistic=stat)
-            row = {"threshold": det.threshold}
-            row["false_alarm_fresh"] = float(np.mean(D.detect(D.score_frames(eng, fresh), det)))
+            det = D.calibrate_detector(
+                mics, FS, grid=grid, engine=eng, statistic=stat, floor_s=floor, next_sources=0
+            )  # fmt: skip
+            row = {"threshold": det.threshold, "rise_db": det.rise_db}
+            s, lv = D.score_levels(eng, fresh)
+            row["false_alarm_fresh"] = float(np.mean(D.detect(s, det, lv)))
             for db in (-5.0, 0.0):
                 x = simulate.simulate_frames(
                     jax.random.PRNGKey(3), mics, src, FS, 256, N, snr_db=db, field=field,
                     sensor_noise_db=db + 16.0, **_noise_kw(),
                 )  # fmt: skip
-                s = D.score_frames(eng, np.asarray(x))
-                row[f"detected_{db:g}dB"] = float(np.mean(D.detect(s, det)))
-            out[f"{field}/{stat}"] = row
+                s, lv = D.score_levels(eng, np.asarray(x))  # a continuous source
+                row[f"detected_{db:g}dB"] = float(np.mean(D.detect(s, det, lv)))
+            # the key names the rule: "peak" (score alone), "peak+rise" (default detector)
+            out[f"{field}/{stat}{'+rise' if floor else ''}"] = row
     return out
 
 
