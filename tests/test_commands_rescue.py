@@ -284,28 +284,16 @@ def test_two_sources_in_one_window(scene, capsys, cache):
 def test_sources_rows_of_windows_without_a_source_are_the_windows(
     scene, capsys, cache, monkeypatch
 ):
-    """With --sources the windows judged detected are not estimated by integrate (their
-    sources are find_sources'): the first source of a detected window is the window's
-    accumulated estimate, and a window in which not even the strongest peak is a source
-    reports the window's own estimate and region, those of --integrate alone (every
-    window once find_sources is made to find nothing: integrate runs again unskipped)."""
+    """With --sources, integrate leaves the windows judged detected to find_sources (no
+    bootstrap of its own there); a window in which not even the strongest peak is a
+    source reports the window's own estimate and region, those of --integrate alone: here
+    every window, find_sources made to find nothing (integrate runs again unskipped)."""
+    from vinejax.rescue import sources
+
     d, _ = scene
     argv = [d / "calls.wav", "--mics", d / "mics.json", *SMALL, "--integrate", 8 * N / FS]
     alone, _ = _rows(argv, capsys)
-    rows, _ = _rows([*argv, "--sources", "2"], capsys)
-    first = [r for r in rows if r["source"] == 0]
-    assert (
-        [r["detected"] for r in alone]
-        == [r["detected"] for r in first]
-        == [True, False, True, False]
-    )
-    for a, b in zip(alone, first, strict=True):
-        if a["detected"]:
-            np.testing.assert_allclose(b["position"], a["position"], atol=1e-6)
-        else:
-            assert b == {**a, "source": 0}
-    from vinejax.rescue import sources
-
+    assert [r["detected"] for r in alone] == [True, False, True, False]
     monkeypatch.setattr(sources, "find_sources", lambda *args, **kw: [])
     rows, _ = _rows([*argv, "--sources", "2"], capsys)
     assert rows == [{**a, "source": 0, "detected": False} for a in alone]
