@@ -116,6 +116,29 @@ def test_suppression_mask_zeroes_the_lags_around_each_tdoa(setup):
     assert width == pytest.approx(1.0 / eng.fmax)
 
 
+def test_further_source_null_is_the_noise_with_random_directions_suppressed(setup):
+    """suppressed_scores against the per-frame mask of suppression_mask (the same random
+    draws), and the detector's further-source thresholds are its quantiles."""
+    eng, det = setup[0], setup[1]
+    noise = D.noise_frames(MICS, FS, 256, N, seed=4)[:64]
+    _, _, g = D.score_levels(eng, noise, gcc=True)
+    got = D.suppressed_scores(eng, g, 2, det.suppress_s, np.random.default_rng(5), "peak")
+    rng = np.random.default_rng(5)
+    pick = [rng.choice(GRID.shape[0], size=2, replace=False) for _ in range(g.shape[0])]
+    masked = np.stack(
+        [g[i] * eng.suppression_mask(GRID[j], det.suppress_s) for i, j in enumerate(pick)]
+    )
+    want = np.max(eng.maps(masked), axis=-1) / eng.num_pairs
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert len(det.next_thresholds) == 2 and len(det.window_thresholds) == 3
+    assert det.window_rate == 0.2 and det.suppress_s == pytest.approx(1.0 / eng.fmax)
+    assert (
+        det.next_threshold(1) == det.next_thresholds[0] and det.window_threshold(0) < det.threshold
+    )
+    assert det.next_threshold(5) == det.next_thresholds[-1]
+    assert all(w < t for w, t in zip(det.window_thresholds[1:], det.next_thresholds, strict=True))
+
+
 def test_bad_input_is_named(setup):
     ev = _evidence(setup, setup[4][:1])
     with pytest.raises(ValueError, match="k_max must be an integer >= 1"):

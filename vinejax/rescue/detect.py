@@ -373,14 +373,17 @@ def suppressed_scores(
     :meth:`EvidenceEngine.suppression_mask`): the null of a further source's score."""
     g = np.asarray(gccs, np.float32)
     n_grid = engine.grid.shape[0]
-    masks = np.empty(g.shape, np.float32)
-    for i in range(g.shape[0]):
-        pts = engine.grid[rng.choice(n_grid, size=min(int(k), n_grid), replace=False)]
-        masks[i] = engine.suppression_mask(pts, width_s)
+    k = min(int(k), n_grid)
+    pick = np.stack([rng.choice(n_grid, size=k, replace=False) for _ in range(g.shape[0])])
+    # the masks of EvidenceEngine.suppression_mask, all frames at once: (L, k, P) TDOAs
+    tau = engine.pair_tdoas(engine.grid[pick.reshape(-1)]).reshape(g.shape[0], k, -1)
+    lag_t = engine.lags * engine.lag_seconds
     out = []
     for i in range(0, g.shape[0], 256):  # maps in chunks (G values per frame)
-        out.append(np.asarray(activity_score(engine.maps(g[i : i + 256] * masks[i : i + 256]),
-                                             engine.num_pairs, statistic)))  # fmt: skip
+        near = np.abs(lag_t[None, None, None, :] - tau[i : i + 256, :, :, None]) <= width_s
+        mask = (~np.any(near, axis=1)).astype(np.float32)  # (n, P, W)
+        maps = engine.maps(g[i : i + 256] * mask)
+        out.append(np.asarray(activity_score(maps, engine.num_pairs, statistic)))
     return np.concatenate(out)
 
 
