@@ -55,7 +55,11 @@ __all__ = ["Track", "TrackPath", "Tracker", "assign", "chi2_quantile", "wrap_ang
 #: default process-noise spectral density (white acceleration): near m^2/s^3, far rad^2/s^3.
 #: Far: a walker at 1 m/s, 2 m away, whose angular rate may change by ~0.3 rad/s per
 #: sqrt(s); in the free-field run of benchmarks/bench_track.py 0.1 beat 0.5 at every SNR
-#: (lower error, no switches) without the lag 0.02 risks on a turning source.
+#: (lower error, no switches) without the lag 0.02 risks on a turning source. With the
+#: error model of bench_rescue's 60 s white scene (its azimuth bias + residuals) on a
+#: walker who walks 3 s and stands 2 s, the filter's error is 1.72x / 1.36x / 1.14x /
+#: 1.05x the per-frame error for q = 0.01 / 0.03 / 0.1 / 0.3, on the constant-rate orbit
+#: 1.0x for all; 0.3 gave a switch on the speech scene that 0.1 does not.
 DEFAULT_PROCESS_NOISE = {"near": 1.0, "far": 0.1}
 #: default measurement standard deviation when a detection has no covariance: m / rad
 DEFAULT_MEASUREMENT_NOISE = {"near": 0.15, "far": math.radians(5.0)}
