@@ -16,9 +16,10 @@ machine whose load changes meanwhile affects them alike:
   frame like the CLI; its start-up (numpy, the lag table) included.
 - ``vinejax warm``: ``python -m vinejax localize REC --mics MICS --json`` with the
   localizer cache and JAX's compilation cache filled by an earlier run.
-- ``vinejax warm, fast exit``: the same command through ``vinejax.cli.main`` and then
-  ``os._exit`` after flushing stdout and stderr (no interpreter teardown: what a CLI
-  entry point that exits that way would save).
+- ``vinejax warm, gc.freeze exit`` / ``vinejax warm, os._exit``: the same command through
+  ``vinejax.cli.main``, then ``gc.freeze()`` and the normal exit / ``os._exit`` after
+  flushing stdout and stderr (what a CLI entry point that skips the interpreter's
+  final garbage collection / its whole teardown would save).
 - ``vinejax cold``: the same with ``VINEJAX_COMPILATION_CACHE=0`` (no cache at all).
 - ``base warm`` / ``base cold`` (with ``--base``): the tree in that folder (e.g. ``git
   worktree add /tmp/base HEAD`` before the change), with its own cache folder filled
@@ -129,10 +130,19 @@ def numpy_reference(wav: str, mics_json: str) -> None:
 # --------------------------------------------------------------------------- runs
 
 
+def run_child(cmd, env, **kw) -> subprocess.CompletedProcess:
+    """``subprocess.run`` in the folder of the tree that ``env``'s ``PYTHONPATH`` names: a
+    child's ``sys.path[0]`` is its working folder (``-m`` and ``-c``), which comes before
+    ``PYTHONPATH``, so a child started in another checkout (e.g. this script's, run from
+    its root) imports that checkout's vinejax, not the tree measured."""
+    tree = (env.get("PYTHONPATH") or str(ROOT)).split(os.pathsep)[0]
+    return subprocess.run(cmd, env=env, cwd=tree, **kw)
+
+
 def _timed(cmd, env, stdout=subprocess.DEVNULL) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, stdout=stdout, stderr=subprocess.PIPE, text=True)
+    p = run_child(cmd, env, stdout=stdout, stderr=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode:
@@ -149,7 +159,7 @@ def _peak_rss(cmd, env) -> dict:
         " w = time.perf_counter() - t;"
         " print(r, w, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
     )
-    p = subprocess.run([sys.executable, "-c", code, *cmd], env=env, capture_output=True, text=True)
+    p = run_child([sys.executable, "-c", code, *cmd], env, capture_output=True, text=True)
     rc, wall, kb = p.stdout.split()
     if int(rc):
         raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-2000:]}")
@@ -179,12 +189,18 @@ def _cli(wav: Path) -> list[str]:
 
 
 #: the command as ``vinejax.cli.main`` runs it, then ``os._exit`` once stdout and stderr
-#: are flushed: what skipping the interpreter's teardown would save (the GC and module
-#: teardown of a process that loaded JAX: ~0.2 s of CPU here), for a CLI entry point
-#: that did so
+#: are flushed: what skipping the interpreter's teardown would save (the garbage
+#: collection and module teardown of a process that loaded JAX: ~0.2 s of CPU here),
+#: for a CLI entry point that did so
 _FAST_EXIT = (
     "import os, sys; from vinejax.cli import main; rc = main(sys.argv[1:]);"
     " sys.stdout.flush(); sys.stderr.flush(); os._exit(rc)"
+)
+#: the gentler variant: ``gc.freeze()`` after ``main`` (the final collection skips every
+#: object alive then; atexit handlers and the normal exit still run)
+_FREEZE = (
+    "import gc, sys; from vinejax.cli import main; rc = main(sys.argv[1:]);"
+    " gc.freeze(); sys.exit(rc)"
 )
 
 
@@ -198,7 +214,8 @@ def compare_file(wav: Path, runs: int, cache: Path, base: Path | None) -> dict:
     contenders = {
         "numpy reference": (ref, _env(ROOT)),
         "vinejax warm": (_cli(wav), warm),
-        "vinejax warm, fast exit": ([sys.executable, "-c", _FAST_EXIT, *_cli(wav)[3:]], warm),
+        "vinejax warm, gc.freeze exit": ([sys.executable, "-c", _FREEZE, *_cli(wav)[3:]], warm),
+        "vinejax warm, os._exit": ([sys.executable, "-c", _FAST_EXIT, *_cli(wav)[3:]], warm),
         "vinejax cold": (_cli(wav), cold),
     }
     if base is not None:
@@ -231,7 +248,7 @@ def compare_file(wav: Path, runs: int, cache: Path, base: Path | None) -> dict:
     # the same estimates as the numpy reference (same grid cell) and, with --base, as before
     with open(out) as fh:
         ours = [json.loads(line) for line in fh]
-    p = subprocess.run(ref, env=_env(ROOT), capture_output=True, text=True, check=True)
+    p = run_child(ref, _env(ROOT), capture_output=True, text=True, check=True)
     theirs = [json.loads(line) for line in p.stdout.splitlines()]
     import numpy as np
 
@@ -243,9 +260,9 @@ def compare_file(wav: Path, runs: int, cache: Path, base: Path | None) -> dict:
         np.sum(np.abs(a - b).max(axis=1) <= 0.05 + 1e-4)
     )
     if base is not None:
-        p = subprocess.run(
+        p = run_child(
             _cli(wav),
-            env=_env(base, VINEJAX_COMPILATION_CACHE="0"),
+            _env(base, VINEJAX_COMPILATION_CACHE="0"),
             capture_output=True,
             text=True,
             check=True,
@@ -321,9 +338,9 @@ def stages(wav: Path, env: dict, runs: int) -> dict:
     for _ in range(runs):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        p = subprocess.run(
+        p = run_child(
             [sys.executable, "-c", _STAGES, *_cli(wav)[3:]],
-            env=env,
+            env,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
             text=True,
@@ -429,9 +446,7 @@ def devices() -> dict:
     """The alternative to threads: 2 XLA host devices, one sharded call of 2 x 256 frames."""
     env = _env(ROOT, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{ROOT / 'benchmarks'}"
-    p = subprocess.run(
-        [sys.executable, "-c", _DEVICES, str(ROOT)], env=env, capture_output=True, text=True
-    )
+    p = run_child([sys.executable, "-c", _DEVICES, str(ROOT)], env, capture_output=True, text=True)
     if p.returncode:
         return {"error": p.stderr[-1000:]}
     out = json.loads(p.stdout.splitlines()[-1])

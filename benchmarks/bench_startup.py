@@ -30,13 +30,12 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_long import ROOT, _env, _timed, machine, write_recording  # noqa: E402
+from bench_long import ROOT, _env, _timed, machine, run_child, write_recording  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "issue14"
 HEAVY = ("matplotlib", "scipy", "optax", "pyroomacoustics")
@@ -48,9 +47,7 @@ def _cmd(wav: Path, *pre: str) -> list[str]:
 
 
 def import_report(wav: Path, env: dict) -> dict:
-    p = subprocess.run(
-        _cmd(wav, "-X", "importtime"), env=env, capture_output=True, text=True, check=True
-    )
+    p = run_child(_cmd(wav, "-X", "importtime"), env, capture_output=True, text=True, check=True)
     rows = []
     for line in p.stderr.splitlines():
         if line.startswith("import time:") and "|" in line:
@@ -97,7 +94,7 @@ def main() -> None:
         outputs = {}
         for name, (c, env) in contenders.items():  # fill the caches, keep the outputs
             if name != "import jax":
-                p = subprocess.run(c, env=env, capture_output=True, text=True, check=True)
+                p = run_child(c, env, capture_output=True, text=True, check=True)
                 outputs[name] = p.stdout
         rows: dict = {k: [] for k in contenders}
         for r in range(args.runs):
