@@ -247,23 +247,35 @@ def test_geometry_readings_follow_the_paper_by_default():
 
 
 def test_noise_decomposition_used_by_the_runner():
-    """Source-only + noise-only spectra equal the full simulation (common random numbers)."""
-    mics = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3]])
+    """Source-only + noise-only spectra equal the full simulation (common random numbers).
+
+    The calls have the runner's static options and shapes at SMALL (5 mics, blocks of 4
+    frames of 2048 samples at 44.1 kHz, near field, diffuse noise plus the two noise
+    sources), so after the module's run they reuse its two compiled simulators."""
+    s = reproduce.quick_settings(**SMALL)
+    mics = np.array([[0.0, 0.0], [0.3, 0.0], [0.0, 0.3], [-0.3, 0.0], [0.1, -0.3]])
     src = np.array([1.0, 0.5])
     key = jax.random.PRNGKey(1)
-    h = (0.5 + 0.2j) * np.ones((3, 65), np.complex64)
-    kw = dict(snr_db=5.0, noise="diffuse", noise_sources=np.array([[2.0, -1.0]]))
-    full = simulate_spectra(key, mics, src, 8000.0, 3, 128, transfer=h, **kw)
-    s_only = simulate_spectra(key, mics, src, 8000.0, 3, 128, noise="none", transfer=h)
-    n_only = simulate_spectra(key, mics, src, 8000.0, 3, 128, transfer=np.zeros_like(h), **kw)
+    h = (0.5 + 0.2j) * np.ones((5, s.frame_len // 2 + 1), np.complex64)
+    kw = dict(
+        snr_db=5.0,
+        noise="diffuse",
+        diffuse_dim=s.diffuse_dim,
+        noise_sources=np.asarray(s.noise_sources, np.float32),
+        noise_source_fraction=s.noise_source_fraction,
+    )
+    args = (key, mics, src, s.fs, s.batch, s.frame_len)
+    full = simulate_spectra(*args, transfer=h, **kw)
+    s_only = simulate_spectra(*args, noise="none", transfer=h)
+    n_only = simulate_spectra(*args, transfer=np.zeros_like(h), **kw)
     np.testing.assert_allclose(np.asarray(s_only + n_only), np.asarray(full), atol=1e-3)
+    assert np.abs(np.asarray(n_only)).mean() > 0.1 * np.abs(np.asarray(s_only)).mean() > 0
 
 
 def test_room_run_end_to_end():
     pytest.importorskip("pyroomacoustics")
     s = reproduce.quick_settings(
-        **{**SMALL, "seeds": (0,), "distances": (0.5, 5.8)},
-        distance_resolution=0.1,
+        **{**SMALL, "seeds": (0,), "distances": (0.5, 5.8)},  # SMALL's grid: compiled already
         room=(6.0, 5.0, 3.0),
         room_max_order=3,
     )
