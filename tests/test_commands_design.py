@@ -225,19 +225,20 @@ def test_help_names_the_builtins_and_defaults(capsys):
     assert "phases are still named on stderr" in text
 
 
-# --- one real run: built-in smoke study, outside the checkout, --quiet
+# --- one real run: built-in smoke study, outside the checkout, --quiet, then --reevaluate
 
 
 def test_smoke_study_runs_from_anywhere_and_quiet_still_says_what_happens(
     tmp_path, monkeypatch, capsys
 ):
+    """The suite's one real `vinejax design` run (compiling is most of its cost): every
+    output, --quiet's phase lines, then `--reevaluate` reproducing the held-out table
+    from best_path.json and keeping the optimisation record, and bad result folders."""
     monkeypatch.chdir(tmp_path)
-    # the figure compiles two more localizers and is not what this test checks
-    monkeypatch.setattr("vinejax.design.study._figure", lambda *a, **k: None)
     rc, out, err = _run(capsys, ["--config", "smoke", "--steps", "1", "--quiet"])
     assert rc == 0, err
     res = tmp_path / "design" / "results" / "smoke"
-    for f in ("best_path.json", "history.json", "evaluation.md", "summary.json"):
+    for f in ("best_path.json", "history.json", "evaluation.md", "summary.json", "design.png"):
         assert (res / f).is_file(), f
     assert len(json.loads((res / "best_path.json").read_text())["mics"]) == 3
     # --quiet: no bar, but every phase is named on stderr, and stdout holds the results
@@ -247,6 +248,29 @@ def test_smoke_study_runs_from_anywhere_and_quiet_still_says_what_happens(
     assert "wrote" in err and "best_path.json" in err
     assert "held-out evaluation" in out and "optimisation" in out
     assert "[smoke]" not in out
+    first = json.loads((res / "summary.json").read_text())
+    assert set(first["paired"]) == {"linear", "double-linear", "circle", "sinusoid"}
+    p = first["paired"]["linear"]["near_full"]
+    assert p["n"] == 6 and p["se"] >= 0 and 0 <= p["p_no_gain"] <= 1
+    assert "Paired held-out differences" in (res / "evaluation.md").read_text()
+
+    # --reevaluate: both evaluate the positions as best_path.json stores them, so the same
+    # table exactly; the optimisation record is kept
+    rc, _, err = _run(capsys, ["--config", "smoke", "--out", str(res), "--reevaluate"])
+    assert rc == 0, err
+    again = json.loads((res / "summary.json").read_text())
+    assert again["optimization_s"] == first["optimization_s"]
+    assert again["selection"] == first["selection"]
+    assert again["per_geometry"] == first["per_geometry"]
+    assert again["paired"] == first["paired"]
+
+    # bad input: an empty folder, another study's results
+    rc, _, err = _run(capsys, ["--config", "smoke", "--out", str(tmp_path), "--reevaluate"])
+    _one_line_error(rc, err, "best_path.json not found")
+    other = tmp_path / "other.toml"
+    other.write_text(_SMOKE.replace('name = "smoke"', 'name = "other"'))
+    rc, _, err = _run(capsys, ["--config", str(other), "--out", str(res), "--reevaluate"])
+    _one_line_error(rc, err, "belongs to study 'smoke'")
 
 
 # --- ScenarioSpec: every bad value is a ValueError naming the field (library callers)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import jax
@@ -173,87 +172,6 @@ def test_shipped_studies_load_and_have_results(path):
     out = path.parent / "results" / study.name
     for f in ("best_path.json", "evaluation.md", "summary.json", "design.png", "history.json"):
         assert (out / f).is_file(), out / f
-
-
-_TINY_STUDY = """
-name = "tiny"
-description = "3 mics, tiny shapes (test)"
-seed = 3
-
-[path]
-n_mics = 3
-spacing = 0.30
-lead = 0.15
-kappa_max = 10.0
-
-[scenarios]
-n_near = 4
-n_far = 2
-near_distance = [0.5, 1.0]
-snr_db = [10.0, 10.0]
-noise = "white"
-
-[objective]
-frame_len = 512
-band = [300.0, 3000.0]
-bin_step = 4
-near_extent = 2.0
-near_resolution = 0.25
-far_step_deg = 10.0
-far_weight = 1.0
-
-[optimizer]
-steps = 2
-init = ["circle-arc"]
-n_random = 0
-
-[evaluation]
-n_near = 6
-n_far = 4
-n_val_near = 4
-n_val_far = 4
-frame_len = 512
-near_extent = 2.0
-near_resolution = 0.25
-far_step_deg = 10.0
-presets = ["linear", "double-linear", "circle", "sinusoid"]
-seed = 99
-"""
-
-
-def test_design_cli_end_to_end_and_reevaluate(tmp_path, capsys):
-    """`vinejax design` writes every output; `--reevaluate` reproduces its held-out table
-    from best_path.json and keeps the optimisation record; bad folders give one-line errors."""
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text(_TINY_STUDY)
-    out = tmp_path / "res"
-    assert cli_main(["design", "--config", str(cfg), "--out", str(out), "--quiet"]) == 0
-    for f in ("best_path.json", "history.json", "evaluation.md", "summary.json", "design.png"):
-        assert (out / f).is_file(), f
-    first = json.loads((out / "summary.json").read_text())
-    assert set(first["paired"]) == {"linear", "double-linear", "circle", "sinusoid"}
-    p = first["paired"]["linear"]["near_full"]
-    assert p["n"] == 6 and p["se"] >= 0 and 0 <= p["p_no_gain"] <= 1
-    assert "Paired held-out differences" in (out / "evaluation.md").read_text()
-    capsys.readouterr()
-
-    assert cli_main(["design", "--config", str(cfg), "--out", str(out), "--reevaluate"]) == 0
-    again = json.loads((out / "summary.json").read_text())
-    assert again["optimization_s"] == first["optimization_s"]  # optimisation record kept
-    assert again["selection"] == first["selection"]
-    # both evaluate the positions as best_path.json stores them: the same table exactly
-    assert again["per_geometry"] == first["per_geometry"]
-    assert again["paired"] == first["paired"]
-
-    # bad input: an empty folder, another study's results, --steps with --reevaluate
-    assert cli_main(["design", "--config", str(cfg), "--out", str(tmp_path), "--reevaluate"]) == 2
-    assert "best_path.json not found" in capsys.readouterr().err
-    other = tmp_path / "other.toml"
-    other.write_text(_TINY_STUDY.replace('name = "tiny"', 'name = "other"'))
-    assert cli_main(["design", "--config", str(other), "--out", str(out), "--reevaluate"]) == 2
-    assert "belongs to study 'tiny'" in capsys.readouterr().err
-    args = ["design", "--config", str(cfg), "--out", str(out), "--reevaluate", "--steps", "3"]
-    assert cli_main(args) == 2
 
 
 def test_paired_difference():
