@@ -228,6 +228,7 @@ def evidence_pass(ctx: Context, sigma: float) -> dict:
                     ev_n = ctx.evidence(noise, "near")
                     detection["noise_frames"] += int(ev_n.valid.sum())
                     detection["noise_detected"] += int(ev_n.detected.sum())
+                    _detection_readings(ctx, detection, sc, src, seed, sigma, active)
                 per.append(r)
             ok = [r for r in per if "accumulated" in r]
             acc = np.array([r["accumulated"] for r in ok])
@@ -264,6 +265,9 @@ def evidence_pass(ctx: Context, sigma: float) -> dict:
     covered = [r["covered"] for row in rows for r in row["scenes"] if "covered" in r]
     det_rate = detection["detected"] / max(detection["active"], 1)
     fa = detection["noise_detected"] / max(detection["noise_frames"], 1)
+    for rd in detection.get("readings", {}).values():
+        rd["rate"] = rd["detected"] / max(rd["active"], 1)
+        rd["false_alarm_on_scene_noise"] = rd["noise_detected"] / max(rd["noise_frames"], 1)
     return {
         "mic_sigma": sigma,
         "rows": rows,
@@ -277,6 +281,77 @@ def evidence_pass(ctx: Context, sigma: float) -> dict:
         },
         "seconds": time.perf_counter() - t_start,
     }
+
+
+#: seconds of a noise-only calibration recording (the site with nobody calling)
+NOISE_RECORDING_S = 30.0
+
+
+def _noise_recording(ctx: Context, src, seed: int, kind: str, snr: float, mics, site: str):
+    """A noise-only recording (``(M, T)``) for the detector's calibration: ``"same"`` site
+    as scene ``seed`` (same room, poses and noise-source positions; another noise
+    realisation, ``noise_seed``), or ``"other"``: another site (another seed: room
+    placement and noise-source position differ). Never the evaluated noise itself."""
+    from vinejax.rescue import scenes
+
+    kw = {"noise_seed": seed + 500_000} if site == "same" else {}
+    sc = scenes.static_scene(
+        src,
+        kinds=kind,
+        seconds=NOISE_RECORDING_S,
+        snr_db=snr,
+        seed=seed if site == "same" else seed + 700_000,
+        mics=mics,
+        keep_components=True,
+        **kw,
+        **ctx.scene_kw(),
+    )
+    return sc.components["noise"]
+
+
+def _detection_readings(ctx: Context, detection: dict, sc, src, seed, sigma, active) -> None:
+    """The detection rate and the false alarms on the scene's own noise with other
+    detectors than the context's (simulated calibration, score or level rise): the
+    score's threshold alone (the detector before the level-rise term), and detectors
+    calibrated on a noise-only recording of the same site (another realisation) and of
+    another site. Adds to ``detection["readings"]``."""
+    from vinejax.rescue import calibrate_detector, frame_evidence
+
+    eng = ctx.engine["near"]
+    cal = {"mics": ctx.mics, "fs": FS, "grid": ctx.grid["near"], "engine": eng}
+    cache = ctx.__dict__.setdefault("_t2_detectors", {})
+    if "peak_only" not in cache:
+        cache["peak_only"] = calibrate_detector(
+            **cal, seconds=ctx.args.calibration_s, seed=12345, floor_s=None, next_sources=0
+        )
+    mics = ctx.true_mics(seed, sigma)
+    dets = {
+        "simulated, score threshold alone (before)": cache["peak_only"],
+        "simulated, score or level rise (default)": ctx.detector["near"],
+        "recording of the same site": calibrate_detector(
+            **cal, noise=_noise_recording(ctx, src, seed, "speech", 0.0, mics, "same"),
+            next_sources=0,
+        ),
+    }  # fmt: skip
+    if ("other", sigma) not in cache:  # one recording of another site for every scene
+        cache[("other", sigma)] = calibrate_detector(
+            **cal, noise=_noise_recording(ctx, src, 424_242, "speech", 0.0, mics, "other"),
+            next_sources=0,
+        )  # fmt: skip
+    dets["recording of another site"] = cache[("other", sigma)]
+    out = detection.setdefault("readings", {})
+    for name, det in dets.items():
+        kw = {"grid": ctx.grid["near"], "config": ctx.config["near"], "frame": FRAME}
+        ev = frame_evidence(sc.signals, ctx.mics, FS, detector=det, engine=eng, **kw)
+        ev_n = frame_evidence(sc.components["noise"], ctx.mics, FS, detector=det, engine=eng, **kw)
+        r = out.setdefault(
+            name, {"active": 0, "detected": 0, "noise_frames": 0, "noise_detected": 0}
+        )
+        r["active"] += int(active.sum())
+        r["detected"] += int(ev.detected[active].sum())
+        r["noise_frames"] += int(ev_n.valid.sum())
+        r["noise_detected"] += int(ev_n.detected.sum())
+        r["calibration"] = det.calibration
 
 
 def _evidence_line(r: dict) -> str:
@@ -295,64 +370,115 @@ def _evidence_line(r: dict) -> str:
 
 
 def section_two(ctx: Context) -> dict:
-    """Two static sources 60 deg apart at 2 m: both within 5 deg in >= 80 % of 1 s windows."""
-    from vinejax.rescue import Detector, find_sources, scenes
+    """Two static sources 60 deg apart at 2 m: both within 5 deg in >= 80 % of 1 s windows;
+    and one source alone (the first of the pair, its own scene): the share of windows with
+    a spurious second source. Two calibrations of the detector (and of its further-source
+    thresholds, the stop rule's null): the simulated default, and a 30 s noise-only
+    recording of the same site (another noise realisation, never the evaluated noise)."""
+    from vinejax.rescue import Detector, calibrate_detector, find_sources, frame_evidence, scenes
     from vinejax.rescue.evidence import window_indices
 
     # diagnostic: a detector that detects everything, so find_sources returns k_max peaks
     # (localization of both sources, separated from the detection that stops the search)
     det_all = Detector(-math.inf, 0.01, ctx.detector["far"].statistic, "none (diagnostic)", 0)
+    eng = ctx.engine["far"]
+    kw = {"grid": ctx.grid["far"], "config": ctx.config["far"], "frame": FRAME, "engine": eng}
     out = []
     t_start = time.perf_counter()
     seconds = ctx.args.two_seconds
+
+    def scene(src, kind, snr, seed, mics):
+        return scenes.static_scene(
+            src, kinds=kind, seconds=seconds, snr_db=snr, seed=seed, mics=mics, **ctx.scene_kw()
+        )  # fmt: skip
+
+    def recorded(src, kind, snr, seed, mics):  # the site's noise-only recording: its detector
+        noise = _noise_recording(ctx, src, seed, kind, snr, mics, "same")
+        return calibrate_detector(ctx.mics, FS, grid=ctx.grid["far"], engine=eng, noise=noise)
+
     for kind in ("white", "speech"):
         for snr in ctx.args.two_snrs:
-            wins, both, both_forced, extra, found_n = 0, 0, 0, 0, []
+            c = {k: 0 for k in ("wins", "both", "both_rec", "forced", "extra", "one_wins")}
+            c.update(spurious=0, spurious_rec=0, one_first=0, one_first_rec=0)
+            hist = {"sim": [], "rec": [], "one_sim": [], "one_rec": []}
             for i in range(ctx.args.two_scenes):
                 seed = 5000 + 100 * (kind == "speech") + 10 * int(snr + 10) + i
                 rng = np.random.default_rng([seed, 6])
                 az = rng.uniform(0.0, 360.0)
                 src = np.array([scenes.ring_point(2.0, az), scenes.ring_point(2.0, az + 60.0)])
-                sc = scenes.static_scene(
-                    src,
-                    kinds=kind,
-                    seconds=seconds,
-                    snr_db=snr,
-                    seed=seed,
-                    mics=ctx.true_mics(seed),
-                    **ctx.scene_kw(),
-                )
+                mics = ctx.true_mics(seed)
+                sc = scene(src, kind, snr, seed, mics)
                 ev = ctx.evidence(sc.signals, "far")
+                ev_rec = frame_evidence(
+                    sc.signals, ctx.mics, FS, detector=recorded(src, kind, snr, seed, mics), **kw
+                )
                 truth = sc.directions[:, 0]  # (2, 2)
                 for _, _, idx in window_indices(ev, 1.0):
                     win = (ev.times[idx[0]], ev.times[idx[-1]] + ev.frame_s)
                     found = find_sources(ev, win, k_max=4, seed=seed, bootstrap=0)
-                    wins += 1
-                    found_n.append(len(found))
-                    ests = [s.estimate for s in found]
-                    both += _both_within(ests, truth, 5.0)
-                    extra += max(len(ests) - 2, 0)
+                    found_rec = find_sources(ev_rec, win, k_max=4, seed=seed, bootstrap=0)
+                    c["wins"] += 1
+                    hist["sim"].append(len(found))
+                    hist["rec"].append(len(found_rec))
+                    c["both"] += _both_within([s.estimate for s in found], truth, 5.0)
+                    c["both_rec"] += _both_within([s.estimate for s in found_rec], truth, 5.0)
+                    c["extra"] += max(len(found) - 2, 0)
                     forced = find_sources(ev, win, k_max=2, detector=det_all, bootstrap=0)
-                    both_forced += _both_within([s.estimate for s in forced], truth, 5.0)
-            share = both / max(wins, 1)
+                    c["forced"] += _both_within([s.estimate for s in forced], truth, 5.0)
+                # one source alone: its own scene (seed + 50000), the pair's first source
+                s1 = seed + 50_000
+                sc1 = scene(src[:1], kind, snr, s1, mics)
+                ev1 = ctx.evidence(sc1.signals, "far")
+                ev1_rec = frame_evidence(
+                    sc1.signals, ctx.mics, FS, detector=recorded(src[:1], kind, snr, s1, mics), **kw
+                )
+                u1 = sc1.directions[0, 0]
+                for _, _, idx in window_indices(ev1, 1.0):
+                    win = (ev1.times[idx[0]], ev1.times[idx[-1]] + ev1.frame_s)
+                    c["one_wins"] += 1
+                    for tag, e in (("", ev1), ("_rec", ev1_rec)):
+                        f1 = find_sources(e, win, k_max=4, seed=s1, bootstrap=0)
+                        hist["one_sim" if not tag else "one_rec"].append(len(f1))
+                        c["spurious" + tag] += len(f1) >= 2
+                        c["one_first" + tag] += bool(f1) and _angle(f1[0].estimate, u1) <= 5.0
+            w, w1 = max(c["wins"], 1), max(c["one_wins"], 1)
             row = {
                 "kind": kind,
                 "snr_db": snr,
-                "windows": wins,
-                "both_within_5deg": share,
-                "sources_found_hist": np.bincount(found_n, minlength=5).tolist(),
-                "extra_sources_per_window": extra / max(wins, 1),
-                "both_within_5deg_forced_k2": both_forced / max(wins, 1),
-                "verdict": _verdict(share >= 0.8),
+                "windows": c["wins"],
+                "both_within_5deg": c["both"] / w,
+                "both_within_5deg_recording": c["both_rec"] / w,
+                "sources_found_hist": np.bincount(hist["sim"], minlength=5).tolist(),
+                "sources_found_hist_recording": np.bincount(hist["rec"], minlength=5).tolist(),
+                "extra_sources_per_window": c["extra"] / w,
+                "both_within_5deg_forced_k2": c["forced"] / w,
+                "one_source_windows": c["one_wins"],
+                "one_source_spurious_second": c["spurious"] / w1,
+                "one_source_spurious_second_recording": c["spurious_rec"] / w1,
+                "one_source_found_within_5deg": c["one_first"] / w1,
+                "one_source_found_within_5deg_recording": c["one_first_rec"] / w1,
+                "one_source_hist": np.bincount(hist["one_sim"], minlength=5).tolist(),
+                "one_source_hist_recording": np.bincount(hist["one_rec"], minlength=5).tolist(),
+                "stated_window_false_alarm": 0.01,
+                "verdict": _verdict(c["both"] / w >= 0.8),
+                "verdict_recording": _verdict(c["both_rec"] / w >= 0.8),
             }
             out.append(row)
             print(
-                f"  two {kind:6s} {snr:+5.0f} dB: both within 5 deg in {share:.0%} of {wins}"
-                f" 1 s windows (k found: {row['sources_found_hist']}; two peaks forced:"
-                f" {row['both_within_5deg_forced_k2']:.0%})",
+                f"  two {kind:6s} {snr:+5.0f} dB: both within 5 deg {row['both_within_5deg']:.0%}"
+                f" (recording {row['both_within_5deg_recording']:.0%}) of {c['wins']} 1 s"
+                f" windows (k found {row['sources_found_hist']} / recording"
+                f" {row['sources_found_hist_recording']}; forced"
+                f" {row['both_within_5deg_forced_k2']:.0%}); one source: spurious second"
+                f" {row['one_source_spurious_second']:.0%} (recording"
+                f" {row['one_source_spurious_second_recording']:.0%}) of {c['one_wins']}",
                 flush=True,
-            )
-    return {"rows": out, "seconds": time.perf_counter() - t_start}
+            )  # fmt: skip
+    return {
+        "rows": out,
+        "detector": ctx.detector["far"].to_dict(),
+        "seconds": time.perf_counter() - t_start,
+    }
 
 
 def _both_within(ests, truth, tol_deg: float) -> bool:
@@ -702,24 +828,63 @@ def _markdown(res: dict) -> str:
             f" {d['false_alarm_on_scene_noise']:.1%} of {d['noise_frames']} frames.",
             "",
         ]
+        if d.get("readings"):
+            lines += [
+                "Detection by calibration (threshold for 1 % false alarms per frame; false"
+                " alarms measured on each scene's own noise, never the calibration noise;"
+                f" recordings: {NOISE_RECORDING_S:g} s of noise only, the same site in"
+                " another noise realisation, or another site):",
+                "",
+                "| calibrated on | detected (of active frames) | false alarms on scene noise |"
+                " verdict (>= 90 %, false alarms <= 1 % + binomial 2 sd) |",
+                "|---|---|---|---|",
+            ]
+            for name, rd in d["readings"].items():
+                tol = 0.01 + 2 * math.sqrt(0.01 * 0.99 / max(rd["noise_frames"], 1))
+                ok = rd["rate"] >= 0.9 and rd["false_alarm_on_scene_noise"] <= tol
+                lines.append(
+                    f"| {name} | {rd['rate']:.1%} of {rd['active']} |"
+                    f" {rd['false_alarm_on_scene_noise']:.2%} of {rd['noise_frames']} |"
+                    f" {_verdict(ok)} |"
+                )
+            lines.append("")
     two = res.get("two")
     if two:
         lines += [
             "## Two sources 60 deg apart at 2 m (far field, 1 s windows, find_sources k_max=4)",
             "",
-            "Requirement: both within 5 deg in >= 80 % of windows.",
+            "Requirement: both within 5 deg in >= 80 % of windows; one source alone (its own"
+            " scene) gives a spurious second source in at most the stated 1 % of windows"
+            " (window_false_alarm). Detector: simulated calibration (default) or a"
+            f" {NOISE_RECORDING_S:g} s noise-only recording of the same site (another"
+            " noise realisation); its further-source thresholds are calibrated on the same"
+            " noise with the GCC suppressed around random directions.",
             "",
-            "| sources | SNR | windows | both within 5 deg | sources found 0/1/2/3/4 | verdict |"
-            " both within 5 deg, two peaks forced (no detection; diagnostic) |",
-            "|---|---|---|---|---|---|---|",
+            "| sources | SNR | windows | calibration | both within 5 deg | sources found"
+            " 0/1/2/3/4 | verdict | one source: found within 5 deg | one source: spurious"
+            " second | one source: found 0/1/2/3/4 |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in two["rows"]:
-            lines.append(
-                f"| {r['kind']} x2 | {r['snr_db']:g} dB | {r['windows']} |"
-                f" {r['both_within_5deg']:.0%} | {'/'.join(map(str, r['sources_found_hist']))} |"
-                f" {r['verdict']} | {r['both_within_5deg_forced_k2']:.0%} |"
+            for tag, name in (("", "simulated"), ("_recording", "recording")):
+                lines.append(
+                    f"| {r['kind']} x2 | {r['snr_db']:g} dB | {r['windows']} | {name} |"
+                    f" {r['both_within_5deg' + tag]:.0%} |"
+                    f" {'/'.join(map(str, r['sources_found_hist' + tag]))} |"
+                    f" {r['verdict' + tag]} | {r['one_source_found_within_5deg' + tag]:.0%} |"
+                    f" {r['one_source_spurious_second' + tag]:.1%} of {r['one_source_windows']} |"
+                    f" {'/'.join(map(str, r['one_source_hist' + tag]))} |"
+                )
+        lines += [
+            "",
+            "Two peaks forced (no detection; diagnostic of the localization alone): "
+            + ", ".join(
+                f"{r['kind']} x2 {r['snr_db']:g} dB {r['both_within_5deg_forced_k2']:.0%}"
+                for r in two["rows"]
             )
-        lines.append("")
+            + ".",
+            "",
+        ]
     tr = res.get("track")
     if tr:
         lines += [
