@@ -331,3 +331,69 @@ def test_an_input_of_several_arrays_is_checked_and_loaded(tmp_path):
     assert how == "loaded"
     (out,) = f((np.ones(3, np.float32), np.full((2, 2), 2.0, np.float32)))
     assert float(out) == 11.0
+
+
+def test_first_call_check_runs_no_zeros_and_rebuilds_a_broken_entry(tmp_path, monkeypatch):
+    """check="first call": a loaded entry is not run on zeros; its first call is the check,
+    and an entry that fails it is rebuilt inside that call (one warning), for every thread
+    that calls at once."""
+    import threading
+
+    from jax.experimental import serialize_executable
+
+    key = {"what": "tiny", "n": 4}
+    cached_compile(_tiny, key, TINY, folder=str(tmp_path))
+    real = serialize_executable.deserialize_and_load
+    calls = []
+
+    def counting(*args, **kwargs):
+        f = real(*args, **kwargs)
+
+        def call(x):
+            calls.append(np.asarray(x).copy())
+            return f(x)
+
+        return call
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", counting)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        f, how = cached_compile(_tiny, key, TINY, folder=str(tmp_path), check="first call")
+        assert how == "loaded" and calls == []  # nothing ran yet
+        x = np.arange(15, dtype=np.float32).reshape(3, 5)
+        np.testing.assert_array_equal(np.asarray(f(x)[0]), 2 * x + 1)
+        np.testing.assert_array_equal(np.asarray(f(x + 1)[1]), (x + 1).sum(-1))
+    assert len(calls) == 2  # the caller's two calls, no run on zeros before them
+    np.testing.assert_array_equal(calls[0], x)
+
+    def broken(*args, **kwargs):
+        def call(x):
+            raise RuntimeError("NOT_FOUND: Function fusion not found")
+
+        return call
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", broken)
+    localizer_cache.reset_warnings()
+    f, how = cached_compile(_tiny, key, TINY, folder=str(tmp_path), check="first call")
+    assert how == "loaded"
+    got = [None] * 4
+    with pytest.warns(LocalizerCacheWarning, match="does not run .*NOT_FOUND") as seen:
+
+        def one(i):
+            got[i] = np.asarray(f(np.full((3, 5), float(i), np.float32))[0])
+
+        threads = [threading.Thread(target=one, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    assert len([w for w in seen if issubclass(w.category, LocalizerCacheWarning)]) == 1
+    for i, g in enumerate(got):
+        np.testing.assert_array_equal(g, np.full((3, 5), 2.0 * i + 1))
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", real)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the rebuilt entry replaced the broken one
+        f, how = cached_compile(_tiny, key, TINY, folder=str(tmp_path), check="first call")
+        assert how == "loaded" and float(np.asarray(f(np.ones((3, 5), np.float32))[1])[0]) == 5
+    with pytest.raises(ValueError, match="check must be 'load' or 'first call'"):
+        cached_compile(_tiny, key, TINY, folder=str(tmp_path), check="never")

@@ -18,7 +18,9 @@ of its source, jax's and jaxlib's versions, the backend and device, the CPU (an
 executable holds machine code for it), ``XLA_FLAGS`` and JAX's x64 mode. An entry is
 a file named by the key's SHA-256 holding the key again, a checksum and the
 executable: a file that does not read back, fails its checksum or holds another key
-is rebuilt with a :class:`LocalizerCacheWarning`, never used.
+is rebuilt with a :class:`LocalizerCacheWarning`, never used; so is one whose executable
+does not run, found on a batch of zeros at load or on the caller's first call
+(``check`` of :func:`cached_compile`).
 
 Where: :func:`cache_root`, ``$VINEJAX_CACHE_DIR`` or ``$XDG_CACHE_HOME/vinejax`` or
 ``~/.cache/vinejax``; entries in its ``localizers/`` folder (JAX's persistent
@@ -346,6 +348,38 @@ def _prune(folder: str, keep: str) -> None:
         pass
 
 
+class _FirstCallChecked:
+    """A loaded executable whose first call is its run-once check (``check="first
+    call"`` of :func:`cached_compile`): that call runs under a lock and waits for its
+    results; if it raises, the entry is rebuilt (one warning) and the call is answered
+    by the rebuilt executable. Later calls go straight to the executable."""
+
+    def __init__(self, compiled: Callable, rebuild: Callable[[], Callable], path: str):
+        self._f, self._rebuild, self._path = compiled, rebuild, path
+        self._lock = threading.Lock()
+        self._checked = False
+
+    def __call__(self, *args):
+        if not self._checked:
+            with self._lock:
+                if not self._checked:
+                    import jax
+
+                    try:
+                        out = jax.block_until_ready(self._f(*args))
+                    except Exception as exc:  # noqa: BLE001 - a loaded entry that does not run
+                        _warn_once(
+                            "bad:" + self._path,
+                            f"ignored the cached localizer {self._path}: it does not run"
+                            f" ({type(exc).__name__}: {exc}); compiling and replacing it",
+                        )
+                        self._f = self._rebuild()
+                        out = self._f(*args)
+                    self._checked = True
+                    return out
+        return self._f(*args)
+
+
 def cached_compile(
     build: Callable[[], Callable],
     key: dict,
@@ -353,6 +387,7 @@ def cached_compile(
     *,
     folder: str | None = None,
     use_cache: bool = True,
+    check: str = "load",
 ) -> tuple[Callable, str]:
     """A compiled localizer for ``key``: loaded from the cache, or built and stored.
 
@@ -364,28 +399,46 @@ def cached_compile(
         pytree of them for one input made of several arrays.
       folder: entry folder (default :func:`localizer_dir`).
       use_cache: False compiles without looking (the same executable as a miss).
+      check: when a loaded entry is run once before it is trusted: ``"load"`` (here, on
+        zeros of ``example``) or ``"first call"`` (the caller's first call is the check,
+        which saves running a batch of zeros: ~30 ms for the paper's 256-frame batch;
+        an entry that fails it is rebuilt, with the warning, inside that call).
 
     Returns:
       ``(compiled, how)``: ``compiled(frames)`` returns what the jitted function does;
       ``how`` is ``"loaded"``, ``"stored"`` or ``"compiled"`` (no cache, or one that
       could not be used: a :class:`LocalizerCacheWarning` said so, once per process).
     """
+    if check not in ("load", "first call"):
+        raise ValueError(f"check must be 'load' or 'first call', got {check!r}")
     folder = localizer_dir() if folder is None else folder
     path = key_text = None
     if use_cache and folder is not None:
         path, key_text = _entry_path(folder, key)
-        compiled, why = _load(path, key_text, example)
+        compiled, why = _load(path, key_text, example if check == "load" else None)
         if compiled is not None:
             try:
                 os.utime(path)  # least recently used pruning
             except OSError:
                 pass
+            if check == "first call":
+                p, k = path, key_text
+
+                def rebuild():
+                    return _build(build, example, folder, p, k)[0]
+
+                compiled = _FirstCallChecked(compiled, rebuild, path)
             return compiled, "loaded"
         if why is not None:
             _warn_once(
                 "bad:" + path,
                 f"ignored the cached localizer {path}: {why}; compiling and replacing it",
             )
+    return _build(build, example, folder, path, key_text)
+
+
+def _build(build, example, folder, path, key_text) -> tuple[Callable, str]:
+    """Trace, compile and (with ``path``) store: the miss of :func:`cached_compile`."""
     import jax
 
     lowered = jax.jit(build()).lower(example)

@@ -506,7 +506,11 @@ def compiled_localizer(
             return lambda frames: tuple(run(frames))[:5]  # a plain tuple serializes
 
         compiled, _ = localizer_cache.cached_compile(
-            build, key, jax.ShapeDtypeStruct(shape, np.float32), use_cache=use_disk
+            build,
+            key,
+            jax.ShapeDtypeStruct(shape, np.float32),
+            use_cache=use_disk,
+            check="first call",  # the first batch checks a loaded entry (no batch of zeros)
         )
         if len(_COMPILED) >= 8:
             _COMPILED.pop(next(iter(_COMPILED)))
