@@ -228,6 +228,11 @@ def main(argv: list[str] | None = None) -> int:
     load_end = os.getloadavg()
     med = {k: statistics.median(v) for k, v in times.items()}
     ratio = {k: med[k] / med[("base plain" if k.startswith("base ") else "plain")] for k in med}
+    # the fastest run: the least disturbed by a loaded machine's other work
+    best = {k: min(v) for k, v in times.items()}
+    ratio_min = {
+        k: best[k] / best[("base plain" if k.startswith("base ") else "plain")] for k in best
+    }
     head = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
     ).stdout.strip()
@@ -251,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
         "runs_s": times,
         "median_s": med,
         "ratio_to_plain": ratio,
+        "min_s": best,
+        "ratio_of_min_to_plain": ratio_min,
         "budget": BUDGET,
         "breakdown_s": parts,
     }
@@ -273,20 +280,25 @@ def main(argv: list[str] | None = None) -> int:
         )
         + f" 1-min load before each run: {min(loads):.1f}-{max(loads):.1f}.",
         "",
-        "| variant | command | runs (s) | median (s) | ratio to plain |",
-        "|---|---|---|---|---|",
+        "| variant | command | runs (s) | median (s) | ratio to plain | min (s) | ratio of min |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in times:
         k = name.removeprefix("base ")
         cmd = res["commands"][k].replace(str(ROOT) + "/", "").replace(tmp, "TMP")
         cell = ", ".join(f"{t:.2f}" for t in times[name])
-        lines.append(f"| {name} | `{cmd}` | {cell} | {med[name]:.2f} | {ratio[name]:.2f}x |")
+        lines.append(
+            f"| {name} | `{cmd}` | {cell} | {med[name]:.2f} | {ratio[name]:.2f}x"
+            f" | {best[name]:.2f} | {ratio_min[name]:.2f}x |"
+        )
     options = {k: r for k, r in ratio.items() if k != "all_figure" and not k.startswith("base ")}
     ok = all(r <= BUDGET for r in options.values())
+    options_min = {k: ratio_min[k] for k in options}
     lines += [
         "",
-        f"Budget {BUDGET}x for the options (every variant but all_figure):"
-        f" {'met' if ok else 'NOT met'} (worst {max(options.values()):.2f}x)."
+        f"Budget {BUDGET}x for the options (every variant but all_figure), by the medians:"
+        f" {'met' if ok else 'NOT met'} (worst {max(options.values()):.2f}x); by the fastest"
+        f" runs: worst {max(options_min.values()):.2f}x ({max(options_min, key=options_min.get)})."
         + (
             f" With --figure (matplotlib) {ratio['all_figure']:.2f}x."
             if "all_figure" in ratio
