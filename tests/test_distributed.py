@@ -139,9 +139,11 @@ CHILD = textwrap.dedent(
 @pytest.fixture(scope="module")
 def sharded():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={NDEV}"
-    ).strip()
+    # XLA's default options in the child (see OPTS there): without the fast-compile ones
+    # tests/conftest.py gives this process, which a 1-trip loop can round 1 ulp apart
+    fast = ("--xla_cpu_use_fusion_emitters", "--xla_backend_optimization_level")
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(fast)]
+    env["XLA_FLAGS"] = " ".join([*flags, f"--xla_force_host_platform_device_count={NDEV}"])
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     proc = subprocess.run(
