@@ -200,6 +200,12 @@ def test_bad_input_is_named(engine):
         D.calibrate_detector(MICS, FS, floor_s=0.0, **kw)
     with pytest.raises(ValueError, match="next_sources must be an integer >= 0"):
         D.calibrate_detector(MICS, FS, next_sources=-1, **kw)
+    with pytest.raises(ValueError, match="suppress_s must be a positive duration"):
+        D.calibrate_detector(MICS, FS, suppress_s=-1e-3, **kw)
+    with pytest.raises(ValueError, match=r"window_rate must be above false_alarm \(0.01\)"):
+        D.calibrate_detector(MICS, FS, window_rate=0.005, **kw)
+    with pytest.raises(ValueError, match="window_rate must be a rate in"):
+        D.calibrate_detector(MICS, FS, window_rate=1.0, **kw)
     rise = D.Detector(0.5, 0.01, "peak", "test", 100, 1.0, 5)
     with pytest.raises(ValueError, match="pass the frames' levels"):
         D.detect([1.0], rise)

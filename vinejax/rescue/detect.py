@@ -531,6 +531,15 @@ def calibrate_detector(
         engine = make_engine(mics, grid, fs, config, frame=frame, statistic=statistic)
     elif engine.statistic != statistic:
         raise ValueError(f"statistic {statistic!r} differs from the engine's {engine.statistic!r}")
+    if isinstance(next_sources, bool) or int(next_sources) != next_sources or next_sources < 0:
+        raise ValueError(f"next_sources must be an integer >= 0, got {next_sources!r}")
+    width = 1.0 / engine.fmax if suppress_s is None else suppress_s
+    if not (np.isscalar(width) and math.isfinite(width) and width > 0):
+        raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
+    if window_rate is not None:
+        wr = _check_rate("window_rate", window_rate)
+        if wr <= p:
+            raise ValueError(f"window_rate must be above false_alarm ({p:g}), got {window_rate!r}")
     if noise is not None:
         frames = _noise_recording(noise, engine)
         n = frames.shape[0]
@@ -553,15 +562,6 @@ def calibrate_detector(
             noise_sources=noise_sources,
             noise_source_fraction=noise_source_fraction,
         )
-    if isinstance(next_sources, bool) or int(next_sources) != next_sources or next_sources < 0:
-        raise ValueError(f"next_sources must be an integer >= 0, got {next_sources!r}")
-    width = 1.0 / engine.fmax if suppress_s is None else suppress_s
-    if not (np.isscalar(width) and math.isfinite(width) and width > 0):
-        raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
-    if window_rate is not None:
-        wr = _check_rate("window_rate", window_rate)
-        if wr <= p:
-            raise ValueError(f"window_rate must be above false_alarm ({p:g}), got {window_rate!r}")
     scores, levels, gccs = score_levels(engine, frames, gcc=True)
     ok = np.isfinite(scores)
     if ok.sum() * p < 1.0:
