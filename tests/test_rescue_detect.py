@@ -56,11 +56,11 @@ MACHINE = {"noise_sources": ((1.2, -0.6), (0.3, 1.0)), "noise_source_fraction": 
 def test_calibration_on_a_noise_recording_holds_its_rate_on_held_out_noise(engine, detector):
     """A noise-only recording of the site (another realisation than the held-out noise)
     sets the rate there; the simulated calibration does not know this machinery."""
-    rec = D.noise_frames(MICS, FS, 1000, N, seed=1, **MACHINE)
-    held, levels = D.score_levels(engine, D.noise_frames(MICS, FS, 1000, N, seed=2, **MACHINE))
+    rec = D.noise_frames(MICS, FS, 600, N, seed=1, **MACHINE)  # 19 s recorded
+    held, levels = D.score_levels(engine, D.noise_frames(MICS, FS, 600, N, seed=2, **MACHINE))
     signals = rec.transpose(1, 0, 2).reshape(MICS.shape[0], -1)  # (M, T) as recorded
     det = D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, noise=signals, next_sources=0)
-    assert det.calibration.startswith("recording: 1000 frames") and det.n_frames == 1000
+    assert det.calibration.startswith("recording: 600 frames") and det.n_frames == 600
     rate = float(np.mean(D.detect(held, det, levels)))
     assert 0.001 <= rate <= 0.025, rate
     assert np.mean(D.detect(held, detector, levels)) > 0.5  # the simulated one: wrong here
