@@ -214,6 +214,8 @@ _WORKER = textwrap.dedent(
     import sys, warnings, numpy as np
     warnings.simplefilter("error")  # any cache warning fails the worker
     from vinejax import grids, localizer_cache, pipeline, srp
+    import jax.numpy as jnp
+    jnp.zeros(3).block_until_ready()  # another program first, as most callers have run
     a = np.arange(4) * np.pi / 2
     mics = np.stack([0.2 * np.cos(a), 0.2 * np.sin(a)], -1).astype(np.float32)
     grid = grids.near_grid_2d(0.8, 0.04).astype(np.float32)
@@ -291,8 +293,16 @@ def test_an_entry_stored_after_a_jax_cache_hit_runs_in_the_next_process(tmp_path
     assert any((tmp_path / "jax").iterdir())
     assert run("b") == ["stored", "loaded"]  # a JAX-cache hit would store no object code
     assert run("c") == ["loaded", "loaded"]  # the entry runs in a new process
+    # the entry goes stale (as after any edit of vinejax) while JAX's cache keeps what the
+    # fresh compile of "b" wrote there: compile_fresh once read that back (JAX decides once
+    # per process whether its cache is used; the option switched off alone did nothing),
+    # stored it without object code, and every later run rebuilt it with a warning
+    for entry in (tmp_path / "cache" / "localizers").iterdir():
+        entry.unlink()
+    assert run("d") == ["stored", "loaded"]
+    assert run("e") == ["loaded", "loaded"]
     ref = np.load(tmp_path / "a0.npy")
-    for tag in ("a1", "b0", "b1", "c0", "c1"):
+    for tag in ("a1", "b0", "b1", "c0", "c1", "d0", "d1", "e0", "e1"):
         np.testing.assert_array_equal(np.load(tmp_path / f"{tag}.npy"), ref)
 
 

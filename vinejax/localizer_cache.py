@@ -297,15 +297,25 @@ def compile_fresh(lowered):
     object code of its fused kernels: a process that deserializes it fails at the first
     call (``NOT_FOUND: Function compare_convert_fusion not found``). One compiled here
     serializes whole.
+
+    JAX decides once per process whether its cache is in use and keeps that answer: in a
+    process that has compiled anything already, switching the option off alone changes
+    nothing (this call then got a cache hit and stored an entry that never runs, rebuilt
+    with a warning on every run). The cache's state is therefore reset after switching
+    the option off and again after restoring it, so the next compile sees the restored
+    option.
     """
     import jax
+    from jax.experimental.compilation_cache import compilation_cache
 
     before = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
     try:
         return lowered.compile()
     finally:
         jax.config.update("jax_enable_compilation_cache", before)
+        compilation_cache.reset_cache()
 
 
 def _store(folder: str, path: str, key_text: bytes, compiled) -> None:
