@@ -283,3 +283,28 @@ def test_long_recordings_keep_xla_fusion(tmp_path):
     assert not localize.long_recording(str(tmp_path / "a.wav"), 2048, 2048)
     assert not localize.long_recording(str(tmp_path / "missing.wav"), 4, 1)
     assert not localize.long_recording(str(tmp_path), 4, 1)  # a folder without a sidecar
+
+
+def test_the_program_exits_with_mains_status_and_output(recording, capsys):
+    """`python -m vinejax` runs through ``cli.entry`` (main, then ``gc.freeze()`` and exit):
+    the same rows as ``main`` in-process, exit 0; a refusal exits 2 with its one line."""
+    import subprocess
+    import sys
+
+    d, _ = recording
+    argv = ["localize", str(d / "i16.wav"), "--mics", str(d / "mics.json"), "--json"]
+    assert main(argv) == 0
+    inproc = capsys.readouterr().out
+    p = subprocess.run(
+        [sys.executable, "-m", "vinejax", *argv], capture_output=True, text=True, timeout=300
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout == inproc and len(p.stdout.splitlines()) == 2
+    bad = subprocess.run(
+        [sys.executable, "-m", "vinejax", "localize", str(d / "i16.wav"), "--mics", "nope.json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode == 2 and bad.stdout == ""
+    assert bad.stderr.startswith("vinejax localize: error:") and bad.stderr.count("\n") == 1

@@ -1,7 +1,5 @@
 """``python -m vinejax`` is the ``vinejax`` command."""
 
-import sys
+from vinejax.cli import entry
 
-from vinejax.cli import main
-
-sys.exit(main())
+entry()

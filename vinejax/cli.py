@@ -165,9 +165,26 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":  # pragma: no cover
-    # `python -m vinejax.cli`: run the importable module's main, so CommandError raised by
-    # commands (which import vinejax.cli) is the class caught here.
-    from vinejax.cli import main as _main
+def entry() -> None:
+    """The ``vinejax`` program (console script, ``python -m vinejax``): :func:`main`, then exit.
 
-    sys.exit(_main())
+    Before exiting, ``gc.freeze()`` moves every live object to the collector's permanent
+    generation, so the interpreter's teardown does not traverse the ~10^5 objects a
+    command that loaded JAX leaves behind: 0.15-0.3 s of CPU per run on the 2-core
+    benchmark machine (``benchmarks/bench_long.py``, contender "gc.freeze exit").
+    Objects are still finalized and atexit handlers still run; only the final
+    collection's traversal is skipped. :func:`main` itself (tests, embedding) is unchanged.
+    """
+    import gc
+
+    rc = main()
+    gc.freeze()
+    sys.exit(rc)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    # `python -m vinejax.cli`: run the importable module's entry, so CommandError raised by
+    # commands (which import vinejax.cli) is the class caught there.
+    from vinejax.cli import entry as _entry
+
+    _entry()
