@@ -438,3 +438,31 @@ def test_figure_ellipses_and_regions(tmp_path):
     for name in ("n.png", "s.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     assert b"<svg" in (tmp_path / "f.svg").read_bytes()[:400]
+
+
+def test_noise_recording_calibrates_the_detector(scene, capsys, cache, tmp_path):
+    """--noise NOISE.wav: the threshold comes from a noise-only recording of the site
+    (here sensor noise like the quiet blocks), not from simulated noise; bad recordings
+    are one-line errors naming --noise."""
+    d, _ = scene
+    rng = np.random.default_rng(5)
+    noise = 0.003 * rng.standard_normal((4, 200 * N))
+    wavfile.write(tmp_path / "noise.wav", FS, _i16(noise).T)
+    base = [d / "calls.wav", "--mics", d / "mics.json", *SMALL, "--false-alarm", "0.05"]
+    cached = sorted(cache.glob("*.json"))
+    rows, err = _rows([*base, "--noise", tmp_path / "noise.wav"], capsys)
+    assert f"calibrated for 0.05 false alarms per frame on {tmp_path / 'noise.wav'}" in err
+    assert sorted(cache.glob("*.json")) == cached  # a recording's calibration is not cached
+    calling, quiet = np.r_[0:8, 16:24], np.r_[8:16, 24:32]
+    assert all(rows[i]["detected"] for i in calling)
+    assert sum(rows[i]["detected"] for i in quiet) <= 3  # 5 % of 16 is 0.8
+    wavfile.write(tmp_path / "three.wav", FS, _i16(noise[:3]).T)
+    wavfile.write(tmp_path / "short.wav", FS, _i16(noise[:, : 10 * N]).T)
+    wavfile.write(tmp_path / "rate.wav", 2 * FS, _i16(noise).T)
+    for name, needle in (
+        ("missing.wav", "no such file"),
+        ("three.wav", "3 channel(s), the array 4 microphones"),
+        ("short.wav", "too few for a 0.05 false-alarm"),
+        ("rate.wav", "sampled at 32000 Hz"),
+    ):
+        _one_line_error([*base, "--noise", tmp_path / name], capsys, "--noise", needle)

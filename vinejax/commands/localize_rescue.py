@@ -1,7 +1,8 @@
 """The rescue options of ``vinejax localize`` (issue 15): a thin layer over :mod:`vinejax.rescue`.
 
 ``--false-alarm P`` scores every frame (``"score"``, ``"detected"`` in its row) against a
-threshold calibrated for that false-alarm rate on simulated noise with no source;
+threshold calibrated for that false-alarm rate on simulated noise with no source, or on a
+noise-only recording of the site with ``--noise NOISE.wav``;
 ``--integrate SECONDS`` accumulates the detected frames of each window into one estimate
 with a calibrated uncertainty region (one row per window); ``--sources K`` finds up to K
 sources per window; ``--track`` follows moving sources with Kalman tracks (one row per
@@ -39,6 +40,7 @@ FLAGS = {
     "listen": "--listen",
     "figure": "--figure",
     "false_alarm": "--false-alarm",
+    "noise": "--noise",
     "level": "--level",
 }
 
@@ -75,6 +77,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " a false-alarm rate P per frame on simulated noise with no source (diffuse +"
         f" directional); rows gain 'score' and 'detected' (default: off, or"
         f" {DEFAULT_FALSE_ALARM:g} with any option of this group)",
+    )
+    g.add_argument(
+        "--noise",
+        metavar="NOISE.wav",
+        default=None,
+        help="calibrate the detector on this noise-only recording of the site (the same"
+        " array, channels and sample rate, nobody calling; the robot holding still) instead"
+        " of simulated noise: a recording calibrates the site it was made at only. It needs"
+        " enough frames for the false-alarm rate (e.g. 30 s for 1 %%); not cached"
+        " (default: simulated noise)",
     )
     g.add_argument(
         "--integrate",
@@ -167,6 +179,11 @@ def check_early(args: argparse.Namespace, inputs: list[str]) -> None:
             f"{', '.join(given)} accumulate SRP maps over a grid held in memory: they need"
             " --search exhaustive (the default); drop --search coarse-to-fine or use a grid"
             " of at most 1,000,000 points"
+        )
+    if args.noise is not None and not os.path.isfile(args.noise):
+        raise CommandError(
+            f"--noise {args.noise}: no such file; give a WAV recorded at the site with"
+            " nobody calling, or drop --noise to calibrate on simulated noise"
         )
     if args.listen is not None and not args.listen.lower().endswith(".wav"):
         raise CommandError(
@@ -330,6 +347,43 @@ def calibrate(engine, false_alarm: float):
         except OSError:
             pass  # a read-only home: calibrate again next time
     return det
+
+
+def calibrate_on_recording(engine, false_alarm: float, path: str):
+    """:func:`vinejax.rescue.detect.calibrate_detector` on the noise-only WAV ``path``.
+
+    Raises:
+      ValueError: an unreadable WAV, another sample rate or channel count than the
+        recording's array, or too few frames for ``false_alarm`` (the message names
+        ``--noise``).
+    """
+    from vinejax.rescue.detect import calibrate_detector
+    from vinejax.wavio import read_wav, wav_to_float
+
+    try:
+        raw, fs, _, _ = read_wav(path)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--noise {path}: cannot read it as a WAV file ({exc})") from None
+    if float(fs) != float(engine.fs):
+        raise ValueError(
+            f"--noise {path} is sampled at {fs} Hz, the recording at {engine.fs:g} Hz:"
+            " record the noise with the same device settings"
+        )
+    m = engine.mics.shape[0]
+    if raw.ndim != 2 or raw.shape[1] != m:
+        got = 1 if raw.ndim == 1 else raw.shape[1]
+        raise ValueError(
+            f"--noise {path} has {got} channel(s), the array {m} microphones: record the"
+            " noise with the same array"
+        )
+    try:
+        return calibrate_detector(
+            engine.mics, engine.fs, grid=engine.grid, config=engine.config,
+            false_alarm=false_alarm, frame=engine.frame, statistic=engine.statistic,
+            engine=engine, noise=wav_to_float(raw).T,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise ValueError(f"--noise {path}: {exc}") from None
 
 
 # --------------------------------------------------------------------------- rows
@@ -605,8 +659,11 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
         engine = make_engine(
             mics, grid, fs, field=args.field, band=band, frame=args.frame, cache=True
         )
-        detector = cached_detector(engine, p_fa)
-        if detector is None:
+        detector = None if args.noise is not None else cached_detector(engine, p_fa)
+        if args.noise is not None:  # said after it: a bad recording is one error line
+            detector = calibrate_on_recording(engine, p_fa, args.noise)
+            _say(f"detector calibrated for {p_fa:g} false alarms per frame on {args.noise}")
+        elif detector is None:
             _say(
                 f"calibrating the detector for {p_fa:g} false alarms per frame on"
                 f" {CALIBRATION_SECONDS:g} s of simulated noise (once for this geometry:"
