@@ -33,7 +33,7 @@ from vinejax.rescue.evidence import (
 from vinejax.rescue.listen import beam_delays, delay_and_sum, target_at, write_listen
 from vinejax.rescue.scenes import Scene, moving_scene, static_scene
 from vinejax.rescue.sources import SourceEstimate, find_sources
-from vinejax.rescue.track import Track, Tracker, assign, chi2_quantile, wrap_angle
+from vinejax.rescue.track import Track, Tracker, TrackPath, assign, chi2_quantile, wrap_angle
 
 __all__: list[str] = []
 __all__ += ["Detector", "activity_score", "calibrate_detector"]  # detect: the module
@@ -41,5 +41,5 @@ __all__ += ["FrameEvidence", "Region", "WindowEstimate", "evidence_from_frames",
 __all__ += ["integrate", "SourceEstimate", "find_sources"]
 __all__ += ["EvidenceEngine", "make_engine"]  # engine: one geometry's jitted evidence pass
 __all__ += ["beam_delays", "delay_and_sum", "target_at", "write_listen"]
-__all__ += ["Track", "Tracker", "assign", "chi2_quantile", "wrap_angle"]
+__all__ += ["Track", "Tracker", "TrackPath", "assign", "chi2_quantile", "wrap_angle"]
 __all__ += ["Scene", "moving_scene", "static_scene"]  # scenes (simulated rescue scenes)
