@@ -487,6 +487,10 @@ def test_accumulator_sums_the_detected_maps_of_the_window():
     assert acc.n == 1 and np.allclose(acc.total, _spike(7, 20.0))
     acc.push(5.0, np.ones(10), True)
     assert acc.n == 0 and acc.estimate is None and not acc.total.any()
+    # the stream's verdict (its detector's whole rule, level rise included) decides
+    assert acc.push(5.1, broad, True, True, 2.0) == (True, 2.0) and acc.n == 1
+    assert acc.push(5.2, _spike(4, 9.0), True, False, 3.0) == (False, 3.0) and acc.n == 1
+    assert acc.push(5.3, broad, False, True, 2.0)[0] is False  # an invalid frame: never
 
 
 def test_live_text_shows_tracks_and_the_accumulated_estimate(capsys, monkeypatch, tmp_path):

@@ -215,3 +215,21 @@ def test_bad_input_is_named(engine):
         D.Detector.from_dict({**rise.to_dict(), "floor_frames": 0})
     with pytest.raises(ValueError, match="floor_frames must be an integer >= 1"):
         D.level_rise([1.0], 0)
+
+
+def test_online_detector_bad_input():
+    """The live path's detector: a Detector, contiguous band bins with a rise term, and the
+    frame's samples whenever a valid frame needs its level."""
+    from vinejax.rescue.detect import Detector, OnlineDetector
+
+    det = Detector(1.0, 0.01, "peak", "test", 0, rise_db=6.0, floor_frames=4)
+    with pytest.raises(ValueError, match="detector must be a Detector"):
+        OnlineDetector(0.5, np.arange(3, 9))
+    with pytest.raises(ValueError, match="contiguous"):
+        OnlineDetector(det, [3, 5, 6])
+    online = OnlineDetector(det, np.arange(3, 9))
+    with pytest.raises(ValueError, match="needs each frame's samples"):
+        online.push(0.2, None, True)
+    assert online.push(float("nan"), None, False) is False  # an invalid frame: never
+    plain = OnlineDetector(det._replace(rise_db=None), [])  # the threshold alone
+    assert plain.push(1.5) and not plain.push(0.5) and not plain.push(float("nan"))

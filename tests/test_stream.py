@@ -240,3 +240,35 @@ def test_emulator_to_live_localizer_finds_source(scene, stream):
     err = [np.linalg.norm(e.estimate - SRC) for e in est if e.valid]
     assert len(err) == len(est) and np.median(err) < 0.1
     assert all(e.latency_s < 1.0 for e in est)
+
+
+def test_a_level_rise_detects_live_as_in_the_offline_pass(scene, stream):
+    """A detector with a level-rise term: the stream applies the rule of
+    ``rescue.detect.detect`` frame by frame (causal floor, invalid frames holding their
+    place), so live detections equal the offline evidence pass's on the same frames.
+    The score's threshold is out of reach here: every detection is the rise's."""
+    from vinejax.rescue.detect import Detector, detect
+    from vinejax.rescue.engine import make_engine
+
+    mics, _ = scene
+    rng = np.random.default_rng(3)
+    m = len(mics)
+    parts = [0.01 * rng.standard_normal((m, 6 * 2048)), 0.04 * rng.standard_normal((m, 3 * 2048))]
+    parts += [0.01 * rng.standard_normal((m, 5 * 2048)), np.zeros((m, 3 * 2048))]
+    parts += [0.04 * rng.standard_normal((m, 2 * 2048)), 0.01 * rng.standard_normal((m, 4 * 2048))]
+    sig = np.concatenate(parts, axis=1).astype(np.float32)
+    det = Detector(1.0, 0.01, "peak", "test: the rise alone", 0, rise_db=6.0, floor_frames=8)
+    stream.reset()
+    stream.detector = det
+    try:
+        out = stream.push(sig, 0)
+    finally:
+        stream.detector = None
+    frames = np.stack([sig[:, o.start_index : o.start_index + 2048] for o in out])
+    ev = make_engine(mics, stream.grid, FS, frame=2048).run(frames, with_map=False)
+    want = detect(ev["score"], det, ev["level"])
+    got = np.array([o.detected for o in out])
+    np.testing.assert_array_equal(got, want)
+    assert np.array_equal(ev["valid"], [o.valid for o in out]) and not ev["valid"].all()
+    assert 8 <= got.sum() < len(got) - 10  # the two loud stretches, not the quiet ones
+    assert not any(o.detected and not o.valid for o in out)

@@ -105,8 +105,10 @@ class StreamingLocalizer:
             smoother re-initializes.
         return_map: keep each frame's SRP map (for the live view).
         detector: optional ``vinejax.rescue.detect.Detector`` calibrated for this array,
-            grid and band (``calibrate_detector``): frames whose activity score is not
-            above its threshold do not feed the tracker (they only let the tracks coast),
+            grid and band (``calibrate_detector``): frames it does not detect (the rule
+            of ``vinejax.rescue.detect.detect``, applied causally by its
+            ``OnlineDetector``: the score's threshold, or the in-band level's rise above
+            its running floor) do not feed the tracker (they only let the tracks coast),
             so silence and machinery noise do not start tracks. Default None: every
             valid frame feeds it, as before.
     """
@@ -175,6 +177,7 @@ class StreamingLocalizer:
                     f"got {type(detector).__name__}"
                 )
         self.detector = detector
+        self._online = None  # the detector's rule frame by frame (built at first use)
         self.undetected = 0
         self.config = cfg
         self._loc = make_localizer(
@@ -297,12 +300,14 @@ class StreamingLocalizer:
         score, detected = float("nan"), valid
         if not valid:
             self.invalid += 1
+            if self.detector is not None:  # an invalid frame holds its place in the floor
+                self._online_detector().push(score, None, False)
         elif self.detector is not None:
             from vinejax.rescue.detect import activity_score
 
             p = self.n_channels * (self.n_channels - 1) // 2
             score = float(activity_score(full[None], p, self.detector.statistic)[0])
-            detected = bool(np.isfinite(score) and score > self.detector.threshold)
+            detected = self._online_detector().push(score, frame, True)
             if not detected:
                 self.undetected += 1
         if self.tracker is not None:  # an invalid / undetected frame only lets tracks coast
@@ -329,6 +334,19 @@ class StreamingLocalizer:
             score=score,
             detected=bool(detected),
         )
+
+    def _online_detector(self):
+        """The :class:`vinejax.rescue.detect.OnlineDetector` of ``self.detector`` (rebuilt
+        when the detector is replaced), on the band's bins of this localizer."""
+        if self._online is None or self._online.detector is not self.detector:
+            from vinejax.rescue.detect import OnlineDetector
+            from vinejax.srp.core import band_bins, resolve_band
+
+            c = self.config
+            band = resolve_band(c.band, self.grid, self.mics, c.field, self.fs, c.c)
+            bins = band_bins(self.frame_len, self.fs, band)
+            self._online = OnlineDetector(self.detector, bins)
+        return self._online
 
     def _kalman(self, t: float, e: np.ndarray, use: bool):
         tr = self.tracker

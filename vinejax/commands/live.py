@@ -309,7 +309,10 @@ class Accumulator:
 
     The map is linear in the frames' pair GCCs, so the sum of the frames' maps is the map
     of their accumulated evidence (as :func:`vinejax.rescue.integrate` accumulates a
-    window). A frame counts when valid and its activity score
+    window). A frame counts when valid and detected: by the stream's own detector when
+    :meth:`push` is given its verdict (``vinejax live --integrate`` hands the detector to
+    the :class:`vinejax.stream.StreamingLocalizer`, which applies the whole rule, level
+    rise included), else when its activity score
     (:func:`vinejax.rescue.engine.activity_score` of its map) is above the detector's
     threshold; it leaves ``seconds`` after its start.
 
@@ -332,8 +335,13 @@ class Accumulator:
         self.frames: deque = deque()
         self.total = np.zeros(self.grid.shape[0], np.float64)
 
-    def push(self, t: float, map_, valid: bool) -> tuple[bool, float]:
-        """Add one frame (start time ``t`` s, map ``(G,)``); ``(detected, score)``."""
+    def push(
+        self, t: float, map_, valid: bool, detected: bool | None = None, score=None
+    ) -> tuple[bool, float]:
+        """Add one frame (start time ``t`` s, map ``(G,)``); ``(detected, score)``.
+
+        ``detected`` / ``score``: the stream's verdict on this frame (its detector's full
+        rule); None: the score's threshold on the map here."""
         from vinejax.rescue.engine import activity_score
 
         while self.frames and self.frames[0][0] <= t - self.seconds:
@@ -341,8 +349,11 @@ class Accumulator:
         if not valid or map_ is None:
             return False, float("nan")
         m = np.asarray(map_, np.float64)
-        score = float(activity_score(m, self.num_pairs, self.detector.statistic))
-        detected = bool(np.isfinite(score) and score > self.detector.threshold)
+        if detected is None:
+            score = float(activity_score(m, self.num_pairs, self.detector.statistic))
+            detected = bool(np.isfinite(score) and score > self.detector.threshold)
+        else:
+            detected, score = bool(detected), float(score)
         if detected:
             self.frames.append((t, m))
             self.total += m
@@ -711,6 +722,7 @@ class _Session:
                 smoothing=args.smoothing,
                 gate=args.gate,
                 return_map=self.view is not None or acc is not None,
+                detector=None if acc is None else acc.detector,  # its whole rule, per frame
             )
         except ValueError as exc:
             raise CommandError(str(exc)) from None
@@ -753,7 +765,7 @@ class _Session:
             tracks = getattr(est, "tracks", ())
             line += f"  | {_fmt_tracks(tracks, args.field)}"
             if acc is not None:
-                detected, _ = acc.push(est.time_s, est.map, est.valid)
+                detected, _ = acc.push(est.time_s, est.map, est.valid, est.detected, est.score)
                 peak = acc.estimate
                 line += f"  | {'detected' if detected else 'not detected'}, accumulated" + (
                     f" {_fmt_est(peak, args.field)} over {acc.n} frames"

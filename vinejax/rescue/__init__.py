@@ -20,7 +20,7 @@ Each submodule adds its public names below (one import line each).
 
 from __future__ import annotations
 
-from vinejax.rescue.detect import Detector, activity_score, calibrate_detector
+from vinejax.rescue.detect import Detector, OnlineDetector, activity_score, calibrate_detector
 from vinejax.rescue.engine import EvidenceEngine, make_engine
 from vinejax.rescue.evidence import (
     FrameEvidence,
@@ -36,7 +36,7 @@ from vinejax.rescue.sources import SourceEstimate, find_sources
 from vinejax.rescue.track import Track, Tracker, TrackPath, assign, chi2_quantile, wrap_angle
 
 __all__: list[str] = []
-__all__ += ["Detector", "activity_score", "calibrate_detector"]  # detect: the module
+__all__ += ["Detector", "OnlineDetector", "activity_score", "calibrate_detector"]  # detect
 __all__ += ["FrameEvidence", "Region", "WindowEstimate", "evidence_from_frames", "frame_evidence"]
 __all__ += ["integrate", "SourceEstimate", "find_sources"]
 __all__ += ["EvidenceEngine", "make_engine"]  # engine: one geometry's jitted evidence pass

@@ -55,6 +55,7 @@ from vinejax.rescue.engine import (
     STATISTICS,
     EvidenceEngine,
     activity_score,
+    band_level,
     make_engine,
 )
 from vinejax.srp.core import LocalizerConfig
@@ -226,6 +227,58 @@ def detect(scores, detector: Detector, levels=None) -> np.ndarray:
     if lv.shape != s.shape:
         raise ValueError(f"levels must have the scores' shape {s.shape}, got {lv.shape}")
     return out | (level_rise(lv, detector.floor_frames) > detector.rise_db)
+
+
+class OnlineDetector:
+    """:func:`detect` one frame at a time, for a live stream (causal, numpy only).
+
+    The same rule as :func:`detect` on the frames pushed so far: a frame is detected when
+    its score is above the threshold or, with a level-rise term, its in-band level is
+    more than ``rise_db`` above the minimum of the last ``floor_frames`` frames' levels
+    (frames that were not valid occupy their place in that window, as in
+    :func:`level_rise`). The level of a frame ``(M, N)`` is :func:`frame_level` over the
+    band's rfft bins ``bins`` (those of the geometry the detector was calibrated on:
+    :func:`vinejax.srp.core.band_bins` of its resolved band).
+
+    Args:
+      detector: the :class:`Detector`.
+      bins: ``(K,)`` contiguous rfft bin indices of the band (ignored without a rise term).
+    """
+
+    def __init__(self, detector: Detector, bins) -> None:
+        from collections import deque
+
+        if not isinstance(detector, Detector):
+            raise ValueError(f"detector must be a Detector, got {type(detector).__name__}")
+        b = np.asarray(bins, np.int64).reshape(-1)
+        if detector.rise_db is not None and (b.size == 0 or np.any(np.diff(b) != 1)):
+            raise ValueError("bins must be the band's contiguous rfft bin indices")
+        self.detector = detector
+        self.k0, self.k1 = (int(b[0]), int(b[-1]) + 1) if b.size else (0, 0)
+        self._levels: deque = deque(maxlen=max(1, int(detector.floor_frames)))
+
+    def push(self, score: float, frame=None, valid: bool = True) -> bool:
+        """One frame: its activity ``score`` and samples ``frame (M, N)`` (needed with a
+        rise term); ``valid`` False (silent, NaN) is never detected. Returns detected."""
+        det = self.detector
+        ok = bool(valid) and math.isfinite(float(score))
+        hit = ok and float(score) > det.threshold
+        if det.rise_db is None:
+            return hit
+        if frame is None and ok:
+            raise ValueError("a detector with a level-rise term needs each frame's samples")
+        level = frame_level(frame, self.k0, self.k1) if ok else math.nan
+        self._levels.append(level if math.isfinite(level) else math.inf)
+        if not math.isfinite(level):
+            return False
+        return hit or (level - min(self._levels) > det.rise_db)
+
+
+def frame_level(frame, k0: int, k1: int) -> float:
+    """In-band level (dB) of one frame ``(M, N)``: :func:`vinejax.rescue.engine.band_level`
+    of its rfft bins ``k0:k1`` (numpy, float32 like the evidence pass)."""
+    spec = np.fft.rfft(np.asarray(frame, np.float32), axis=-1)[..., k0:k1]
+    return float(band_level(spec))
 
 
 def window_detected(n_detected: int, n_frames: int, false_alarm: float, alpha: float) -> bool:
