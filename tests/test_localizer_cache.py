@@ -306,11 +306,10 @@ def test_an_entry_stored_after_a_jax_cache_hit_runs_in_the_next_process(tmp_path
         np.testing.assert_array_equal(np.load(tmp_path / f"{tag}.npy"), ref)
 
 
-def test_an_entry_that_loads_but_does_not_run_is_rebuilt(tmp_path, monkeypatch):
+def _break_loading(monkeypatch):
+    """Entries load from now on as executables that fail their first call, as one
+    stored without its kernels' object code did (NOT_FOUND ... fusion)."""
     from jax.experimental import serialize_executable
-
-    key = {"what": "tiny", "n": 3}
-    cached_compile(_tiny, key, TINY, folder=str(tmp_path))
 
     def broken(*args, **kwargs):
         def call(x):
@@ -320,6 +319,14 @@ def test_an_entry_that_loads_but_does_not_run_is_rebuilt(tmp_path, monkeypatch):
 
     monkeypatch.setattr(serialize_executable, "deserialize_and_load", broken)
     localizer_cache.reset_warnings()
+
+
+def test_an_entry_that_loads_but_does_not_run_is_rebuilt(tmp_path, monkeypatch):
+
+    key = {"what": "tiny", "n": 3}
+    cached_compile(_tiny, key, TINY, folder=str(tmp_path))
+
+    _break_loading(monkeypatch)
     with pytest.warns(LocalizerCacheWarning, match="does not run .*NOT_FOUND"):
         f, how = cached_compile(_tiny, key, TINY, folder=str(tmp_path))
     assert how == "stored"  # rebuilt and replaced, and the rebuilt one works
@@ -376,14 +383,7 @@ def test_first_call_check_runs_no_zeros_and_rebuilds_a_broken_entry(tmp_path, mo
     assert len(calls) == 2  # the caller's two calls, no run on zeros before them
     np.testing.assert_array_equal(calls[0], x)
 
-    def broken(*args, **kwargs):
-        def call(x):
-            raise RuntimeError("NOT_FOUND: Function fusion not found")
-
-        return call
-
-    monkeypatch.setattr(serialize_executable, "deserialize_and_load", broken)
-    localizer_cache.reset_warnings()
+    _break_loading(monkeypatch)
     f, how = cached_compile(_tiny, key, TINY, folder=str(tmp_path), check="first call")
     assert how == "loaded"
     got = [None] * 4
