@@ -312,6 +312,14 @@ def test_a_walking_source_gives_one_track(scene, capsys, cache, tmp_path):
     est = np.asarray(tr["estimates"])
     idx = np.round(np.asarray(tr["times"]) * FS / N).astype(int)
     assert np.median(np.linalg.norm(est - path[idx], axis=1)) < 0.1
+    # --smooth: the same track at the same times, its path smoothed (RTS) over all of it
+    (sm,) = _rows([*argv, "--smooth"], capsys)[0]
+    assert sm["times"] == tr["times"] and sm["position"] == tr["position"]  # last: the filter's
+    est_s = np.asarray(sm["estimates"])
+    assert not np.allclose(est_s, est)
+    err, err_s = (np.mean(np.linalg.norm(e - path[idx], axis=1)) for e in (est, est_s))
+    assert err_s < err
+    _one_line_error(argv[:-1] + ["--smooth"], capsys, "--smooth", "give --track too")
 
 
 def test_far_field_windows_give_azimuth_intervals(scene, capsys, cache):

@@ -6,8 +6,9 @@ noise-only recording of the site with ``--noise NOISE.wav``;
 ``--integrate SECONDS`` accumulates the detected frames of each window into one estimate
 with a calibrated uncertainty region (one row per window); ``--sources K`` finds up to K
 sources per window; ``--track`` follows moving sources with Kalman tracks (one row per
-track); ``--listen OUT.wav`` writes a beamformer aimed at what was found; ``--figure
-OUT.png`` draws the accumulated map with the regions and the tracks.
+track; ``--smooth``: each path smoothed over the whole track); ``--listen OUT.wav``
+writes a beamformer aimed at what was found; ``--figure OUT.png`` draws the accumulated
+map with the regions and the tracks.
 
 Which rows are printed: per-track with ``--track``, else per-window with ``--integrate``,
 else per-frame. Everything here is imported by ``vinejax localize`` when its parser is
@@ -37,6 +38,7 @@ FLAGS = {
     "integrate": "--integrate",
     "sources": "--sources",
     "track": "--track",
+    "smooth": "--smooth",
     "listen": "--listen",
     "figure": "--figure",
     "false_alarm": "--false-alarm",
@@ -113,6 +115,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " with --integrate; one row per track (default: off)",
     )
     g.add_argument(
+        "--smooth",
+        action="store_true",
+        help="with --track: report each track's path smoothed over all its detections,"
+        " before and after (Rauch-Tung-Striebel, offline only; on the benchmark's walking"
+        " source 0.92x the filter's 0.97x of the per-frame error) instead of filtered"
+        " (default: off, the filter as `vinejax live` has it)",
+    )
+    g.add_argument(
         "--level",
         type=_open_unit("the region's level"),
         default=None,
@@ -169,6 +179,8 @@ def check_early(args: argparse.Namespace, inputs: list[str]) -> None:
             f"--sources {args.sources} finds sources in windows of accumulated frames: give"
             " --integrate SECONDS too (e.g. --integrate 1)"
         )
+    if args.smooth and not args.track:
+        raise CommandError("--smooth smooths the paths of --track: give --track too")
     if args.level is not None and args.integrate is None and not args.track:
         raise CommandError(
             f"--level {args.level:g} sets the uncertainty regions of --integrate windows and"
@@ -697,7 +709,7 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
         from vinejax.rescue.track import Tracker
 
         try:
-            tracker = Tracker(args.field, dim=dim)
+            tracker = Tracker(args.field, dim=dim, keep_history=bool(args.smooth))
             steps = _track_inputs(ev, windows, found, wav_t, args)
             for t, t_wav, z, cov, sc in steps:
                 for tr in tracker.update(t, z, cov, sc):
@@ -707,6 +719,13 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
                     wav_history.setdefault(tr.id, []).append((t_wav, tr.position))
                     last[tr.id] = tr
             alive = {tr.id for tr in tracker.tracks()}
+            if args.smooth:  # each corrected state replaced by the smoothed one
+                for tid in history:
+                    path = tracker.smoothed(tid)
+                    at = {float(t): k for k, t in enumerate(path.times)}
+                    for h in (history[tid], wav_history[tid]):
+                        for i, (t, _) in enumerate(history[tid]):
+                            h[i] = (h[i][0], path.positions[at[float(t)]])
         except ValueError as exc:
             raise CommandError(f"--track: {exc}") from None
 
