@@ -723,9 +723,10 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
                 for tid in history:
                     path = tracker.smoothed(tid)
                     at = {float(t): k for k, t in enumerate(path.times)}
-                    for h in (history[tid], wav_history[tid]):
-                        for i, (t, _) in enumerate(history[tid]):
-                            h[i] = (h[i][0], path.positions[at[float(t)]])
+                    for i, (t, _) in enumerate(history[tid]):
+                        pos = path.positions[at[float(t)]]
+                        history[tid][i] = (t, pos)
+                        wav_history[tid][i] = (wav_history[tid][i][0], pos)
         except ValueError as exc:
             raise CommandError(f"--track: {exc}") from None
 

@@ -341,6 +341,18 @@ def _check_rate(name: str, value) -> float:
     return v
 
 
+def check_duration(name: str, value, alternative: str = "") -> float:
+    """``value`` as a positive finite duration (s); else a ValueError naming ``name`` (and
+    ``alternative``, e.g. ``" or None"``). Shared by the rescue modules' arguments."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive duration (s){alternative}, got {value!r}")
+    return v
+
+
 def noise_frames(
     mics,
     fs: float,
@@ -567,19 +579,9 @@ def calibrate_detector(
     """
     p = _check_rate("false_alarm", false_alarm)
     if noise is None:
-        try:
-            secs = float(seconds)
-        except (TypeError, ValueError):
-            secs = math.nan
-        if not (math.isfinite(secs) and secs > 0):
-            raise ValueError(f"seconds must be a positive duration (s), got {seconds!r}")
+        secs = check_duration("seconds", seconds)
     if floor_s is not None:
-        try:
-            fl = float(floor_s)
-        except (TypeError, ValueError):
-            fl = math.nan
-        if not (math.isfinite(fl) and fl > 0):
-            raise ValueError(f"floor_s must be a positive duration (s) or None, got {floor_s!r}")
+        check_duration("floor_s", floor_s, " or None")
     if engine is None:
         engine = make_engine(mics, grid, fs, config, frame=frame, statistic=statistic)
     elif engine.statistic != statistic:

@@ -380,24 +380,36 @@ class EvidenceEngine:
         if not self.cache:
             return jitted()(*args)
         shapes = tuple((tuple(int(v) for v in np.shape(a)), str(np.asarray(a).dtype)) for a in args)
-        memo = (name, shapes)
+
+        def build():
+            f = jitted()  # built outside the trace (its constants are concrete arrays)
+            return lambda a: f(*a)
+
+        fn = self._disk_compiled(
+            (name, shapes),
+            f"rescue.EvidenceEngine.{name}{shapes} as one tuple",
+            shapes[0][0],
+            build,
+            tuple(jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in shapes),
+        )
+        return fn(tuple(args))
+
+    def _disk_compiled(self, memo, what: str, batch_shape, build, example):
+        """The executable of ``build()`` for ``example``, kept in the engine under ``memo``
+        and on disk by :mod:`vinejax.localizer_cache` under a key naming ``what``, this
+        engine's statistic, geometry and configuration, and :func:`source_tag`."""
         fn = self._compiled.get(memo)
         if fn is None:
             from vinejax import localizer_cache
 
-            what = (
-                f"rescue.EvidenceEngine.{name}{shapes} as one tuple,"
-                f" statistic={self.statistic!r}, engine {source_tag()}"
-            )
+            what = f"{what}, statistic={self.statistic!r}, engine {source_tag()}"
             key = localizer_cache.localizer_key(
                 self.mics, self.grid, self.fs, f"{what} {self.config!r}", frame_len=self.frame,
-                batching=self.batching, batch_shape=shapes[0][0],
+                batching=self.batching, batch_shape=batch_shape,
             )  # fmt: skip
-            example = tuple(jax.ShapeDtypeStruct(s, np.dtype(d)) for s, d in shapes)
-            f = jitted()  # built outside the trace (its constants are concrete arrays)
-            fn, _ = localizer_cache.cached_compile(lambda: lambda a: f(*a), key, example)
+            fn, _ = localizer_cache.cached_compile(build, key, example)
             self._compiled[memo] = fn
-        return fn(tuple(args))
+        return fn
 
     def run(self, frames, *, with_map: bool = True) -> dict[str, np.ndarray]:
         """Evidence of a batch of frames ``(B, M, N)`` (numpy float32).
@@ -421,23 +433,13 @@ class EvidenceEngine:
         :mod:`vinejax.localizer_cache` so that a repeated run traces and compiles nothing
         (as ``vinejax localize``'s own localizer); kept per engine."""
         memo = (bool(with_map), tuple(int(v) for v in shape))
-        fn = self._compiled.get(memo)
-        if fn is None:
-            from vinejax import localizer_cache
-
-            what = (
-                f"rescue.EvidenceEngine.run(with_map={with_map}, statistic={self.statistic!r}),"
-                f" engine {source_tag()}"
-            )
-            key = localizer_cache.localizer_key(
-                self.mics, self.grid, self.fs, f"{what} {self.config!r}", frame_len=self.frame,
-                batching=self.batching, batch_shape=memo[1],
-            )  # fmt: skip
-            fn, _ = localizer_cache.cached_compile(
-                lambda: self._build_run(with_map), key, jax.ShapeDtypeStruct(memo[1], jnp.float32)
-            )
-            self._compiled[memo] = fn
-        return fn
+        return self._disk_compiled(
+            memo,
+            f"rescue.EvidenceEngine.run(with_map={with_map})",
+            memo[1],
+            lambda: self._build_run(with_map),
+            jax.ShapeDtypeStruct(memo[1], jnp.float32),
+        )
 
     def maps(self, gccs) -> np.ndarray:
         """SRP maps ``(B, G)`` of window GCCs ``(B, P, L)`` (linear in them).

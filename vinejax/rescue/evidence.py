@@ -45,7 +45,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vinejax.rescue.detect import Detector, detect, window_detected
+from vinejax.rescue.detect import Detector, check_duration, detect, window_detected
 from vinejax.rescue.engine import BATCH, EvidenceEngine, make_engine
 from vinejax.srp.core import LocalizerConfig
 
@@ -577,24 +577,13 @@ def window_indices(evidence: FrameEvidence, window_s: float, hop_s: float | None
     """``[(t0, t1, frame indices)]`` of consecutive windows (a frame belongs to a window
     when it lies inside it entirely). Raises ValueError for a window shorter than a frame."""
     frame_s = evidence.frame_s
-    try:
-        win = float(window_s)
-    except (TypeError, ValueError):
-        win = math.nan
-    if not (math.isfinite(win) and win > 0):
-        raise ValueError(f"window_s must be a positive duration (s), got {window_s!r}")
+    win = check_duration("window_s", window_s)
     if win < frame_s * (1 - 1e-9):
         raise ValueError(
             f"window_s={window_s!r} is shorter than one frame ({frame_s:.4g} s): give"
             f" window_s >= {frame_s:.4g}"
         )
-    hop = win if hop_s is None else hop_s
-    try:
-        hop = float(hop)
-    except (TypeError, ValueError):
-        hop = math.nan
-    if not (math.isfinite(hop) and hop > 0):
-        raise ValueError(f"hop_s must be a positive duration (s), got {hop_s!r}")
+    hop = win if hop_s is None else check_duration("hop_s", hop_s)
     times = evidence.times
     start, end = float(times[0]), float(times[-1]) + frame_s
     eps = 1e-9 * max(1.0, end)
