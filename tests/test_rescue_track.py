@@ -573,6 +573,134 @@ def test_two_intermittent_sources_keep_two_tracks():
         assert all(clean) if want else not all(clean), (gate_sigma, clean)
 
 
+def _pair_converging(field, seed):
+    """Detections of a walker (0.5 rad/s at 2 m; 2 degree noise) and of a second peak 25
+    degrees behind it that closes in between 2 s and 4 s and then lies on the walker (a
+    reflection that merges with the direct path): two per frame, both confirmed tracks."""
+    rng = np.random.default_rng(seed)
+    times = np.arange(int(8 / 0.046)) * 0.046
+    off = np.radians(25.0) * np.clip((4.0 - times) / 2.0, 0.0, 1.0)
+    a = 0.3 + 0.5 * times + rng.normal(0, np.radians(2.0), times.shape)
+    b = 0.3 + 0.5 * times - off + rng.normal(0, np.radians(2.0), times.shape)
+    r = 1.0 if field == "far" else 2.0
+    za, zb = (r * np.stack([np.cos(x), np.sin(x)], 1) for x in (a, b))
+    return times, np.stack([za, zb], 1)
+
+
+@pytest.mark.parametrize("field", ["far", "near"])
+def test_two_tracks_on_one_source_are_merged(field):
+    """While the two peaks are 25 degrees apart they are two tracks; once they lie on one
+    source the track-to-track test merges them: the older track keeps its id and takes
+    both peaks' detections (the second now inside its gate starts nothing). Without
+    merging (merge_gate=False, the former tracker) two ids share the one source."""
+    for seed in range(3):
+        times, z = _pair_converging(field, seed)
+        merged, split = Tracker(field, keep_history=True), Tracker(field, merge_gate=False)
+        n_merged, n_split, late_ids = [], [], set()
+        for k, t in enumerate(times):
+            n_merged.append(len(merged.update(t, z[k])))
+            n_split.append(len(split.update(t, z[k])))
+            if t > 6.0:
+                late_ids |= set(merged.last_ids.tolist())
+        assert min(n_merged[20:40]) == 2  # two tracks while the peaks are apart
+        assert n_merged[-1] == 1 and late_ids <= {1, -1}
+        (track,) = merged.tracks()
+        assert track.id == 1 and track.hits > len(times)  # it took both tracks' hits
+        np.testing.assert_allclose(track.position / np.linalg.norm(track.position),
+                                   [np.cos(0.3 + 0.5 * times[-1]), np.sin(0.3 + 0.5 * times[-1])],
+                                   atol=np.radians(4.0))  # fmt: skip
+        assert merged.history(2)[0][-1] < 6.0  # the merged-away track's history stays
+        assert min(n_split[-40:]) == 2  # the former tracker: two ids on one source
+
+
+def test_duplicate_on_the_sphere_is_merged_into_the_source_track():
+    """A walker on a great circle tilted 40 degrees out of the array's plane; a run of three
+    reflections 20 degrees behind it starts a second track, a run of four detections 14
+    degrees ahead makes the walker's track overshoot and lose it for 0.4 s (no detections),
+    and the second track, coasting with a widening gate, takes the walker's detections: a
+    switch, the benchmark's mechanism. With merging the two tracks (different tangent
+    bases, compared in one) merge and the walker's track keeps its id."""
+    c, s = np.cos(np.radians(40.0)), np.sin(np.radians(40.0))
+    times = np.arange(int(12 / 0.046)) * 0.046
+    k0 = int(5.0 / 0.046)
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        truth = 0.3 + 0.5 * times
+        a = truth + rng.normal(0, np.radians(2.0), times.shape)
+        a[k0 : k0 + 3] = truth[k0 : k0 + 3] - np.radians(20.0)
+        a[k0 + 3 : k0 + 7] = truth[k0 + 3 : k0 + 7] + np.radians(14.0)
+        quiet = np.zeros(times.shape, bool)
+        quiet[k0 + 7 : k0 + 7 + int(0.4 / 0.046)] = True
+        z = np.stack([np.cos(a), np.sin(a) * c, np.sin(a) * s], 1)
+        late = {}
+        for merge in (None, False):
+            tr = Tracker("far", merge_gate=merge)
+            ids = set()
+            for k, t in enumerate(times):
+                tr.update(t, None if quiet[k] else z[k : k + 1])
+                if k > k0 + 20:
+                    ids.add(int(tr.last_ids[0]))
+            late[merge] = ids
+            if merge is None:
+                (track,) = tr.tracks()
+                u = np.array([np.cos(truth[-1]), np.sin(truth[-1]) * c, np.sin(truth[-1]) * s])
+                assert np.degrees(np.arccos(min(1.0, track.position @ u))) < 4.0
+        assert late[None] == {1}, late
+        assert 2 in late[False], late  # without merging the second track took the walker
+
+
+def _correlated_walker(seed, seconds=30.0, sd_deg=5.0, rho=0.6, outliers=0.3):
+    """A walker at 0.5 rad/s whose per-frame azimuth errors are AR(1) (sd ``sd_deg``,
+    lag-1 correlation ``rho``: a reflection holds its place for a few frames; white-noise
+    equivalent sd * sqrt((1 + rho) / (1 - rho)) = 10 deg) with ``outliers`` of the frames
+    uniform on the circle (30 %, as the benchmark's speech scenes)."""
+    rng = np.random.default_rng(seed)
+    times = np.arange(int(seconds / 0.046)) * 0.046
+    e = np.zeros(times.size)
+    for k in range(1, times.size):
+        e[k] = rho * e[k - 1] + np.sqrt(1 - rho**2) * rng.normal(0, np.radians(sd_deg))
+    a = 0.5 * times + e
+    bad = rng.random(times.size) < outliers
+    a[bad] = rng.uniform(-np.pi, np.pi, bad.sum())
+    return times, 0.5 * times, np.stack([np.cos(a), np.sin(a)], 1)
+
+
+def _clear_mot_switches(tracker, times, truth, z, gate_deg=20.0):
+    """Switches of the track matched to the truth (bench_rescue's reading: the previous
+    match is kept while within ``gate_deg``, else the nearest track within it)."""
+    prev, switches = None, 0
+    for t, phi, zk in zip(times, truth, z, strict=True):
+        tracks = tracker.update(t, zk[None])
+        if not tracks:
+            continue
+        err = [abs(wrap_angle(float(np.arctan2(x.position[1], x.position[0]) - phi)))
+               for x in tracks]  # fmt: skip
+        gate = np.radians(gate_deg)
+        j = next((k for k, x in enumerate(tracks) if x.id == prev and err[k] <= gate),
+                 int(np.argmin(err)))  # fmt: skip
+        if err[j] > gate:
+            continue
+        switches += prev is not None and tracks[j].id != prev
+        prev = tracks[j].id
+    return switches
+
+
+def test_time_correlated_detection_errors_far_field_defaults():
+    """Per-frame errors correlated over frames, with 30 % outliers: the far-field defaults
+    (8 degree measurement noise, the white-noise equivalent of such errors, and track
+    merging) switch far less than the former 5 degrees without merging, which the runs of
+    correlated errors drive into lag and overshoot (measured: 4 against 14 switches over
+    these six 30 s scenes)."""
+    new = old = 0
+    for seed in range(6):
+        times, truth, z = _correlated_walker(seed)
+        new += _clear_mot_switches(Tracker("far"), times, truth, z)
+        old += _clear_mot_switches(
+            Tracker("far", measurement_noise=np.radians(5.0), merge_gate=False), times, truth, z
+        )
+    assert new <= 5 and old >= 10, (new, old)
+
+
 def test_bad_times_and_positions_in_far_field():
     tr = Tracker("far")
     with pytest.raises(ValueError, match="t must be >= 0"):
@@ -581,6 +709,10 @@ def test_bad_times_and_positions_in_far_field():
         tr.update(0.0, [[2.0, 1.0, 0.5]])  # a 3-D position given to a far-field tracker
     with pytest.raises(ValueError, match="gate_sigma"):
         Tracker("far", gate_sigma=-1.0)
+    for bad in (1.5, 0.0, -0.2, "x", True, np.nan):
+        with pytest.raises(ValueError, match="merge_gate must be a chi-square probability"):
+            Tracker("far", merge_gate=bad)
+    assert Tracker("near", merge_gate=False).merge_gate is None
     tr.update(1.0, [[1.0, 0.0]])
     with pytest.raises(ValueError, match="back in time"):
         tr.update(0.9, None)

@@ -34,6 +34,15 @@ more than ``death_s``, or earlier when its position standard deviation passes
 ``gate_sigma`` (far field), so it takes its source back, with the same id, after a pause
 without catching detections far away.
 
+Merging: two confirmed tracks that follow one source (a second track started by a run of
+reflections beside the source, which then shares its detections) are merged when the
+track-to-track test cannot tell their states apart: ``d^T (P_i + P_j)^-1 d <=
+chi2_quantile(merge_gate, n)`` with ``d`` the difference of the full states (position and
+velocity; ``n`` their dimension), each covariance capped like the gate (``gate_sigma``) so
+that a coasting track is not merged into another source only because it grew uncertain.
+The track with more hits keeps its id and takes the fused state; ``merge_gate=False``
+never merges.
+
 Offline, :meth:`Tracker.smoothed` runs the Rauch-Tung-Striebel smoother over a track's
 whole history (``keep_history=True``): every state then uses the detections after it too.
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
@@ -61,8 +70,19 @@ __all__ = ["Track", "TrackPath", "Tracker", "assign", "chi2_quantile", "wrap_ang
 #: 1.05x the per-frame error for q = 0.01 / 0.03 / 0.1 / 0.3, on the constant-rate orbit
 #: 1.0x for all; 0.3 gave a switch on the speech scene that 0.1 does not.
 DEFAULT_PROCESS_NOISE = {"near": 1.0, "far": 0.1}
-#: default measurement standard deviation when a detection has no covariance: m / rad
-DEFAULT_MEASUREMENT_NOISE = {"near": 0.15, "far": math.radians(5.0)}
+#: default measurement standard deviation when a detection has no covariance: m / rad.
+#: Far: 8 degrees, the white-noise equivalent of a per-frame SRP peak's error in a room:
+#: the errors of consecutive frames are correlated (a reflection holds its place for
+#: several frames), so a filter that averages them sees sd * sqrt(1 + 2 sum_k rho_k), not
+#: the frame's sd. On the in-gate (< 20 deg) per-frame errors of six 60 s moving speech
+#: scenes of benchmarks/bench_rescue.py (13 dB, RT60 0.3; five with 1.5 cm microphone
+#: error, one exact) that is 4.4-11.3 deg, median 8.1 deg (sd 3.8-6.2 deg, tau 1.3-3.3
+#: frames). The former 5 degrees made the velocity swing with such runs, the track lag or
+#: overshoot its source, and a second track take it: 2, 0, 1, 6, 2, 4 switches on those
+#: scenes; 8 degrees (with the track merging below): 0, 0, 0, 3, 0, 0 (7 deg: 1, 0, 0, 4,
+#: 2, 0; 9 deg: 0, 0, 2, 3, 0, 0). The white-noise scenes' filter error moves 0.97x ->
+#: 1.01x (1.5 cm error) and 0.83x -> 0.75x (exact array) of the per-frame error.
+DEFAULT_MEASUREMENT_NOISE = {"near": 0.15, "far": math.radians(8.0)}
 #: default position standard deviation at which a track dies: m / rad. Far: 60 degrees
 #: (the 99 % interval is then half the circle: the direction is lost); with the former
 #: 20 degrees a talker's track died within 1.2 s of silence and was reborn: 5 switches in
@@ -82,6 +102,17 @@ DEFAULT_DEATH_S = {"near": 2.0, "far": 3.0}
 DEFAULT_GATE = {"near": 0.99, "far": 0.95}
 #: default standard deviation of a new track's velocity: m/s / rad/s
 DEFAULT_INITIAL_SPEED = {"near": 1.0, "far": 1.0}
+#: default chi-square probability of the track-to-track test that merges two confirmed
+#: tracks that follow one source (see Tracker(merge_gate=)). In the 60 s speech scene of
+#: benchmarks/bench_rescue.py a run of three reflections 20 deg behind the talker (36.5 s)
+#: starts a second confirmed track; it coasts beside the talker's, its gate widening, takes
+#: the detections the talker's track rejects while it overshoots, and the two share the
+#: talker until the first drifts away (a switch at 39.4 s). With merging the younger one
+#: is absorbed at 37.4 s. Over the six scenes named above (8 deg measurement noise)
+#: merging takes the switches from 1, 0, 0, 4, 0, 0 to 0, 0, 0, 3, 0, 0 (merge_gate 0.99:
+#: the same; 0.9: one switch more in one scene). Not with 5 deg: there a lagging track was
+#: replaced and then merged back (two switches for one), 15 -> 17 in all.
+DEFAULT_MERGE_GATE = {"near": 0.95, "far": 0.95}
 
 _UNIT_TOL = 1e-3
 
@@ -406,7 +437,8 @@ class Tracker:
         process_noise: white-acceleration spectral density q (near m^2/s^3, far
             rad^2/s^3; default 1.0 near, 0.1 far).
         measurement_noise: standard deviation of a detection without a covariance
-            (m near, rad far; default 0.15 m, 5 degrees).
+            (m near, rad far; default 0.15 m, 8 degrees: see
+            :data:`DEFAULT_MEASUREMENT_NOISE`).
         initial_speed: standard deviation of a new track's velocity (m/s or rad/s,
             default 1.0).
         assignment: ``"hungarian"`` (optimal, default) or ``"nearest"`` (greedy).
@@ -414,6 +446,11 @@ class Tracker:
             predicted position (m, or great-circle rad) never feeds it (default: none).
         primary_s: time constant (s) of the detection rate that picks :meth:`primary`
             (default 1).
+        merge_gate: chi-square probability of the track-to-track test under which two
+            confirmed tracks are one source followed twice and are merged (the one with
+            more hits keeps its id and takes the fused state; see the module docstring):
+            default
+            0.95 (:data:`DEFAULT_MERGE_GATE`); ``False``: never merge.
         keep_history: record every track's position at every update (from its first
             detection), for :meth:`history` (e.g. to aim a beamformer along a track);
             off by default so that a long live stream does not grow memory.
@@ -437,6 +474,7 @@ class Tracker:
         keep_history: bool = False,
         primary_s: float = 1.0,
         gate_sigma: float | None = None,
+        merge_gate: float | None = None,
     ) -> None:
         if field not in ("near", "far"):
             raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -491,6 +529,19 @@ class Tracker:
         if gate_sigma is not None and gate_sigma == math.inf:
             gate_sigma = None
         self.gate_sigma = None if gate_sigma is None else _positive("gate_sigma", gate_sigma, unit)
+        mg = DEFAULT_MERGE_GATE[field] if merge_gate is None else merge_gate
+        if mg is not False:
+            try:
+                mg = float(mg) if not isinstance(mg, bool) else float("nan")
+            except (TypeError, ValueError):
+                mg = float("nan")
+            if not 0.0 < mg < 1.0:
+                raise ValueError(
+                    "merge_gate must be a chi-square probability in (0, 1), e.g. 0.95, or "
+                    f"False (never merge), got {merge_gate!r}"
+                )
+        self.merge_gate = None if mg is False else mg
+        self._merge_d2: float | None = None
         self._states: list[_State] = []
         self._next_id = 1
         self.t: float | None = None
@@ -650,6 +701,75 @@ class Tracker:
             st.u, st.e1, st.e2 = _move_on_sphere(st.u, st.e1, st.e2, dx[0] * st.e1 + dx[1] * st.e2)
             st.x = np.array([0.0, 0.0, st.x[2] + dx[2], st.x[3] + dx[3]])
 
+    def _merge(self, ids: np.ndarray) -> None:
+        """Merge confirmed tracks that the track-to-track test cannot tell apart.
+
+        For two confirmed tracks ``i, j`` with states ``x_i, x_j`` (the full state: position
+        and velocity, in ``j``'s coordinates) and covariances ``P_i, P_j``, the difference
+        ``d = x_i - x_j`` is tested with ``d^T (P_i + P_j)^-1 d <= chi2_quantile(merge_gate,
+        n)`` (``n`` = state dimension; the cross-covariance of the two estimates is
+        neglected, as in the usual track-to-track association test; each ``P`` scaled down
+        so that its position standard deviation is at most ``gate_sigma``, as the
+        association gate is, so that a track that coasts through a pause is not merged into
+        another source because it grew uncertain). A pair that passes is
+        one source followed twice: the track with more hits (ties: the older) keeps its id
+        and takes the fused state ``x_j + P_j (P_i + P_j)^-1 d``, covariance ``P_j - P_j
+        (P_i + P_j)^-1 P_j``; the other ends (its history stays). Most similar pairs first.
+        """
+        if self._merge_d2 is None:
+            self._merge_d2 = chi2_quantile(self.merge_gate, 2 * self._mdim())
+        while True:
+            conf = [s for s in self._states if s.id > 0]
+            best = None
+            for a in range(len(conf)):
+                for b in range(a + 1, len(conf)):
+                    keep, drop = conf[a], conf[b]
+                    if (drop.hits, -drop.born) > (keep.hits, -keep.born):
+                        keep, drop = drop, keep
+                    d, p_drop = self._relative(drop, keep)
+                    s_sum = self._capped(keep, keep.p) + self._capped(drop, p_drop)
+                    d2 = float(d @ np.linalg.solve(s_sum, d))
+                    if d2 <= self._merge_d2 and (best is None or d2 < best[0]):
+                        best = (d2, keep, drop, d, s_sum)
+            if best is None:
+                return
+            _, keep, drop, d, _ = best
+            s_sum = keep.p + self._relative(drop, keep)[1]  # the fusion: full covariances
+            gain = np.linalg.solve(s_sum, keep.p).T  # P_keep (P_keep + P_drop)^-1
+            self._correct(keep, gain @ d, keep.p - gain @ keep.p)
+            keep.hits += drop.hits
+            if drop.last_seen > keep.last_seen:
+                keep.last_seen, keep.score = drop.last_seen, drop.score
+            keep.rate += drop.rate * math.exp((drop.rate_t - keep.rate_t) / self.primary_s)
+            ids[ids == drop.id] = keep.id
+            if drop.hist is not None:
+                self._dead_history[drop.id] = drop.hist
+            self._states.remove(drop)
+
+    def _capped(self, st: _State, p: np.ndarray) -> np.ndarray:
+        """``p`` scaled so that the position standard deviation is at most ``gate_sigma``."""
+        if self.gate_sigma is None:
+            return p
+        big = self._sigma2(st)
+        cap2 = self.gate_sigma**2
+        return p * (cap2 / big) if big > cap2 else p
+
+    def _relative(self, st: _State, ref: _State) -> tuple[np.ndarray, np.ndarray]:
+        """State difference ``st - ref`` and ``st``'s covariance, in ``ref``'s coordinates."""
+        if self.space != "sphere":
+            return self._state_diff(st.x, None, ref.x, None), st.p
+        d = self._state_diff(st.x, self._frame(st), ref.x, self._frame(ref))
+        # st's tangent basis carried to ref's direction, then rotated onto ref's basis
+        c = float(np.clip(np.dot(st.u, ref.u), -1.0, 1.0))
+        r = ref.u - c * st.u
+        nr = float(np.linalg.norm(r))
+        step = np.zeros(3) if nr < 1e-15 else math.acos(c) * r / nr
+        _, t1, t2 = _move_on_sphere(st.u, st.e1, st.e2, step)
+        rot = np.array([[ref.e1 @ t1, ref.e1 @ t2], [ref.e2 @ t1, ref.e2 @ t2]])
+        big = np.zeros((4, 4))
+        big[:2, :2] = big[2:, 2:] = rot
+        return d, big @ st.p @ big.T
+
     def _view(self, st: _State, t: float) -> Track:
         space = self.space
         if space == "cartesian":
@@ -781,6 +901,8 @@ class Tracker:
                     self._next_id += 1
                     ids[j] = st.id
                 self._states.append(st)
+        if self.merge_gate is not None and k:
+            self._merge(ids)
         self.last_ids = ids
         if self.keep_history:
             for st in self._states:
