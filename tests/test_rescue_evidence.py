@@ -194,6 +194,49 @@ def test_frame_evidence_frames_a_recording_and_counts_gaps(engine, scenes):
     np.testing.assert_allclose(gap.times[2:], np.arange(2, 6) * N / FS + 5 / FS)
 
 
+def test_batches_on_threads_give_the_same_evidence(engine, scenes):
+    """``workers``: batches run on threads; every array equals the one-thread pass (5
+    batches of 4 frames, the last one padded), bit for bit."""
+    x = scenes[0][N_COVER + 2 : N_COVER + 5].reshape(-1, *scenes[0].shape[2:])[:18]
+    one = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine, batch=4, workers=1)
+    two = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine, batch=4, workers=2)
+    for name in ("estimates", "power", "valid", "status", "scores", "detected", "gccs"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(one, name), err_msg=name)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be a positive number of threads"):
+            E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine, workers=bad)
+
+
+def test_fine_map_is_the_catmull_rom_read_of_the_gcc(engine):
+    """:meth:`fine_map` against a plain numpy transcription: each pair's GCC read at the
+    point's lag by Catmull-Rom cubic interpolation (taps clipped to the window), summed
+    over the pairs; lags outside the window (clipped taps) included."""
+    from vinejax.rescue.engine import padded_size
+    from vinejax.srp.core import tdoa
+
+    rng = np.random.default_rng(3)
+    gsum = rng.standard_normal((engine.num_pairs, engine.lags.size)).astype(np.float32)
+    pts = rng.uniform(-2.5, 2.5, (40, 2)).astype(np.float32)  # some beyond the grid
+    mics = 1.4 * MICS  # a larger array than the window's: some lags beyond it
+    got = np.asarray(jax.jit(engine.fine_map)(gsum, pts, jnp.asarray(mics)))
+    t = tdoa(mics.astype(np.float64), pts.astype(np.float64), "near", engine.config.c,
+             engine.pairs)  # fmt: skip
+    pos = t * FS * engine.config.interp - engine.lags[0]
+    want = np.zeros(len(pts))
+    n_lag = engine.lags.size
+    for k in range(len(pts)):
+        for p in range(engine.num_pairs):
+            i, f = int(np.floor(pos[k, p])), pos[k, p] - np.floor(pos[k, p])
+            v = [gsum[p, min(max(i + d, 0), n_lag - 1)] for d in (-1, 0, 1, 2)]
+            w = [-f + 2 * f**2 - f**3, 2 - 5 * f**2 + 3 * f**3, f + 4 * f**2 - 3 * f**3,
+                 f**3 - f**2]  # fmt: skip
+            want[k] += 0.5 * np.dot(w, v)
+    assert np.any(pos < 0) or np.any(pos > n_lag - 1)  # clipped taps are exercised
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-4)
+    sizes = [padded_size(n) for n in (1, 2, 3, 5, 7, 9, 13, 25, 43, 48, 49, 65)]
+    assert sizes == [1, 2, 3, 6, 8, 12, 16, 32, 48, 48, 64, 96]
+
+
 def test_regions_far_field_interval_and_cone():
     mics3 = np.concatenate([MICS, np.zeros((MICS.shape[0], 1), np.float32)], 1)
     mics3[0, 2] = 0.2  # not planar

@@ -242,22 +242,27 @@ def _das_blocks_reference(x, mics, fs, times, pos, field, block=2048, c=343.0):
     return out[off + block : off + block + n_t]
 
 
-@pytest.mark.parametrize("field", ["near", "far"])
+@pytest.mark.parametrize("field", ["near", "far", "fixed"])
 def test_track_output_equals_the_block_by_block_reference(field):
-    """A track (positions changing every block) over more blocks than one jitted call
-    takes (and a padded last call): the output equals the float64 transcription to
-    float32 precision (measured 1.8e-7 of the signal's rms, 8.7e-7 at most; the float32
-    phases of the steering before gave 3e-6 and 1.7e-5)."""
+    """A track (positions changing every block), or a fixed target ("fixed": a near-field
+    point, the same delays in every block), over more blocks than one jitted call takes
+    (and a padded last call): the output equals the float64 transcription to float32
+    precision (measured 1.7e-7 of the signal's rms, 2.1e-6 at most on the 60 s benchmark
+    recording; the float32 phases of the steering before gave 3e-6 and 1.7e-5)."""
+    from vinejax.rescue.listen import KERNEL_BLOCKS
+
     rng = np.random.default_rng(5)
-    n_t = 66 * 1024 + 300  # 68 blocks of 2048 at hop 1024: two calls of 64
+    n_t = (KERNEL_BLOCKS + 2) * 1024 + 300  # blocks of 2048 at hop 1024: two calls
     x = rng.standard_normal((len(MICS), n_t)).astype(np.float32)
     times = np.linspace(0.0, n_t / FS, 7)
     ang = np.linspace(0.3, 2.5, 7)
     if field == "near":
         pos = np.stack([1.2 * np.cos(ang), 0.8 * np.sin(ang)], -1)
-    else:
+    elif field == "far":
         pos = direction(ang)
-    y = delay_and_sum(x, MICS, FS, pos, times=times, field=field)
+    else:
+        field, times, pos = "near", None, np.array([[0.9, -0.6]])
+    y = delay_and_sum(x, MICS, FS, pos if times is not None else pos[0], times=times, field=field)
     ref = _das_blocks_reference(x, MICS, FS, times, pos, field)
     assert y.shape == (n_t,)
     rms = np.sqrt(np.mean(ref**2))

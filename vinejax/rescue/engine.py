@@ -74,6 +74,15 @@ DEFAULT_STATISTIC = "peak"
 BATCH = 64
 
 
+def padded_size(n: int) -> int:
+    """The batch size ``n`` items are padded to: the smallest ``2^k`` or ``3 2^k >= n`` (a
+    few compiled shapes, at most a third of the batch padding; a power of two alone pads
+    43 frames to 64, 49 % more work than 48)."""
+    n = max(int(n), 1)
+    p = 1 << (n - 1).bit_length()
+    return 3 * p // 4 if p >= 4 and 3 * p // 4 >= n else p
+
+
 def activity_score(maps, num_pairs: int, statistic: str = DEFAULT_STATISTIC):
     """Activity score of SRP maps ``(..., G) -> (...,)`` (see :data:`STATISTICS`).
 
@@ -252,9 +261,15 @@ class EvidenceEngine:
         n_lag = gsum.shape[-1]
         i1 = jnp.floor(pos)
         f = (pos - i1)[..., None]  # (K, P, 1)
-        taps = jnp.clip(i1.astype(jnp.int32)[..., None] + jnp.arange(-1, 3), 0, n_lag - 1)
-        flat = taps + (jnp.arange(self.num_pairs, dtype=jnp.int32) * n_lag)[:, None]
-        v = jnp.take(gsum.reshape(-1), flat, mode="clip")  # (K, P, 4): one gather
+        # the four taps of lag i (clipped to the window) for every i in [-2, L + 1] (a tap
+        # index below -2 or above L + 1 reads the same clipped taps): one gather of rows
+        # of four, ~25 % faster than four gathers of one, the same values
+        lag = np.arange(-2, n_lag + 2)
+        taps = np.clip(lag[:, None] + np.arange(-1, 3), 0, n_lag - 1)  # (L + 4, 4)
+        table = gsum[:, taps].reshape(-1, 4)  # (P (L + 4), 4)
+        base = np.arange(self.num_pairs, dtype=np.int32) * (n_lag + 4) + 2
+        row = jnp.clip(i1.astype(jnp.int32), -2, n_lag + 1) + base  # (K, P)
+        v = jnp.take(table, row, axis=0, mode="clip")  # (K, P, 4)
         # Catmull-Rom weights of the four taps at fraction f
         f2, f3 = f * f, f * f * f
         wts = 0.5 * jnp.concatenate(
@@ -364,7 +379,7 @@ class EvidenceEngine:
         w = np.asarray(weights, np.float32)
         g = np.asarray(gccs, np.float32)
         n = w.shape[1]
-        size = 1 << max(n - 1, 0).bit_length()  # zero-weight frames: a few compiled shapes
+        size = padded_size(n)  # zero-weight frames: a few compiled shapes
         if size > n:
             w = np.concatenate([w, np.zeros((r, size - n), np.float32)], axis=1)
             g = np.concatenate([g, np.zeros((size - n, *g.shape[1:]), np.float32)])
@@ -407,7 +422,9 @@ class EvidenceEngine:
                 self.mics, self.grid, self.fs, f"{what} {self.config!r}", frame_len=self.frame,
                 batching=self.batching, batch_shape=batch_shape,
             )  # fmt: skip
-            fn, _ = localizer_cache.cached_compile(build, key, example)
+            # the first call checks a loaded executable (no extra run on zeros at load:
+            # ~30 ms over the five executables of `vinejax localize`'s rescue options)
+            fn, _ = localizer_cache.cached_compile(build, key, example, check="first call")
             self._compiled[memo] = fn
         return fn
 
@@ -444,11 +461,11 @@ class EvidenceEngine:
     def maps(self, gccs) -> np.ndarray:
         """SRP maps ``(B, G)`` of window GCCs ``(B, P, L)`` (linear in them).
 
-        The batch is padded with zeros to a power of two, so that windows holding
+        The batch is padded with zeros to :func:`padded_size`, so that windows holding
         different numbers of frames share a few compiled shapes."""
         g = np.asarray(gccs, np.float32)
         b = g.shape[0]
-        size = 1 << max(b - 1, 0).bit_length()
+        size = padded_size(b)
         if size > b:
             g = np.concatenate([g, np.zeros((size - b, *g.shape[1:]), np.float32)])
         return np.asarray(self._call("maps", lambda: self._maps, (g,)))[:b]

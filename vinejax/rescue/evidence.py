@@ -150,12 +150,15 @@ def evidence_from_frames(
     engine: EvidenceEngine | None = None,
     batch: int = BATCH,
     keep_maps: bool | None = None,
+    workers: int | None = None,
     **overrides,
 ) -> FrameEvidence:
     """:class:`FrameEvidence` of frames ``(L, M, N)`` (see :func:`frame_evidence`).
 
     ``times`` default: ``arange(L) * N / fs`` (adjacent frames). ``engine`` reuses a
-    built :class:`EvidenceEngine` (same geometry: no new compilation).
+    built :class:`EvidenceEngine` (same geometry: no new compilation). ``workers``:
+    threads running batches at once (default :func:`vinejax.pipeline.default_workers`,
+    every core, as ``vinejax localize``'s own pass; the results do not depend on it).
     """
     x = np.asarray(frames)
     if x.ndim != 3:
@@ -193,16 +196,30 @@ def evidence_from_frames(
             " map values; leave keep_maps off (maps are recomputed from the GCCs)"
         )
     batch = max(1, int(batch))
-    parts: dict[str, list] = {}
-    for i in range(0, n, batch):
+    if workers is None:
+        from vinejax.pipeline import default_workers
+
+        workers = default_workers()
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ValueError(f"workers must be a positive number of threads, got {workers!r}")
+
+    def one(i: int) -> dict[str, np.ndarray]:
         chunk = np.asarray(x[i : i + batch], np.float32)
         pad = batch - chunk.shape[0]
         if pad:  # one compiled shape: pad with silent frames, dropped below
             chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), np.float32)])
-        out = engine.run(chunk, with_map=keep_maps)
-        for k, v in out.items():
-            parts.setdefault(k, []).append(v[: batch - pad])
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
+        return {k: v[: batch - pad] for k, v in engine.run(chunk, with_map=keep_maps).items()}
+
+    starts = list(range(0, n, batch))
+    outs = [one(starts[0])]  # the first batch loads (or compiles) the pass, once
+    if int(workers) > 1 and len(starts) > 2:  # batches on threads (XLA releases the GIL)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(min(int(workers), len(starts) - 1)) as pool:
+            outs += list(pool.map(one, starts[1:]))
+    else:
+        outs += [one(i) for i in starts[1:]]
+    cat = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     valid = cat["valid"].astype(bool)
     scores = np.where(valid, cat["score"], -np.inf)
     levels = np.where(valid, cat["level"], np.nan)  # in-band level (dB): the rise term
@@ -236,6 +253,7 @@ def frame_evidence(
     engine: EvidenceEngine | None = None,
     batch: int = BATCH,
     keep_maps: bool | None = None,
+    workers: int | None = None,
     **overrides,
 ) -> FrameEvidence:
     """Per-frame evidence of a recording: one jitted pass, fixed-shape batches.
@@ -256,6 +274,8 @@ def frame_evidence(
       batch: frames per jitted call.
       keep_maps: keep the ``(L, G)`` per-frame maps (default False: the windows need
         only the GCCs; :meth:`FrameEvidence.frame_maps` recomputes maps from them).
+      workers: threads running batches at once (default: every core; the results are
+        the same for any number).
 
     Returns:
       :class:`FrameEvidence`.

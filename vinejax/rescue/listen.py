@@ -5,7 +5,11 @@
 is followed block by block. Delays are fractional and applied in the frequency domain:
 each windowed block sits in the middle of a zero-padded FFT buffer long enough for the
 largest delay, so the shift is linear (no circular wrap) and the blocks add back exactly
-(periodic Hann at hop ``block / 2`` sums to one).
+(periodic Hann at hop ``block / 2`` sums to one). A fixed target is the same block
+loop with the same delays in every block (before, it was one fractional shift of each
+whole channel on a single FFT of the recording's length: five 2.6 M-point transforms for
+a minute, ~2x the block loop's time; the two differ by ~0.3 % of the output's rms, the
+block buffer's periodic interpolation against the whole channel's).
 
 Delays (seconds, relative to the microphones' centroid ``r``), target ``s``:
 
@@ -160,7 +164,7 @@ def delay_and_sum(
         method: ``"das"`` (delay-and-sum) or ``"mvdr"`` (see the module docstring).
         noise: ``(M, Tn)`` noise-only samples for MVDR's covariance (default: the signals).
         loading: MVDR diagonal loading, a fraction of the mean noise power per bin.
-        cache: keep the compiled block kernel of a track (delay-and-sum) on disk
+        cache: keep the compiled block kernel of delay-and-sum on disk
             (:mod:`vinejax.localizer_cache`), so that a repeated command compiles nothing.
 
     Returns:
@@ -196,20 +200,17 @@ def delay_and_sum(
     # the largest delay the target can give (any position: the array's aperture / c)
     span = np.max(np.linalg.norm(mics[:, None] - mics[None], axis=-1)) if m_count > 1 else 0.0
     pad_each = int(math.ceil(span / c * fs)) + 8
-    if tt is None and method == "das":
-        # a fixed target: the blocks' windows sum to one and every block gets the same
-        # linear shift, so the block loop equals one shift of each whole channel
-        return _shift_and_average(x, beam_delays(mics, pos[0], field, c), fs, pad_each)
     nfft = 1 << (block + 2 * pad_each - 1).bit_length()
-    off = (nfft - block) // 2
-    freqs = np.fft.rfftfreq(nfft, 1.0 / fs)
-    win = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)  # periodic Hann
-
-    xp = np.pad(x, ((0, 0), (block, block + block)))
     starts = np.arange(0, n_t + block, hop)
     centres = (starts + block / 2 - block) / fs  # seconds in the unpadded signal
     aim = target_at(centres, tt, pos, field)  # (nb, D)
     tau = beam_delays(mics, aim, field, c)  # (nb, M)
+    if method == "das":  # a track or a fixed target (the same delays in every block)
+        return _das_blocks(x, tau, fs, block, nfft, bool(cache))
+    off = (nfft - block) // 2
+    freqs = np.fft.rfftfreq(nfft, 1.0 / fs)
+    win = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)  # periodic Hann
+    xp = np.pad(x, ((0, 0), (block, block + block)))
 
     blocks = np.lib.stride_tricks.sliding_window_view(xp, block, axis=1)[:, ::hop]
     win32 = win.astype(np.float32)
@@ -222,31 +223,30 @@ def delay_and_sum(
     at_off = np.exp((-2j * np.pi * off / nfft) * np.arange(freqs.size)).astype(np.complex64)
 
     chunks = [np.arange(i, min(i + _CHUNK, len(starts))) for i in range(0, len(starts), _CHUNK)]
-    r_inv = None
-    if method == "mvdr":
-        r = np.zeros((freqs.size, m_count, m_count), dtype=np.complex128)
-        count = 0
-        if noise is not None:
-            nz = np.asarray(noise, dtype=np.float64)
-            if nz.ndim != 2 or nz.shape[0] != m_count or nz.shape[1] < block:
-                raise ValueError(
-                    f"noise must be ({m_count}, Tn) with Tn >= block = {block}, got {nz.shape}"
-                )
-            for s in range(0, nz.shape[1] - block + 1, hop):
-                buf = np.zeros((m_count, nfft))
-                buf[:, off : off + block] = nz[:, s : s + block] * win
-                z = np.fft.rfft(buf, axis=-1).T  # (F, M)
-                r += z[:, :, None] * z[:, None, :].conj()
-                count += 1
-        else:
-            for idx in chunks:
-                z = np.transpose(spectra(idx), (2, 0, 1))  # (F, b, M)
-                r += np.einsum("fbm,fbn->fmn", z, z.conj())
-                count += len(idx)
-        r /= max(count, 1)
-        load = loading * np.real(np.trace(r, axis1=1, axis2=2)) / m_count
-        r += (load + 1e-20)[:, None, None] * np.eye(m_count)
-        r_inv = np.linalg.inv(r)  # (F, M, M)
+    # MVDR: the noise covariance per bin
+    r = np.zeros((freqs.size, m_count, m_count), dtype=np.complex128)
+    count = 0
+    if noise is not None:
+        nz = np.asarray(noise, dtype=np.float64)
+        if nz.ndim != 2 or nz.shape[0] != m_count or nz.shape[1] < block:
+            raise ValueError(
+                f"noise must be ({m_count}, Tn) with Tn >= block = {block}, got {nz.shape}"
+            )
+        for s in range(0, nz.shape[1] - block + 1, hop):
+            buf = np.zeros((m_count, nfft))
+            buf[:, off : off + block] = nz[:, s : s + block] * win
+            z = np.fft.rfft(buf, axis=-1).T  # (F, M)
+            r += z[:, :, None] * z[:, None, :].conj()
+            count += 1
+    else:
+        for idx in chunks:
+            z = np.transpose(spectra(idx), (2, 0, 1))  # (F, b, M)
+            r += np.einsum("fbm,fbn->fmn", z, z.conj())
+            count += len(idx)
+    r /= max(count, 1)
+    load = loading * np.real(np.trace(r, axis1=1, axis2=2)) / m_count
+    r += (load + 1e-20)[:, None, None] * np.eye(m_count)
+    r_inv = np.linalg.inv(r)  # (F, M, M)
 
     # a fixed target: one steering matrix for every block
     fixed = None
@@ -257,11 +257,6 @@ def delay_and_sum(
     # padded signal, which starts ``block`` before the first sample)
     n_piece = -(-nfft // hop)
     rows = np.zeros((len(starts) + n_piece, hop))
-    if fixed is None and r_inv is None:  # the common case (--listen on a track)
-        cycles = tau * (fs / nfft) - off / nfft  # the delays and the offset, per bin
-        kernel = _track_kernel(m_count, block, nfft, bool(cache))
-        _track_blocks(rows, blocks[:, : len(starts)], win32, cycles, kernel, hop, n_piece)
-        return rows.reshape(-1)[off + block : off + block + n_t]
     for idx in chunks:
         z = spectra(idx)  # (b, M, F)
         # steering d_m = exp(-j w tau_m): the target as received at mic m
@@ -272,13 +267,10 @@ def delay_and_sum(
             d = np.empty(ph.shape, np.complex64)  # exp(j ph): float32 cos/sin are ~8x faster
             d.real = np.cos(ph)
             d.imag = np.sin(ph)
-        if r_inv is None:
-            y = np.mean(z * d.conj(), axis=1)  # w = d / M, y = w^H x
-        else:
-            dd = np.transpose(np.broadcast_to(d, z.shape), (2, 0, 1))  # (F, b, M)
-            rd = np.einsum("fmn,fbn->fbm", r_inv, dd)
-            w = rd / np.sum(dd.conj() * rd, axis=-1, keepdims=True)
-            y = np.sum(np.transpose(w, (1, 2, 0)).conj() * z, axis=1)
+        dd = np.transpose(np.broadcast_to(d, z.shape), (2, 0, 1))  # (F, b, M)
+        rd = np.einsum("fmn,fbn->fbm", r_inv, dd)
+        w = rd / np.sum(dd.conj() * rd, axis=-1, keepdims=True)
+        y = np.sum(np.transpose(w, (1, 2, 0)).conj() * z, axis=1)  # y = w^H x
         yt = np.fft.irfft(y * at_off, n=nfft, axis=-1)  # (b, nfft)
         yt = np.pad(yt, ((0, 0), (0, n_piece * hop - nfft))).reshape(len(idx), n_piece, hop)
         for j in range(n_piece):
@@ -286,128 +278,147 @@ def delay_and_sum(
     return rows.reshape(-1)[off + block : off + block + n_t]
 
 
-#: blocks per FFT call of :func:`delay_and_sum`
+#: blocks per FFT call of :func:`delay_and_sum`'s MVDR path
 _CHUNK = 64
 
+#: blocks per call of the delay-and-sum block kernel (:func:`_block_kernel`: one compiled
+#: shape for every recording; the last call is padded with silent blocks)
+KERNEL_BLOCKS = 128
 
-#: steering factor split of :func:`_track_blocks`: bin ``f = _SPLIT a + b``
+#: steering factor split of :func:`_das_blocks`: bin ``f = _SPLIT a + b``
 _SPLIT = 64
 
 
-def _track_blocks(rows, blocks, win, cycles, kernel, hop: int, n_piece: int) -> None:
-    """Delay-and-sum of every block aimed at its own delays, added into ``rows``.
+def _das_blocks(
+    x: np.ndarray, tau: np.ndarray, fs: float, block: int, nfft: int, cache: bool
+) -> np.ndarray:
+    """Delay-and-sum of every block aimed at its own delays: ``(T,)`` float64.
 
-    Block ``k`` of ``blocks (M, K, block)`` is windowed, Fourier transformed on ``nfft``
-    points, steered by ``exp(2j pi f cycles[k, m])`` per bin ``f`` (``cycles (K, M)``:
-    the delay in cycles per bin, with the buffer offset folded in), averaged over the
-    microphones and transformed back; its ``nfft`` samples are added to ``rows[k:k +
-    n_piece]`` (``(K + n_piece, hop)``: overlap-add in hop-long pieces). XLA's FFT, in
-    ``_CHUNK`` blocks per call of ``kernel`` (:func:`_track_kernel`: one compiled shape;
-    XLA's FFT ran ~2x numpy's here, and numpy's complex products ~3x slower than XLA's
-    fused ones). The steering is the product
-    of two small tables (``exp(2j pi cycles (_SPLIT a))`` and ``exp(2j pi cycles b)``,
-    float64 phases, then complex64): one complex product per bin instead of a cosine and
-    a sine, and phases exact to float64 instead of float32's ~1e-5 rad at the top bins.
+    Block ``k`` (``x``'s samples ``k hop - block .. k hop``, zeros outside the signal) is
+    Hann windowed, Fourier transformed on ``nfft`` points, steered by ``exp(2j pi f
+    cycles[k, m])`` per bin ``f`` (``cycles = tau fs / nfft - off / nfft``: the delay
+    ``tau (K, M)`` s and the buffer offset ``off = (nfft - block) / 2``, in cycles per
+    bin), averaged over the microphones, transformed back and overlap-added at hop
+    ``block / 2``: sample ``i`` of block ``k``'s buffer lands at ``k hop - off + i`` of
+    the signal padded by ``block`` in front.
+
+    In :data:`KERNEL_BLOCKS` blocks per call of :func:`_block_kernel` (XLA's FFT; the
+    blocks are cut, the steering tables built and the blocks overlap-added inside the
+    call). The steering is the product of two small tables, ``exp(2j pi cycles (_SPLIT
+    a))`` and ``exp(2j pi cycles b)``: one complex product per bin instead of a cosine and
+    a sine; their phases are reduced modulo one cycle in float64 here, so the float32
+    cosines and sines inside are exact to ~1e-7 rad at every bin.
     """
-    n_blocks = blocks.shape[1]
-    nfft, n_bins = kernel.nfft, kernel.nfft // 2 + 1
-    coarse = np.arange(-(-n_bins // _SPLIT)) * _SPLIT
-    fine = np.arange(_SPLIT)
-    width = n_piece * hop
-    for i in range(0, n_blocks, _CHUNK):
-        b = min(_CHUNK, n_blocks - i)
-        blk = np.swapaxes(blocks[:, i : i + b], 0, 1)
-        cyc = cycles[i : i + b, :, None]
-        hi = np.exp((2j * np.pi) * cyc * coarse).astype(np.complex64)  # (b, M, A)
-        lo = np.exp((2j * np.pi) * cyc * fine).astype(np.complex64)  # (b, M, _SPLIT)
-        if b < _CHUNK:  # one compiled shape: pad the last chunk
-            extra = ((0, _CHUNK - b), (0, 0), (0, 0))
-            blk, hi, lo = np.pad(blk, extra), np.pad(hi, extra), np.pad(lo, extra)
-        yt = np.asarray(kernel((blk, win, hi, lo)), np.float64)[:b]
-        if width > nfft:
-            yt = np.pad(yt, ((0, 0), (0, width - nfft)))
-        yt = yt.reshape(b, n_piece, hop)
-        for j in range(n_piece):
-            rows[i + j : i + j + b] += yt[:, j]
+    m_count, n_t = x.shape
+    hop = block // 2
+    off = (nfft - block) // 2
+    n_blocks = tau.shape[0]
+    kernel = _block_kernel(m_count, block, nfft, bool(cache))
+    size = KERNEL_BLOCKS
+    n_calls = -(-n_blocks // size)
+    n_piece = kernel.n_piece
+    # block k is xp[:, k hop : k hop + block]: the signal padded by one block in front
+    xp = np.zeros((m_count, (n_calls * size + 1) * hop), np.float32)
+    xp[:, block : block + n_t] = x
+    cycles = np.zeros((n_calls * size, m_count))
+    cycles[:n_blocks] = tau * (fs / nfft) - off / nfft
+    coarse = np.arange(kernel.n_coarse, dtype=np.float64) * kernel.split
+    fine = np.arange(kernel.split, dtype=np.float64)
+    win = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)).astype(np.float32)
+    rows = np.zeros((n_calls * size + n_piece, hop))
+    pending = None
+    for i in range(0, n_calls * size, size):
+        cyc = cycles[i : i + size, :, None]
+        seg = xp[:, i * hop : (i + size + 1) * hop]
+        args = (seg, win, _unit_phasors(cyc * coarse), _unit_phasors(cyc * fine))
+        out = kernel(args)  # dispatched: the next call's inputs are made meanwhile
+        if pending is not None:
+            rows[pending[0] : pending[0] + size + n_piece - 1] += np.asarray(pending[1])
+        pending = (i, out)
+    rows[pending[0] : pending[0] + size + n_piece - 1] += np.asarray(pending[1])
+    return rows.reshape(-1)[off + block : off + block + n_t]
+
+
+def _unit_phasors(cycles: np.ndarray) -> np.ndarray:
+    """``exp(2j pi cycles)`` as complex64: the phase reduced modulo one cycle in float64,
+    then float32 cosines and sines (exact to ~1e-7 rad; ~8x faster than complex exp)."""
+    ph = (2 * np.pi * np.mod(cycles, 1.0)).astype(np.float32)
+    out = np.empty(ph.shape, np.complex64)
+    out.real = np.cos(ph)
+    out.imag = np.sin(ph)
+    return out
 
 
 class _Kernel(NamedTuple):
-    """A compiled :func:`_track_kernel` and its FFT length."""
+    """A compiled :func:`_block_kernel` and its sizes."""
 
     fn: object
     nfft: int
+    split: int
+    n_coarse: int
+    n_piece: int
 
     def __call__(self, args):
         return self.fn(args)
 
 
 @functools.lru_cache(maxsize=8)
-def _track_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _Kernel:
-    """Compiled delay-and-sum of ``_CHUNK`` blocks ``(b, M, block)`` steered by the tables
-    of :func:`_track_blocks`: ``(b, nfft)`` output buffers. The input is one tuple
-    ``(blocks, win, hi, lo)``; with ``cache`` the executable is kept on disk
-    (:mod:`vinejax.localizer_cache`, keyed by this module's source too)."""
+def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _Kernel:
+    """Compiled delay-and-sum of :data:`KERNEL_BLOCKS` blocks (:func:`_das_blocks`).
+
+    Input: one tuple ``(seg (M, (K + 1) hop), win (block,), ph_hi (K, M, A), ph_lo (K, M,
+    _SPLIT))`` (float32: the samples of the ``K`` blocks, block ``k`` being ``seg[:, k hop
+    : k hop + block]``; the window; the steering tables' phases in cycles). Output ``(K +
+    n_piece - 1, hop)`` float32: the blocks' ``nfft``-sample outputs overlap-added in
+    hop-long rows (block ``k``'s sample ``j hop + i`` on row ``k + j``, column ``i``).
+    With ``cache`` the executable is kept on disk (:mod:`vinejax.localizer_cache`, keyed
+    by this module's source too)."""
     import jax
     import jax.numpy as jnp
 
     from vinejax import localizer_cache
 
-    n_bins = nfft // 2 + 1
-    n_coarse = -(-n_bins // _SPLIT)
+    k_blocks, hop = KERNEL_BLOCKS, block // 2
+    split = min(_SPLIT, nfft // 2)  # nfft is a power of two: split divides nfft / 2
+    n_coarse = nfft // 2 // split + 1
+    n_piece = -(-nfft // hop)
 
     def run(args):
-        blocks, win, hi, lo = args
-        z = jnp.fft.rfft(blocks * win, n=nfft, axis=-1)  # (b, M, F)
-        steer = (hi[..., :, None] * lo[..., None, :]).reshape(*hi.shape[:2], -1)[..., :n_bins]
-        return jnp.fft.irfft(jnp.mean(z * steer, axis=1), n=nfft, axis=-1)
+        seg, win, hi, lo = args
+        pieces = seg.reshape(m_count, k_blocks + 1, hop)
+        blocks = jnp.concatenate([pieces[:, :-1], pieces[:, 1:]], axis=-1)  # (M, K, block)
+        z = jnp.fft.rfft(jnp.swapaxes(blocks, 0, 1) * win, n=nfft, axis=-1)  # (K, M, F)
+        # bins 0 .. nfft / 2 - 1 are hi[a] lo[b] at f = _SPLIT a + b; the last bin (nfft / 2,
+        # a multiple of _SPLIT) is hi[-1] (a slice of the full product costs ~3x more)
+        h = nfft // 2
+        steer = (hi[..., : h // split, None] * lo[..., None, :]).reshape(k_blocks, m_count, h)
+        y = jnp.concatenate(
+            [jnp.mean(z[..., :h] * steer, axis=1), jnp.mean(z[..., h:] * hi[..., -1:], axis=1)],
+            axis=-1,
+        )
+        y = jnp.fft.irfft(y, n=nfft, axis=-1)
+        y = jnp.pad(y, ((0, 0), (0, n_piece * hop - nfft))).reshape(k_blocks, n_piece, hop)
+        return sum(  # overlap-add: piece j of block k on row k + j
+            jnp.pad(y[:, j], ((j, n_piece - 1 - j), (0, 0))) for j in range(n_piece)
+        )
 
     example = (
-        jax.ShapeDtypeStruct((_CHUNK, m_count, block), np.float32),
+        jax.ShapeDtypeStruct((m_count, (k_blocks + 1) * hop), np.float32),
         jax.ShapeDtypeStruct((block,), np.float32),
-        jax.ShapeDtypeStruct((_CHUNK, m_count, n_coarse), np.complex64),
-        jax.ShapeDtypeStruct((_CHUNK, m_count, _SPLIT), np.complex64),
+        jax.ShapeDtypeStruct((k_blocks, m_count, n_coarse), np.complex64),
+        jax.ShapeDtypeStruct((k_blocks, m_count, split), np.complex64),
     )
     with open(__file__, "rb") as fh:
         tag = hashlib.sha256(fh.read()).hexdigest()[:16]
     key = localizer_cache.localizer_key(
         np.zeros((m_count, 2), np.float32), np.zeros((1, 2), np.float32), 1.0,
-        f"rescue.listen track kernel nfft={nfft} split={_SPLIT} listen {tag}",
-        frame_len=block, batching="listen", batch_shape=(_CHUNK, m_count, block),
+        f"rescue.listen block kernel nfft={nfft} split={split} listen {tag}",
+        frame_len=block, batching="listen", batch_shape=(k_blocks, m_count, block),
     )  # fmt: skip
-    fn, _ = localizer_cache.cached_compile(lambda: run, key, example, use_cache=cache)
-    return _Kernel(fn, nfft)
-
-
-def fast_length(n: int) -> int:
-    """The smallest length ``>= n`` whose prime factors are 2, 3 and 5 (a fast FFT size)."""
-    n = max(int(n), 1)
-    best = 1 << (n - 1).bit_length()
-    p5 = 1
-    while p5 < best:
-        p35 = p5
-        while p35 < best:
-            p2 = p35 * (1 << max(0, (-(-n // p35) - 1).bit_length()))
-            best = min(best, p2)
-            p35 *= 3
-        p5 *= 5
-    return best
-
-
-def _shift_and_average(x: np.ndarray, tau: np.ndarray, fs: float, pad: int) -> np.ndarray:
-    """``mean_m x_m(t + tau_m)`` ``(T,)``: each whole channel advanced by its delay
-    ``tau (M,)`` s, a fractional shift on an FFT zero-padded by at least ``pad`` samples on
-    each side (so that nothing wraps around)."""
-    n_t = x.shape[1]
-    nfft = fast_length(n_t + 2 * pad)
-    freqs = np.fft.rfftfreq(nfft, 1.0 / fs)
-    out = np.zeros(freqs.size, np.complex64)
-    steer = np.empty(freqs.size, np.complex64)
-    for m in range(x.shape[0]):  # one channel at a time: the spectra of a long file are large
-        z = np.fft.rfft(x[m], n=nfft)
-        ph = ((2 * np.pi * tau[m]) * freqs).astype(np.float32)
-        steer.real, steer.imag = np.cos(ph), np.sin(ph)  # exp(j ph), float32 cos/sin: fast
-        out += z * steer
-    return np.fft.irfft(out / x.shape[0], n=nfft).astype(np.float64)[:n_t]
+    fn, _ = localizer_cache.cached_compile(
+        lambda: run, key, example, use_cache=cache, check="first call"
+    )
+    return _Kernel(fn, nfft, split, n_coarse, n_piece)
 
 
 def write_listen(path: str | os.PathLike, signal, fs: float, *, normalize: bool = True) -> float:
