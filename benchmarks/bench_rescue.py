@@ -504,6 +504,11 @@ def section_track(ctx: Context) -> dict:
     error alone gives (noise-free TDOAs of the scene's real microphones fitted with the
     nominal ones), a bias that follows the azimuth and that no tracker following a walker
     can average away, against the per-frame error.
+
+    Each scene twice, one row per microphone error of ``--mic-sigmas`` (default 0 and
+    1.5 cm): the exact array (microphone error 0, the issue's condition, which names no
+    microphone error) and the impaired one (the scene's microphones displaced, the harder
+    reading): same source, room, noise and seed.
     """
     from vinejax.rescue import Tracker, scenes
 
@@ -523,10 +528,12 @@ def section_track(ctx: Context) -> dict:
 
     out = []
     t_start = time.perf_counter()
-    for kind in ctx.args.track_kinds:
+    for kind, sigma in (
+        (k, s) for k in ctx.args.track_kinds for s in ctx.args.mic_sigma_list
+    ):  # fmt: skip
         seed = 9000 + (kind == "speech")
         t0 = time.perf_counter()
-        true_mics = ctx.true_mics(seed)
+        true_mics = ctx.true_mics(seed, sigma)
         sc = scenes.moving_scene(
             radius=2.0,
             speed=1.0,
@@ -604,6 +611,7 @@ def section_track(ctx: Context) -> dict:
             "primary_frames": len(prim_err),
             "primary_error_all_frames_deg": float(np.mean(prim_all)) if prim_all else None,
             "kind": kind,
+            "mic_sigma_m": sigma,
             "snr_db": ctx.args.track_snr,
             "seconds": ctx.args.track_seconds,
             "frames": int(ev.times.size),
@@ -629,7 +637,8 @@ def section_track(ctx: Context) -> dict:
         }
         out.append(row)
         print(
-            f"  track {kind:6s}: filter {te} deg, smoothed {se} deg vs per-frame {fe} deg"
+            f"  track {kind:6s} mic error {sigma:g} m: filter {te} deg, smoothed {se} deg"
+            f" vs per-frame {fe} deg"
             f" (x{ratio}, x{s_ratio}), {sw} switches ({sw_near} nearest reading),"
             f" {len(track_err)}/{n_det} frames on a track; mic-error bias"
             f" {row['mic_error_bias_deg']:.2f} deg; primary track {p_te} deg vs {p_fe} deg"
@@ -892,6 +901,12 @@ def _markdown(res: dict) -> str:
             "",
             "Requirement: track error <= 0.7x per-frame error; <= 1 track switch in 60 s.",
             "",
+            "Rows: each scene twice, the same source, room, noise and seed: microphones"
+            " **exact** (microphone error 0: the issue's condition, which names no microphone"
+            " error) and **N cm error** (the localizer assumes the nominal circle while the"
+            " scene's microphones are displaced by N(0, N cm) per coordinate: the project's"
+            " impairment, the harder reading). Each row has its own verdicts.",
+            "",
             "Readings: the filter (live: `vinejax live`, the filtered `--track` path) and the"
             " RTS smoother over each whole track (offline, `Tracker.smoothed`), both on the"
             " track matched to the source (CLEAR-MOT: the previous frame's match is kept while"
@@ -903,17 +918,19 @@ def _markdown(res: dict) -> str:
             " array), mean over the same frames: it follows the azimuth, so a tracker that"
             " follows a walker cannot average it away.",
             "",
-            "| source | SNR | seconds | frames on a track / detected | per-frame error"
-            " (same frames) | filter error (ratio) | smoothed error (ratio) | switches |"
-            " mic-error bias (/ per-frame) | verdicts filter / smoothed / switches |"
+            "| source | microphones | SNR | seconds | frames on a track / detected |"
+            " per-frame error (same frames) | filter error (ratio) | smoothed error (ratio) |"
+            " switches | mic-error bias (/ per-frame) | verdicts filter / smoothed / switches |"
             " primary: error / per-frame / ratio / switches |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in tr["rows"]:
+            ms = r.get("mic_sigma_m")
+            mic = "-" if ms is None else ("exact" if ms == 0 else f"{100 * ms:g} cm error")
             fe = r["per_frame_error_same_frames_deg"]
             ratio, s_ratio = r["ratio_track_per_frame"], r.get("ratio_smoothed_per_frame")
             lines.append(
-                f"| {r['kind']} | {r['snr_db']:g} dB | {r['seconds']:g} |"
+                f"| {r['kind']} | {mic} | {r['snr_db']:g} dB | {r['seconds']:g} |"
                 f" {r['frames_with_track_on_source']}/{r['detected_frames']} |"
                 f" {_fmt(fe)} | {_fmt(r['track_error_deg'])} ({_fmt(ratio, '')}) |"
                 f" {_fmt(r.get('smoothed_track_error_deg'))} ({_fmt(s_ratio, '')}) |"
