@@ -91,9 +91,14 @@ def _env(env: dict[str, str]) -> dict[str, str]:
     return out
 
 
-def run_cli(argv: list[str], env: dict[str, str], cwd: Path = ROOT) -> float:
-    """Wall time (s) of ``python -m vinejax localize ARGV`` run in the source tree ``cwd``
-    (``python -m`` imports the package from there); raises on a failed run."""
+def run_cli(argv: list[str], env: dict[str, str], cwd: Path = ROOT) -> tuple[float, float]:
+    """``(wall s, CPU s)`` of ``python -m vinejax localize ARGV`` run in the source tree
+    ``cwd`` (``python -m`` imports the package from there); raises on a failed run. The
+    CPU time (user + system, every thread of the command) is the steadier figure on a
+    machine that others load: it grows much less than the wall time does."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     p = subprocess.run(
         [sys.executable, "-m", "vinejax", "localize", *argv],
@@ -103,11 +108,13 @@ def run_cli(argv: list[str], env: dict[str, str], cwd: Path = ROOT) -> float:
         env=_env(env),
     )
     dt = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     if p.returncode != 0:
         raise RuntimeError(
             f"vinejax localize {' '.join(argv)}: exit {p.returncode}: {p.stderr[-600:]}"
         )
-    return dt
+    return dt, cpu
 
 
 #: the stages of a run (function name in vinejax -> label), for the breakdown
@@ -214,15 +221,18 @@ def main(argv: list[str] | None = None) -> int:
             }
             trees["base "] = (args.baseline.resolve(), benv)
         runs = {p + k: (v, e, d) for k, v in variants.items() for p, (d, e) in trees.items()}
-        warm = {k: run_cli(*r) for k, r in runs.items()}  # fills the caches
+        warm = {k: run_cli(*r)[0] for k, r in runs.items()}  # fills the caches
         print("warm-up (cold caches):", {k: round(v, 2) for k, v in warm.items()}, flush=True)
         times: dict[str, list[float]] = {k: [] for k in runs}
+        cpus: dict[str, list[float]] = {k: [] for k in runs}
         loads: list[float] = []
         for _ in range(args.repeat):  # alternating: a load drift hits every variant alike
             for k, r in runs.items():
                 loads.append(os.getloadavg()[0])
-                times[k].append(run_cli(*r))
-                print(f"  {k}: {times[k][-1]:.2f} s", flush=True)
+                wall, cpu = run_cli(*r)
+                times[k].append(wall)
+                cpus[k].append(cpu)
+                print(f"  {k}: {wall:.2f} s (CPU {cpu:.2f} s)", flush=True)
         loads.append(os.getloadavg()[0])
         parts = {k: breakdown(variants[k], env, folder) for k in ("plain", "all") if k in variants}
     load_end = os.getloadavg()
@@ -232,6 +242,11 @@ def main(argv: list[str] | None = None) -> int:
     best = {k: min(v) for k, v in times.items()}
     ratio_min = {
         k: best[k] / best[("base plain" if k.startswith("base ") else "plain")] for k in best
+    }
+    cpu_med = {k: statistics.median(v) for k, v in cpus.items()}
+    ratio_cpu = {
+        k: cpu_med[k] / cpu_med[("base plain" if k.startswith("base ") else "plain")]
+        for k in cpu_med
     }
     head = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT
@@ -258,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
         "ratio_to_plain": ratio,
         "min_s": best,
         "ratio_of_min_to_plain": ratio_min,
+        "cpu_s": cpus,
+        "cpu_median_s": cpu_med,
+        "cpu_ratio_to_plain": ratio_cpu,
         "budget": BUDGET,
         "breakdown_s": parts,
     }
@@ -280,8 +298,9 @@ def main(argv: list[str] | None = None) -> int:
         )
         + f" 1-min load before each run: {min(loads):.1f}-{max(loads):.1f}.",
         "",
-        "| variant | command | runs (s) | median (s) | ratio to plain | min (s) | ratio of min |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | command | runs (s) | median (s) | ratio to plain | min (s) | ratio of min"
+        " | CPU median (s) | CPU ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in times:
         k = name.removeprefix("base ")
@@ -289,16 +308,20 @@ def main(argv: list[str] | None = None) -> int:
         cell = ", ".join(f"{t:.2f}" for t in times[name])
         lines.append(
             f"| {name} | `{cmd}` | {cell} | {med[name]:.2f} | {ratio[name]:.2f}x"
-            f" | {best[name]:.2f} | {ratio_min[name]:.2f}x |"
+            f" | {best[name]:.2f} | {ratio_min[name]:.2f}x | {cpu_med[name]:.2f}"
+            f" | {ratio_cpu[name]:.2f}x |"
         )
     options = {k: r for k, r in ratio.items() if k != "all_figure" and not k.startswith("base ")}
     ok = all(r <= BUDGET for r in options.values())
     options_min = {k: ratio_min[k] for k in options}
+    options_cpu = {k: ratio_cpu[k] for k in options}
     lines += [
         "",
         f"Budget {BUDGET}x for the options (every variant but all_figure), by the medians:"
         f" {'met' if ok else 'NOT met'} (worst {max(options.values()):.2f}x); by the fastest"
-        f" runs: worst {max(options_min.values()):.2f}x ({max(options_min, key=options_min.get)})."
+        f" runs: worst {max(options_min.values()):.2f}x ({max(options_min, key=options_min.get)});"
+        f" by the CPU medians: worst {max(options_cpu.values()):.2f}x"
+        f" ({max(options_cpu, key=options_cpu.get)})."
         + (
             f" With --figure (matplotlib) {ratio['all_figure']:.2f}x."
             if "all_figure" in ratio

@@ -175,6 +175,32 @@ def test_skip_detected_leaves_the_other_windows_unchanged(engine, scenes):
             np.testing.assert_array_equal(b.region.covariance, a.region.covariance)
 
 
+def test_integrate_batches_windows_with_the_one_window_numbers(engine, scenes):
+    """``integrate`` maps every window's summed GCC in one call and dispatches their
+    bootstraps together (:meth:`weighted_peaks_batch`): estimates, regions and maps
+    equal one :func:`estimate_window` per window with the same draws, in order (the loop
+    it replaces), with windows of unequal frame counts (frames left out, one empty)."""
+    n_win = 7
+    x = scenes[0][N_COVER : N_COVER + n_win].reshape(-1, MICS.shape[0], N)
+    ev = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine)
+    det = np.random.default_rng(2).random(x.shape[0]) < 0.8
+    det[F : 2 * F] = False  # a window with nothing to accumulate
+    ev = ev._replace(detected=det)
+    wins = E.integrate(ev, window_s=F * N / FS, bootstrap=20, seed=7, return_map=True)
+    rng = np.random.default_rng(7)
+    n_max = max(w.n_frames for w in wins)
+    for w in wins:
+        used = w.frames[det[w.frames]]
+        if used.size == 0:
+            assert w.estimate is None and w.region is None and w.map is None
+            continue
+        est, reg, amap = E.estimate_window(engine, ev.gccs[used], bootstrap=20, rng=rng,
+                                           n_max=n_max)  # fmt: skip
+        np.testing.assert_array_equal(w.estimate, est)
+        np.testing.assert_array_equal(w.region.covariance, reg.covariance)
+        np.testing.assert_array_equal(w.map, amap)
+
+
 def test_window_with_nothing_detected_has_no_estimate(engine):
     x = np.zeros((6, MICS.shape[0], N), np.float32)
     ev = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine)

@@ -154,8 +154,6 @@ class EvidenceEngine:
     fmax: float
     _bins: np.ndarray = dataclasses.field(repr=False)
     _table: object = dataclasses.field(repr=False)
-    _rtable: object = dataclasses.field(repr=False)
-    _frame_rtable: object = dataclasses.field(repr=False)
     #: keep the compiled frame pass on disk (:mod:`vinejax.localizer_cache`)
     cache: bool = False
     _compiled: dict = dataclasses.field(default_factory=dict, repr=False)
@@ -177,6 +175,18 @@ class EvidenceEngine:
         """Pair TDOAs ``(K, P)`` seconds of points / directions ``(K, D)`` (float64)."""
         pts = np.asarray(points, np.float64).reshape(-1, self.mics.shape[1])
         return tdoa(self.mics.astype(np.float64), pts, self.field, self.config.c, self.pairs)
+
+    @functools.cached_property
+    def _rtable(self):
+        """The sub-grid refinement tables (:func:`vinejax.peaks.refine_table`), built when
+        a jitted part is first built: a run whose executables all come from disk
+        (``cache``) never needs them (~20 ms of numpy for a 3600-point grid)."""
+        return _peaks.refine_table(self.grid, directions=self.field == "far")
+
+    @property
+    def _frame_rtable(self):
+        """The per-frame refinement of :meth:`run` (None with ``config.refine`` off)."""
+        return self._rtable if self.config.refine else None
 
     # ---------------------------------------------------------------- jitted parts
 
@@ -387,6 +397,32 @@ class EvidenceEngine:
         est = self._call("weighted_peaks", lambda: self._weighted, args)
         return np.asarray(est, np.float64)
 
+    def weighted_peaks_batch(self, weights, gccs, indices, dmics) -> np.ndarray:
+        """:meth:`weighted_peaks` of several windows: ``weights (W, R, n)``, ``gccs (W, n,
+        P, L)``, grid maxima ``indices (W,)``, ``dmics (W, R, M, D)`` -> ``(W, R, D)``, the
+        numbers of one :meth:`weighted_peaks` per window (the same compiled call), every
+        call dispatched before the first result is read (the next window's inputs are
+        made while one runs). One call of many windows (``vmap``) ran 2.7x slower on
+        XLA:CPU than as many calls of one (16 windows: 291 vs 108 ms)."""
+        w = np.asarray(weights, np.float32)
+        g = np.asarray(gccs, np.float32)
+        d = np.asarray(dmics, np.float32)
+        n_win, r, n = w.shape
+        size = padded_size(n)
+        if size > n:  # zero-weight frames: a few compiled shapes
+            w = np.concatenate([w, np.zeros((n_win, r, size - n), np.float32)], axis=2)
+            g = np.concatenate([g, np.zeros((n_win, size - n, *g.shape[2:]), np.float32)], 1)
+        search = np.arange(r) > 0
+        out = []
+        for j in range(n_win):
+            pts = self.grid[self.neighbourhood(int(indices[j]))]
+            out.append(
+                self._call(
+                    "weighted_peaks", lambda: self._weighted, (w[j], g[j], d[j], search, pts)
+                )
+            )
+        return np.stack([np.asarray(e, np.float64) for e in out])
+
     def _call(self, name: str, jitted, args: tuple):
         """``jitted()(*args)``; with :attr:`cache`, the executable compiled for the
         inputs' shapes is kept in :mod:`vinejax.localizer_cache` (a repeated run traces
@@ -547,8 +583,6 @@ def make_engine(
     bins = band_bins(n, fs, band)
     pairs = pair_indices(mics.shape[0])
     table = window_table(mics, grid, o.field, o.c, pairs, fs, o.interp, n, bins)
-    far = o.field == "far"
-    rtable = _peaks.refine_table(grid, directions=far)
     fmax = float(bins[-1] * fs / n)
     return EvidenceEngine(
         mics=mics,
@@ -564,7 +598,5 @@ def make_engine(
         fmax=fmax,
         _bins=bins,
         _table=table,
-        _rtable=rtable,
-        _frame_rtable=rtable if o.refine else None,
         cache=bool(cache),
     )

@@ -532,6 +532,15 @@ def estimate_window(
     sd = float(mic_sigma) if model == "bootstrap" else 0.0
     w, dmics = _window_draws(rng, engine, n, n_max, bootstrap, sd)
     est = engine.weighted_peaks(w, gccs, start, dmics.astype(np.float32))
+    centre, reg = _region(engine, est, level, region, mic_sigma, inflation, model)
+    return centre, reg, summed
+
+
+def _region(
+    engine: EvidenceEngine, est: np.ndarray, level, region, mic_sigma, inflation, model
+) -> tuple[np.ndarray, Region]:
+    """``(estimate, region)`` of a window from its refined maxima ``est (1 + R, D)``: row
+    0 the window's own, rows 1.. its bootstrap resamplings (see :func:`estimate_window`)."""
     centre, boot = est[0], est[1:]
     dim = centre.size
     kind = _region_kind(region, engine.field, dim)
@@ -557,7 +566,7 @@ def estimate_window(
     else:
         half = math.sqrt(chi2_quantile(level, 2) * float(np.linalg.eigvalsh(cov)[-1]))
         reg = Region("cone", float(level), centre, cov, half_angle=min(half, math.pi), basis=basis)
-    return centre, reg, summed
+    return centre, reg
 
 
 # --------------------------------------------------------------------------- windows
@@ -678,7 +687,9 @@ def integrate(
     n_max = max(idx.size for _, _, idx in windows)
     rng = np.random.default_rng(seed)
     p = None if evidence.detector is None else evidence.detector.false_alarm
-    out = []
+    eng = evidence.engine
+    model = _mic_model(eng, mic_model)
+    rows, jobs = [], []  # jobs: (window, frames used, bootstrap weights, mic draws)
     for t0, t1, idx in windows:
         used = idx[evidence.detected[idx] & evidence.valid[idx]]
         valid = idx[evidence.valid[idx]]
@@ -687,29 +698,26 @@ def integrate(
             det = used.size >= 1
         else:
             det = window_detected(used.size, idx.size, p, float(window_false_alarm))
-        est = reg = amap = None
-        if used.size and det and skip_detected:  # the caller estimates it: same draws
-            _window_draws(rng, evidence.engine, used.size, n_max, bootstrap, sd)
-        elif used.size:
-            est, reg, amap = estimate_window(
-                evidence.engine,
-                evidence.gccs[used],
-                level=level,
-                region=region,
-                bootstrap=bootstrap,
-                mic_sigma=mic_sigma,
-                inflation=inflation,
-                mic_model=mic_model,
-                rng=rng,
-                n_max=n_max,
-            )
-        out.append(
-            WindowEstimate(
-                t0, t1, est, reg, score, bool(det), int(idx.size), int(used.size), idx,
-                amap if return_map else None,
-            )
+        # the draws of every window with frames, in order (skipped ones too): each
+        # window's region is the same with or without skip_detected
+        draws = _window_draws(rng, eng, used.size, n_max, bootstrap, sd) if used.size else None
+        if used.size and not (det and skip_detected):  # (else the caller estimates it)
+            jobs.append((len(rows), used, *draws))
+        rows.append([t0, t1, None, None, score, bool(det), int(idx.size), int(used.size), idx])
+    maps = [None] * len(rows)
+    if jobs:  # every window at once: its summed map, then its maxima and bootstrap
+        summed = eng.maps(np.stack([evidence.gccs[used].sum(axis=0) for _, used, _, _ in jobs]))
+        gccs = np.zeros((len(jobs), n_max, *evidence.gccs.shape[1:]), np.float32)
+        for j, (_, used, _, _) in enumerate(jobs):
+            gccs[j, : used.size] = evidence.gccs[used]
+        est = eng.weighted_peaks_batch(
+            np.stack([w for _, _, w, _ in jobs]), gccs, np.argmax(summed, axis=1),
+            np.stack([d for _, _, _, d in jobs]).astype(np.float32),
         )  # fmt: skip
-    return out
+        for j, (k, _, _, _) in enumerate(jobs):
+            rows[k][2:4] = _region(eng, est[j], level, region, mic_sigma, inflation, model)
+            maps[k] = summed[j] if return_map else None
+    return [WindowEstimate(*row, maps[k]) for k, row in enumerate(rows)]
 
 
 def check_region_args(level, bootstrap, mic_sigma, inflation) -> None:

@@ -303,11 +303,13 @@ def _das_blocks(
     the signal padded by ``block`` in front.
 
     In :data:`KERNEL_BLOCKS` blocks per call of :func:`_block_kernel` (XLA's FFT; the
-    blocks are cut, the steering tables built and the blocks overlap-added inside the
-    call). The steering is the product of two small tables, ``exp(2j pi cycles (_SPLIT
-    a))`` and ``exp(2j pi cycles b)``: one complex product per bin instead of a cosine and
-    a sine; their phases are reduced modulo one cycle in float64 here, so the float32
-    cosines and sines inside are exact to ~1e-7 rad at every bin.
+    blocks are cut from the call's samples and overlap-added inside it), the calls on
+    every core (:func:`vinejax.pipeline.default_workers` threads), their outputs added
+    in call order (the result does not depend on the threads). The steering is the
+    product of two small tables, ``exp(2j pi cycles (_SPLIT a))`` and ``exp(2j pi cycles
+    b)``: one complex product per bin instead of a cosine and a sine; their phases are
+    reduced modulo one cycle in float64, then float32 cosines and sines
+    (:func:`_unit_phasors`: ~1e-7 rad at every bin).
     """
     m_count, n_t = x.shape
     hop = block // 2
@@ -317,25 +319,46 @@ def _das_blocks(
     size = KERNEL_BLOCKS
     n_calls = -(-n_blocks // size)
     n_piece = kernel.n_piece
-    # block k is xp[:, k hop : k hop + block]: the signal padded by one block in front
-    xp = np.zeros((m_count, (n_calls * size + 1) * hop), np.float32)
-    xp[:, block : block + n_t] = x
+    import threading
+
+    from vinejax.pipeline import aligned_zeros, default_workers
+
+    width = (size + 1) * hop
     cycles = np.zeros((n_calls * size, m_count))
     cycles[:n_blocks] = tau * (fs / nfft) - off / nfft
     coarse = np.arange(kernel.n_coarse, dtype=np.float64) * kernel.split
     fine = np.arange(kernel.split, dtype=np.float64)
     win = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)).astype(np.float32)
-    rows = np.zeros((n_calls * size + n_piece, hop))
-    pending = None
-    for i in range(0, n_calls * size, size):
+    local = threading.local()  # one input buffer per thread, aligned: XLA reads it in place
+
+    def call(c: int) -> np.ndarray:
+        i = c * size
+        seg = getattr(local, "seg", None)
+        if seg is None:
+            seg = local.seg = aligned_zeros((m_count, width), np.float32)
+        # block k covers samples k hop - block .. k hop of x (zeros outside the signal)
+        a = i * hop - block
+        lo, hi = max(a, 0), min(a + width, n_t)
+        if lo > a or hi < a + width:
+            seg[:] = 0.0
+        if hi > lo:
+            seg[:, lo - a : hi - a] = x[:, lo:hi]
         cyc = cycles[i : i + size, :, None]
-        seg = xp[:, i * hop : (i + size + 1) * hop]
         args = (seg, win, _unit_phasors(cyc * coarse), _unit_phasors(cyc * fine))
-        out = kernel(args)  # dispatched: the next call's inputs are made meanwhile
-        if pending is not None:
-            rows[pending[0] : pending[0] + size + n_piece - 1] += np.asarray(pending[1])
-        pending = (i, out)
-    rows[pending[0] : pending[0] + size + n_piece - 1] += np.asarray(pending[1])
+        return np.asarray(kernel(args))  # waits: the buffer is free for the next call
+
+    rows = np.zeros((n_calls * size + n_piece, hop))
+    workers = min(default_workers(), n_calls)
+    if workers > 1:  # calls on every core (XLA's FFT runs on one; it releases the GIL)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as pool:
+            outs = pool.map(call, range(n_calls))
+            for c, out in enumerate(outs):  # added in call order: the same sums
+                rows[c * size : c * size + size + n_piece - 1] += out
+    else:
+        for c in range(n_calls):
+            rows[c * size : c * size + size + n_piece - 1] += call(c)
     return rows.reshape(-1)[off + block : off + block + n_t]
 
 
