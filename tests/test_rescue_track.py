@@ -688,17 +688,15 @@ def _clear_mot_switches(tracker, times, truth, z, gate_deg=20.0):
 def test_time_correlated_detection_errors_far_field_defaults():
     """Per-frame errors correlated over frames, with 30 % outliers: the far-field defaults
     (8 degree measurement noise, the white-noise equivalent of such errors, and track
-    merging) switch far less than the former 5 degrees without merging, which the runs of
-    correlated errors drive into lag and overshoot (measured: 4 against 14 switches over
-    these six 30 s scenes)."""
-    new = old = 0
+    merging) switch 4 times over these six 30 s scenes. Measured with the same scenes:
+    the former 5 degrees without merging, which the runs of correlated errors drive into
+    lag and overshoot, 14 times; 5 degrees with merging 8 (8 degrees without merging 3:
+    the merging tests above hold that part)."""
+    switches = 0
     for seed in range(6):
         times, truth, z = _correlated_walker(seed)
-        new += _clear_mot_switches(Tracker("far"), times, truth, z)
-        old += _clear_mot_switches(
-            Tracker("far", measurement_noise=np.radians(5.0), merge_gate=False), times, truth, z
-        )
-    assert new <= 5 and old >= 10, (new, old)
+        switches += _clear_mot_switches(Tracker("far"), times, truth, z)
+    assert switches <= 5, switches
 
 
 def test_bad_times_and_positions_in_far_field():

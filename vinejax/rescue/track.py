@@ -718,11 +718,24 @@ class Tracker:
         """
         if self._merge_d2 is None:
             self._merge_d2 = chi2_quantile(self.merge_gate, 2 * self._mdim())
+        cap2 = math.inf if self.gate_sigma is None else self.gate_sigma**2
         while True:
             conf = [s for s in self._states if s.id > 0]
+            if len(conf) < 2:
+                return
+            pos = [self._position(s) for s in conf]
+            var = [min(self._sigma2(s), cap2) for s in conf]
             best = None
             for a in range(len(conf)):
                 for b in range(a + 1, len(conf)):
+                    # exact shortcut: d^T S^-1 d >= |d_pos|^2 / (var_a + var_b), the
+                    # position part's distance over the largest variances (capped)
+                    if self.field == "far":
+                        gap = math.acos(min(1.0, max(-1.0, float(pos[a] @ pos[b]))))
+                    else:
+                        gap = float(np.linalg.norm(pos[a] - pos[b]))
+                    if gap * gap > self._merge_d2 * (var[a] + var[b]):
+                        continue
                     keep, drop = conf[a], conf[b]
                     if (drop.hits, -drop.born) > (keep.hits, -keep.born):
                         keep, drop = drop, keep
