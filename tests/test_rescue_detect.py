@@ -33,14 +33,23 @@ def detector(engine):
     # needs more frames than a per-frame statistic (held-out rates over 6 seeds of 1000
     # calibration frames: 0.4-3.2 %; of 2000: 0.95-1.9 %)
     kw = {"seconds": 64.0, "seed": 0, "next_sources": 0}  # next sources: test_rescue_sources
+    # the accumulated-window test at two lengths, at 5 % so that 125 fresh windows can
+    # measure its rate (test_accumulated_threshold_holds_its_rate_on_fresh_noise_windows)
+    kw.update(accumulated_rate=0.05, window_frames=(4, 16), window_draws=1000)
     return D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, **kw)
 
 
-def test_calibrated_false_alarm_rate_holds_on_fresh_noise(engine, detector):
+@pytest.fixture(scope="module")
+def fresh(engine):
+    """Scores, levels and GCCs of 2000 fresh noise frames (another seed)."""
+    return D.score_levels(engine, D.noise_frames(MICS, FS, 2000, N, seed=123), gcc=True)
+
+
+def test_calibrated_false_alarm_rate_holds_on_fresh_noise(engine, detector, fresh):
     assert detector.false_alarm == 0.01 and detector.statistic == "peak"
     assert detector.n_frames == 2000 and "directional" in detector.calibration
     assert detector.calibration.startswith("simulated:") and detector.floor_frames == 31
-    fresh, levels = D.score_levels(engine, D.noise_frames(MICS, FS, 2000, N, seed=123))
+    fresh, levels, _ = fresh
     rate = float(np.mean(D.detect(fresh, detector, levels)))
     assert 0.003 <= rate <= 0.025, rate  # 1 % +- 3 sd (calibration and test)
     # the union of the two tests: each alone flags fewer
@@ -59,7 +68,8 @@ def test_calibration_on_a_noise_recording_holds_its_rate_on_held_out_noise(engin
     rec = D.noise_frames(MICS, FS, 600, N, seed=1, **MACHINE)  # 19 s recorded
     held, levels = D.score_levels(engine, D.noise_frames(MICS, FS, 600, N, seed=2, **MACHINE))
     signals = rec.transpose(1, 0, 2).reshape(MICS.shape[0], -1)  # (M, T) as recorded
-    det = D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, noise=signals, next_sources=0)
+    kw = {"next_sources": 0, "accumulated_rate": None}  # the per-frame rate is tested here
+    det = D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, noise=signals, **kw)
     assert det.calibration.startswith("recording: 600 frames") and det.n_frames == 600
     rate = float(np.mean(D.detect(held, det, levels)))
     assert 0.001 <= rate <= 0.025, rate
@@ -233,3 +243,88 @@ def test_online_detector_bad_input():
     assert online.push(float("nan"), None, False) is False  # an invalid frame: never
     plain = OnlineDetector(det._replace(rise_db=None), [])  # the threshold alone
     assert plain.push(1.5) and not plain.push(0.5) and not plain.push(float("nan"))
+
+
+def _plain_map(engine, gcc):
+    """Plain numpy SRP map of one window GCC ``(P, W)``: each pair's GCC read by linear
+    interpolation at the pair's TDOA of every grid point, summed over the pairs."""
+    tau = engine.pair_tdoas(engine.grid)  # (G, P)
+    lag_t = engine.lags * engine.lag_seconds
+    return sum(np.interp(tau[:, p], lag_t, gcc[p]) for p in range(gcc.shape[0]))
+
+
+def test_accumulated_score_is_the_peak_of_the_mean_map(engine):
+    """accumulated_score against a plain-numpy transcription (mean GCC, mask, the map by
+    np.interp at the TDOAs, peak over pairs), and the nulls' draws replayed by hand."""
+    rng = np.random.default_rng(8)
+    g = rng.standard_normal((6, engine.num_pairs, engine.lags.size)).astype(np.float32) * 0.1
+    mask = (rng.random(g.shape[1:]) > 0.3).astype(np.float32)
+    want = _plain_map(engine, g.astype(np.float64).mean(0) * mask).max() / engine.num_pairs
+    got = D.accumulated_score(engine, g, "peak", mask)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    c = _plain_map(engine, g.astype(np.float64).mean(0))
+    np.testing.assert_allclose(
+        D.accumulated_score(engine, g, "contrast"), (c.max() - c.mean()) / c.std(), rtol=1e-3
+    )
+    # the null: random subsets of frames, k random directions suppressed per draw
+    pool = rng.standard_normal((20, *g.shape[1:])).astype(np.float32) * 0.1
+    width = 1.0 / engine.fmax
+    got = D.accumulated_nulls(engine, pool, (3, 5), 1, 4, width, np.random.default_rng(3))
+    r = np.random.default_rng(3)
+    for a, n in enumerate((3, 5)):
+        idx = np.argpartition(r.random((4, 20)), n - 1, axis=1)[:, :n]
+        for k in range(2):
+            masks = D.random_masks(engine, 4, k, width, r)
+            for j in range(4):
+                ref = _plain_map(engine, pool[idx[j]].astype(np.float64).mean(0) * masks[j])
+                np.testing.assert_allclose(got[a, k, j], ref.max() / engine.num_pairs, rtol=1e-4)
+    pick = np.random.default_rng(4).choice(GRID.shape[0], 2, replace=False)
+    np.testing.assert_array_equal(
+        D.random_masks(engine, 1, 2, width, np.random.default_rng(4))[0],
+        engine.suppression_mask(GRID[pick], width),
+    )
+
+
+def test_accumulated_threshold_holds_its_rate_on_fresh_noise_windows(engine, detector, fresh):
+    """Windows of 16 fresh noise frames pass the accumulated test at about its calibrated
+    rate (5 % here, so that 125 windows measure it), and a weak static source that the
+    per-frame threshold mostly misses passes it in every window."""
+    det = detector
+    assert (
+        det.accumulated_rate == 0.05
+        and det.accumulated_frames == (4, 16)
+        and len(det.accumulated_thresholds[0]) == 1
+    )
+    t16 = det.accumulated_threshold(16, 0)
+    assert det.accumulated_threshold(20, 3) == t16 and det.accumulated_threshold(3, 0) is None
+    assert det.accumulated_threshold(8, 0) == det.accumulated_thresholds[0][0] > t16
+    g = fresh[2]
+    fa = [D.accumulated_score(engine, g[i : i + 16]) > t16 for i in range(0, 2000, 16)]
+    assert 1 <= sum(fa) <= 14, sum(fa)  # 125 windows at 5 %: mean 6.25, sd 2.4
+    sig = np.random.default_rng(1).standard_normal((200, N)).astype(np.float32)
+    x = _source_frames(sig, -9.0, jax.random.PRNGKey(3))
+    scores, _, gs = D.score_levels(engine, x, gcc=True)
+    assert np.mean(scores > det.threshold) < 0.5  # the per-frame threshold: mostly missed
+    assert all(D.accumulated_score(engine, gs[i : i + 16]) > t16 for i in range(0, 192, 16))
+    assert D.Detector.from_dict(det.to_dict()) == det
+
+
+def test_accumulated_test_bad_input_is_named(engine):
+    kw = {"grid": GRID, "engine": engine}
+    with pytest.raises(ValueError, match="accumulated_rate must be a rate in"):
+        D.calibrate_detector(MICS, FS, accumulated_rate=0.0, **kw)
+    for bad in ((), (4, 2), (0, 3), (2.5,), 7):
+        with pytest.raises(ValueError, match="window_frames must be increasing integers"):
+            D.calibrate_detector(MICS, FS, window_frames=bad, **kw)
+    with pytest.raises(ValueError, match=r"window_draws must be an integer >= 1 / accumulated"):
+        D.calibrate_detector(MICS, FS, window_draws=100, **kw)
+    g = np.zeros((3, engine.num_pairs, engine.lags.size), np.float32)
+    with pytest.raises(ValueError, match="gccs must be"):
+        D.accumulated_score(engine, g[:0])
+    with pytest.raises(ValueError, match="gccs must be"):
+        D.accumulated_score(engine, g[0])
+    det = D.Detector(0.5, 0.01, "peak", "test", 100, None, 0, (), None, None, (), 0.005, (4,))
+    with pytest.raises(ValueError, match="one non-empty row per accumulated_frames"):
+        D.Detector.from_dict(det.to_dict())
+    with pytest.raises(ValueError, match="window length 9 needs 1..4"):
+        D.accumulated_nulls(engine, g.repeat(2, 0)[:4], (9,), 0, 10, 1e-3, np.random.default_rng())

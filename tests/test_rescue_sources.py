@@ -32,6 +32,7 @@ GRID = grids.azimuth_grid(2.0)
 def setup():
     eng = make_engine(MICS, GRID, FS, frame=N, field="far")
     kw = {"seconds": 24.0, "seed": 1, "next_sources": 2}  # k_max 3-4: the last repeats
+    kw.update(window_frames=(8, F), window_draws=1000)  # the accumulated test at F frames
     det = D.calibrate_detector(MICS, FS, grid=GRID, engine=eng, **kw)
     rng = np.random.default_rng(2)
     az1 = rng.uniform(-math.pi, math.pi, W)
@@ -104,6 +105,51 @@ def test_one_source_stops_after_one_and_noise_gives_none(setup):
     assert S.find_sources(evn, (0.0, 1.0), k_max=4) == []
 
 
+def _accumulated_only(setup, frames):
+    """Evidence whose per-frame tests can never pass (no frame detected, infinite
+    per-frame thresholds): only the accumulated-window test can report a source."""
+    det = setup[1]
+    inf = float("inf")
+    only = det._replace(
+        threshold=inf,
+        next_thresholds=(inf,) * len(det.next_thresholds),
+        window_thresholds=(inf,) * len(det.window_thresholds),
+    )
+    ev = _evidence(setup, frames)
+    return ev._replace(detector=only, detected=np.zeros_like(ev.detected)), only
+
+
+def test_the_accumulated_test_alone_finds_two_sources_and_stops(setup):
+    """Two free-field sources 60 degrees apart, the per-frame tests switched off: the
+    accumulated-window test finds both within 5 degrees and stops at two; one source
+    alone gives a spurious second in at most 1 of 12 windows (stated 0.5 %: P(>= 2) is
+    0.2 %), and every found source's accumulated score is above its threshold."""
+    _, det, az1, az2, two, one_src = setup
+    assert det.accumulated_frames == (8, F) and det.accumulated_rate == 0.005
+    ev, only = _accumulated_only(setup, two)
+    both = stopped = 0
+    for k, (a1, a2) in enumerate(zip(az1, az2, strict=True)):
+        win = (k * F * N / FS, (k + 1) * F * N / FS)
+        found = S.find_sources(ev, win, k_max=4, bootstrap=0)
+        e1 = min((_az_err(s.estimate, a1) for s in found), default=180.0)
+        e2 = min((_az_err(s.estimate, a2) for s in found), default=180.0)
+        both += e1 <= 5.0 and e2 <= 5.0
+        stopped += len(found) == 2
+        for j, s in enumerate(found):
+            assert s.accumulated_score > only.accumulated_threshold(F, j)
+            assert s.n_detected == F  # no per-frame detection: the window's valid frames
+    assert both >= W - 1 and stopped >= W - 1, (both, stopped)
+    ev1, _ = _accumulated_only(setup, one_src)
+    counts = [
+        len(S.find_sources(ev1, (k * F * N / FS, (k + 1) * F * N / FS), k_max=3, bootstrap=0))
+        for k in range(W)
+    ]
+    assert sum(c >= 2 for c in counts) <= 1 and sum(c == 1 for c in counts) >= W - 1, counts
+    # without the accumulated test nothing passes
+    plain = ev._replace(detector=only._replace(accumulated_rate=None))
+    assert S.find_sources(plain, (0.0, F * N / FS), k_max=2, bootstrap=0) == []
+
+
 def test_suppression_mask_zeroes_the_lags_around_each_tdoa(setup):
     eng = setup[0]
     u = simulate.direction(math.radians(30.0))[None]
@@ -155,3 +201,7 @@ def test_bad_input_is_named(setup):
         S.find_sources(ev, (0.0, 1.0), suppress_s=0.0)
     with pytest.raises(ValueError, match="needs a Detector"):
         S.find_sources(ev._replace(detector=None), (0.0, 1.0))
+    with pytest.raises(ValueError, match=r"must be above the detector's accumulated_rate"):
+        S.find_sources(ev, (0.0, 1.0), window_false_alarm=0.005)
+    with pytest.raises(ValueError, match="accumulate must be 'valid' or 'detected'"):
+        S.find_sources(ev, (0.0, 1.0), accumulate="all")

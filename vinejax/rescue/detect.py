@@ -84,6 +84,15 @@ DEFAULT_FLOOR_S = 1.0
 DEFAULT_NEXT_SOURCES = 3
 #: the looser per-frame rate of the window test (window_test; bench_rescue --sections two)
 DEFAULT_WINDOW_RATE = 0.2
+#: window lengths (frames) at which the accumulated-window thresholds are calibrated
+#: (Detector.accumulated_thresholds): about sqrt(2) apart; a window of n frames uses the
+#: longest calibrated length <= n (the null's quantile falls with n: conservative)
+DEFAULT_WINDOW_FRAMES = (1, 2, 3, 4, 6, 8, 11, 16, 22, 32, 45, 64)
+#: random noise windows drawn per calibrated length for the accumulated null
+DEFAULT_WINDOW_DRAWS = 2000
+#: the accumulated-window test's rate per window and source (find_sources gives the
+#: per-frame window tests the rest of its window_false_alarm, 1 %: Bonferroni)
+DEFAULT_ACCUMULATED_RATE = 0.005
 
 
 class Detector(NamedTuple):
@@ -112,6 +121,13 @@ class Detector(NamedTuple):
       window_rate: a looser per-frame rate of the window test (:func:`window_test`;
         None: none), and window_thresholds: the score's thresholds at that rate once
         ``k = 0, 1, 2, ...`` sources are suppressed (the same nulls).
+      accumulated_rate: the rate per window of the accumulated-window test
+        (:func:`accumulated_score`; None: no such test), accumulated_frames: the window
+        lengths (frames, increasing) it was calibrated at, and accumulated_thresholds:
+        per length, the thresholds once ``k = 0, 1, 2, ...`` sources are suppressed: the
+        ``1 - accumulated_rate`` quantile of :func:`accumulated_score` over random
+        windows of that many calibration frames, each with the GCC suppressed around
+        ``k`` random directions (:func:`accumulated_nulls`).
     """
 
     threshold: float
@@ -125,6 +141,23 @@ class Detector(NamedTuple):
     suppress_s: float | None = None
     window_rate: float | None = None
     window_thresholds: tuple[float, ...] = ()
+    accumulated_rate: float | None = None
+    accumulated_frames: tuple[int, ...] = ()
+    accumulated_thresholds: tuple[tuple[float, ...], ...] = ()
+
+    def accumulated_threshold(self, n_frames: int, k: int) -> float | None:
+        """Threshold of :func:`accumulated_score` for a window of ``n_frames`` valid frames
+        after ``k >= 0`` suppressions: calibrated at the longest length <= ``n_frames``
+        (the null's quantile falls as frames accumulate, so a shorter length's is the
+        conservative one) and the last calibrated ``k`` beyond them; None without an
+        accumulated test (or for a window shorter than the shortest length)."""
+        if self.accumulated_rate is None or not self.accumulated_frames:
+            return None
+        j = int(np.searchsorted(np.asarray(self.accumulated_frames), int(n_frames), "right")) - 1
+        if j < 0:
+            return None
+        row = self.accumulated_thresholds[j]
+        return float(row[min(int(k), len(row) - 1)])
 
     def window_threshold(self, k: int) -> float | None:
         """Per-frame threshold at :attr:`window_rate` after ``k >= 0`` suppressions (the
@@ -154,6 +187,11 @@ class Detector(NamedTuple):
             "suppress_s": None if self.suppress_s is None else float(self.suppress_s),
             "window_rate": None if self.window_rate is None else float(self.window_rate),
             "window_thresholds": [float(v) for v in self.window_thresholds],
+            "accumulated_rate": (
+                None if self.accumulated_rate is None else float(self.accumulated_rate)
+            ),
+            "accumulated_frames": [int(v) for v in self.accumulated_frames],
+            "accumulated_thresholds": [[float(v) for v in r] for r in self.accumulated_thresholds],
         }
 
     @classmethod
@@ -174,6 +212,9 @@ class Detector(NamedTuple):
                 None if d.get("suppress_s") is None else float(d["suppress_s"]),
                 None if d.get("window_rate") is None else float(d["window_rate"]),
                 tuple(float(v) for v in d.get("window_thresholds", ())),
+                None if d.get("accumulated_rate") is None else float(d["accumulated_rate"]),
+                tuple(int(v) for v in d.get("accumulated_frames", ())),
+                tuple(tuple(float(v) for v in r) for r in d.get("accumulated_thresholds", ())),
             )
         except KeyError as e:
             raise ValueError(f"detector dict lacks {e.args[0]!r}") from None
@@ -186,6 +227,13 @@ class Detector(NamedTuple):
         _check_rate("false_alarm", det.false_alarm)
         if det.rise_db is not None and det.floor_frames < 1:
             raise ValueError(f"detector dict has rise_db but floor_frames < 1: {d!r}")
+        if len(det.accumulated_thresholds) != len(det.accumulated_frames) or any(
+            not r for r in det.accumulated_thresholds
+        ):
+            raise ValueError(
+                "detector dict's accumulated_thresholds must hold one non-empty row per"
+                f" accumulated_frames length: {d!r}"
+            )
         return det
 
 
@@ -452,6 +500,80 @@ def suppressed_scores(
     return np.concatenate(out)
 
 
+def random_masks(engine: EvidenceEngine, count: int, k: int, width_s: float, rng) -> np.ndarray:
+    """``(count, P, W)`` float32 suppression masks, each around ``k`` distinct random grid
+    directions / points (:meth:`EvidenceEngine.suppression_mask` of each draw; all ones
+    for ``k = 0``)."""
+    p, w = engine.num_pairs, engine.lags.size
+    k = min(int(k), engine.grid.shape[0])
+    if k == 0:
+        return np.ones((int(count), p, w), np.float32)
+    pick = np.stack([rng.choice(engine.grid.shape[0], size=k, replace=False) for _ in range(count)])
+    tau = engine.pair_tdoas(engine.grid[pick.reshape(-1)]).reshape(int(count), k, -1)
+    lag_t = engine.lags * engine.lag_seconds
+    near = np.abs(lag_t[None, None, None, :] - tau[:, :, :, None]) <= width_s
+    return (~np.any(near, axis=1)).astype(np.float32)
+
+
+def accumulated_score(
+    engine: EvidenceEngine, gccs, statistic: str = DEFAULT_STATISTIC, mask=None
+) -> float:
+    """Activity score of a window's ACCUMULATED map: ``statistic`` (:func:`activity_score`)
+    of the mean map of the window's frames, i.e. of the lookup of their mean GCC
+    ``gccs (n, P, W)`` (each times ``mask (P, W)``, e.g. the found sources suppressed).
+
+    A static source's coherence adds up over the frames while the diffuse noise's
+    fluctuation averages out, so the statistic's null (noise only) shrinks with ``n``
+    towards the coherence of the noise's own static directional sources: its thresholds
+    are calibrated per window length (:func:`accumulated_nulls`)."""
+    g = np.asarray(gccs, np.float32)
+    if g.ndim != 3 or g.shape[0] < 1 or g.shape[1:] != (engine.num_pairs, engine.lags.size):
+        raise ValueError(
+            f"gccs must be (n >= 1, {engine.num_pairs}, {engine.lags.size}) window GCCs, got"
+            f" {g.shape}"
+        )
+    mean = g.mean(axis=0) if mask is None else g.mean(axis=0) * np.asarray(mask, np.float32)
+    return float(activity_score(engine.maps(mean[None]), engine.num_pairs, statistic)[0])
+
+
+def accumulated_nulls(
+    engine: EvidenceEngine,
+    gccs,
+    lengths,
+    k_max: int,
+    draws: int,
+    width_s: float,
+    rng,
+    statistic: str = DEFAULT_STATISTIC,
+    chunk: int = 128,
+) -> np.ndarray:
+    """Null samples ``(len(lengths), k_max + 1, draws)`` of :func:`accumulated_score` on
+    noise-only frames' GCCs ``gccs (L, P, W)``: per window length ``n``, ``draws`` random
+    windows of ``n`` distinct calibration frames (``n <= L``), each with the GCC suppressed
+    around ``k = 0 .. k_max`` random directions (:func:`random_masks`, the same for all
+    the window's frames, as a found source's suppression is).
+
+    Random subsets of frames, not consecutive runs: the frames of simulated noise are
+    independent, and subsets give many more nearly independent windows than a recording
+    holds runs; what is static in the noise (its directional sources, the site's
+    machinery) is in every frame, so it accumulates in every draw as in use."""
+    g = np.asarray(gccs, np.float32)
+    n_all = g.shape[0]
+    out = np.empty((len(lengths), int(k_max) + 1, int(draws)), np.float64)
+    for a, n in enumerate(lengths):
+        n = int(n)
+        if not 1 <= n <= n_all:
+            raise ValueError(f"window length {n} needs 1..{n_all} calibration frames")
+        for i in range(0, int(draws), chunk):
+            b = min(chunk, int(draws) - i)
+            idx = np.argpartition(rng.random((b, n_all)), n - 1, axis=1)[:, :n]
+            mean = g[idx].mean(axis=1)  # (b, P, W)
+            for k in range(int(k_max) + 1):
+                m = engine.maps(mean * random_masks(engine, b, k, width_s, rng))
+                out[a, k, i : i + b] = activity_score(m, engine.num_pairs, statistic)
+    return out
+
+
 def union_thresholds(scores, rises, false_alarm: float) -> tuple[float, float, float]:
     """Thresholds ``(t_score, t_rise, q)`` on two statistics of the same noise-only frames
     such that ``score > t_score or rise > t_rise`` holds in at most a ``false_alarm`` share
@@ -534,6 +656,9 @@ def calibrate_detector(
     next_sources: int = DEFAULT_NEXT_SOURCES,
     suppress_s: float | None = None,
     window_rate: float | None = DEFAULT_WINDOW_RATE,
+    accumulated_rate: float | None = DEFAULT_ACCUMULATED_RATE,
+    window_frames=DEFAULT_WINDOW_FRAMES,
+    window_draws: int = DEFAULT_WINDOW_DRAWS,
 ) -> Detector:
     """Threshold for a per-frame false-alarm rate on noise-only input: a recording of the
     site with nobody calling (``noise``) or, by default, simulated noise.
@@ -566,6 +691,21 @@ def calibrate_detector(
         ``1 / f_max``, :func:`vinejax.rescue.sources.default_suppression`).
       window_rate: the looser per-frame rate of the window test (:func:`window_test`,
         :data:`DEFAULT_WINDOW_RATE`; must be above ``false_alarm``), or None.
+      accumulated_rate: rate per window of the accumulated-window test of
+        :func:`vinejax.rescue.find_sources` (:func:`accumulated_score` against the
+        ``1 - accumulated_rate`` quantile of its null, :data:`DEFAULT_ACCUMULATED_RATE`),
+        or None (no such test: the per-frame window tests alone, as before).
+      window_frames: window lengths (frames) to calibrate it at
+        (:data:`DEFAULT_WINDOW_FRAMES`; lengths beyond the valid calibration frames are
+        left out); window_draws: random noise windows per length (at least
+        ``1 / accumulated_rate``; the quantile's precision: :data:`DEFAULT_WINDOW_DRAWS`).
+        Directional noise in the calibration (the simulated ducts, or the site's
+        machinery in a recording) is static, so it accumulates like a source: the
+        threshold of a long window tends to that noise's own coherence at its direction,
+        and a victim is detected only where its accumulated coherence exceeds the
+        machinery's (a recording of the site knows the real machinery; the simulated
+        free-field ducts are more coherent than a machine heard through a room's
+        reverberation, so there the threshold is conservative).
 
     Returns:
       :class:`Detector`. Without a rise term its threshold is the ``1 - false_alarm``
@@ -595,6 +735,19 @@ def calibrate_detector(
         wr = _check_rate("window_rate", window_rate)
         if wr <= p:
             raise ValueError(f"window_rate must be above false_alarm ({p:g}), got {window_rate!r}")
+    lengths = ()
+    if accumulated_rate is not None:
+        ar = _check_rate("accumulated_rate", accumulated_rate)
+        lengths = _check_lengths(window_frames)
+        if (
+            isinstance(window_draws, bool)
+            or not isinstance(window_draws, int | np.integer)
+            or (window_draws * ar < 1.0)
+        ):
+            raise ValueError(
+                f"window_draws must be an integer >= 1 / accumulated_rate ({math.ceil(1 / ar)}),"
+                f" got {window_draws!r}"
+            )
     if noise is not None:
         frames = _noise_recording(noise, engine)
         n = frames.shape[0]
@@ -648,16 +801,49 @@ def calibrate_detector(
     sup = float(width) if nxt else None
     loose = () if window_rate is None else tuple(quantile(x, float(window_rate)) for x in nulls)
     wrate = None if window_rate is None else float(window_rate)
+    acc: tuple = (None, (), ())
+    if accumulated_rate is not None:
+        use = tuple(v for v in lengths if v <= int(ok.sum()))
+        samples = accumulated_nulls(
+            engine, gccs[ok], use, int(next_sources), int(window_draws), float(width),
+            np.random.default_rng([int(seed), 47]), statistic,
+        )  # fmt: skip
+        rows = tuple(
+            tuple(quantile(x, float(accumulated_rate)) for x in per_k) for per_k in samples
+        )
+        acc = (float(accumulated_rate), use, rows)
+        if sup is None:
+            sup = float(width)
     if floor_s is None:
         threshold = float(np.quantile(scores[ok], 1.0 - p, method="higher"))
-        return Detector(threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose)
+        return Detector(threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc)
     w = max(1, round(float(floor_s) * engine.fs / engine.frame))
     rises = level_rise(levels, w)
     threshold, rise_db, q = union_thresholds(scores[ok], rises[ok], p)
     what += f" or level rise over a {w}-frame floor (each at {q:.3g})"
-    return Detector(threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose)
+    return Detector(threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc)
+
+
+def _check_lengths(window_frames) -> tuple[int, ...]:
+    """``window_frames`` as increasing distinct integers >= 1, else a named ValueError."""
+    try:
+        vals = [v for v in window_frames]
+    except TypeError:
+        vals = None
+    if (
+        not vals
+        or any(isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1 for v in vals)
+        or any(b <= a for a, b in zip(vals, vals[1:], strict=False))
+    ):
+        raise ValueError(
+            "window_frames must be increasing integers >= 1 (window lengths in frames), got"
+            f" {window_frames!r}"
+        )
+    return tuple(int(v) for v in vals)
 
 
 __all__ += ["noise_frames", "score_frames", "score_levels", "calibration_key"]
 __all__ += ["level_rise", "union_thresholds", "suppressed_scores", "window_test"]
 __all__ += ["DEFAULT_FLOOR_S", "DEFAULT_NEXT_SOURCES", "DEFAULT_WINDOW_RATE"]
+__all__ += ["accumulated_score", "accumulated_nulls", "random_masks"]
+__all__ += ["DEFAULT_WINDOW_FRAMES", "DEFAULT_WINDOW_DRAWS", "DEFAULT_ACCUMULATED_RATE"]

@@ -3,21 +3,39 @@
 As ODAS does: once a source is found at ``x``, each pair's GCC is set to zero within
 ``suppress_s`` seconds of the pair's TDOA ``tau_p(x)`` (:meth:`vinejax.rescue.engine.
 EvidenceEngine.suppression_mask`), in every frame of the window, and the maps are
-recomputed from the suppressed GCCs (the map is linear in them). Each frame is then
-scored and detected again with the window's :class:`~vinejax.rescue.detect.Detector`;
-the next source is reported only when the window's counts of detections pass
-:func:`~vinejax.rescue.detect.window_test` (binomial tests at the detector's rate and at
-its looser ``window_rate``, Bonferroni at ``window_false_alarm``), so the search stops
-at the first peak that is not detected (or at ``k_max``). Each source is accumulated
-over the frames in which it was detected and gets its own score and calibrated region
-(:func:`vinejax.rescue.evidence.estimate_window`).
+recomputed from the suppressed GCCs (the map is linear in them). The next source is
+reported when the window passes either of two tests (Bonferroni within
+``window_false_alarm``), so the search stops at the first peak that is not detected
+(or at ``k_max``):
+
+* the accumulated-window test (a detector calibrated with ``accumulated_rate``, the
+  default): :func:`~vinejax.rescue.detect.accumulated_score` of the window's valid
+  frames (the peak of their mean map, the found sources suppressed) above
+  :meth:`~vinejax.rescue.detect.Detector.accumulated_threshold` for the window's length,
+  at the rate ``accumulated_rate``: a static source's coherence adds up over the
+  frames, the diffuse noise's averages out;
+* the per-frame window tests at the rest of the rate: each frame scored and detected
+  again with the window's :class:`~vinejax.rescue.detect.Detector`, the counts through
+  :func:`~vinejax.rescue.detect.window_test` (binomial tests at the detector's rate and
+  at its looser ``window_rate``): a few strong frames (a call) pass them.
+
+Each source is accumulated over the frames that carry it (``accumulate``) and gets its
+own score and calibrated region (:func:`vinejax.rescue.evidence.estimate_window`).
+
+Measured (``benchmarks/bench_rescue.py --sections two``): in the rooms, the stop rule's
+noise-only nulls are set by the noise's static directional sources (the calibration's
+free-field ducts, or the site's machinery in a recording), which accumulate like a
+source; a second talker's residue after the first is suppressed is often below them, so
+the further-source tests are conservative there (no spurious second source in the
+single-source scenes) and find both sources in only part of the windows.
 
 The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
 the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
 next_threshold` (calibrated on the detector's noise with the GCC suppressed around
 ``k`` random directions: the found sources' TDOA bands removed, the noise's own peaks,
-machinery included, kept); the first source uses the evidence pass's decision (score
-or level rise).
+machinery included, kept; the accumulated test's the same on accumulated noise windows);
+the first source uses the evidence pass's decision (score or level rise) or the
+accumulated test.
 """
 
 from __future__ import annotations
@@ -27,7 +45,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-from vinejax.rescue.detect import Detector, activity_score, detect, window_test
+from vinejax.rescue.detect import (
+    Detector,
+    accumulated_score,
+    activity_score,
+    detect,
+    window_test,
+)
 from vinejax.rescue.evidence import (
     DEFAULT_MIC_SIGMA,
     FrameEvidence,
@@ -51,6 +75,9 @@ class SourceEstimate(NamedTuple):
       detected: True (a source that is not detected ends the search and is not listed).
       n_frames: frames in the window; n_detected: frames in which this source was
         detected (the ones accumulated).
+      accumulated_score: :func:`~vinejax.rescue.detect.accumulated_score` of the window's
+        valid frames once the sources found before this one are suppressed (None when
+        the detector has no accumulated-window test).
     """
 
     estimate: np.ndarray
@@ -59,6 +86,7 @@ class SourceEstimate(NamedTuple):
     detected: bool
     n_frames: int
     n_detected: int
+    accumulated_score: float | None = None
 
 
 def default_suppression(evidence: FrameEvidence) -> float:
@@ -104,6 +132,7 @@ def find_sources(
     suppress_s: float | None = None,
     window_false_alarm: float = 0.01,
     seed: int = 0,
+    accumulate: str = "detected",
 ) -> list[SourceEstimate]:
     """Up to ``k_max`` sources in a window, strongest first.
 
@@ -122,6 +151,13 @@ def find_sources(
         (:func:`~vinejax.rescue.detect.window_test`): the stated rate at which a window
         with ``k`` sources reports a ``k + 1``-th.
       seed: bootstrap seed.
+      accumulate: the frames a source that passes the accumulated-window test is
+        estimated from: ``"valid"`` (every valid frame of the window, the map the test
+        scored) or ``"detected"`` (the frames that carry it: for the first source the
+        evidence's detections, for a further one the frames whose suppressed score
+        passes the detector's loose :meth:`~vinejax.rescue.detect.Detector.
+        window_threshold`; every valid frame when none does). A source found by the
+        per-frame tests alone is estimated from their detections either way.
 
     Returns:
       list of :class:`SourceEstimate` (empty when not even the first peak is detected).
@@ -141,6 +177,14 @@ def find_sources(
     check_region_args(level, bootstrap, mic_sigma, inflation)
     if not 0 < float(window_false_alarm) < 1:
         raise ValueError(f"window_false_alarm must be in (0, 1), got {window_false_alarm!r}")
+    acc_rate = 0.0 if detector.accumulated_rate is None else float(detector.accumulated_rate)
+    if acc_rate and float(window_false_alarm) <= acc_rate:
+        raise ValueError(
+            f"window_false_alarm ({window_false_alarm!r}) must be above the detector's"
+            f" accumulated_rate ({acc_rate:g}): the per-frame window tests get the rest"
+        )
+    if accumulate not in ("valid", "detected"):
+        raise ValueError(f"accumulate must be 'valid' or 'detected', got {accumulate!r}")
     width = default_suppression(evidence) if suppress_s is None else suppress_s
     if not (np.isscalar(width) and math.isfinite(width) and width > 0):
         raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
@@ -174,10 +218,20 @@ def find_sources(
         loose = detector.window_threshold(k)
         if loose is not None:  # many weak frames (window_test)
             tests.append((np.isfinite(scores) & (scores > loose), detector.window_rate))
-        passed = window_test(tests, idx.size, float(window_false_alarm))
-        if passed is None:
+        acc_t = detector.accumulated_threshold(valid.size, k)
+        acc = None if acc_t is None else accumulated_score(eng, gccs, detector.statistic, mask)
+        frame_alpha = float(window_false_alarm) - (0.0 if acc_t is None else acc_rate)
+        passed = window_test(tests, idx.size, frame_alpha)
+        acc_pass = acc is not None and acc > acc_t
+        if not acc_pass and passed is None:
             break
-        det = tests[passed][0]
+        if not acc_pass:
+            det = tests[passed][0]
+        elif accumulate == "valid":
+            det = np.ones(valid.size, bool)  # the accumulated test: the window's frames
+        else:  # the frames that carry this source: per-frame detections (loosest further)
+            det = tests[0][0] if k == 0 else tests[-1][0]
+            det = det if det.any() else np.ones(valid.size, bool)
         n_det = int(det.sum())
         est, reg, _ = estimate_window(
             eng,
@@ -191,6 +245,8 @@ def find_sources(
             rng=rng,
             n_max=idx.size,
         )
-        out.append(SourceEstimate(est, reg, float(np.mean(scores)), True, int(idx.size), n_det))
+        out.append(
+            SourceEstimate(est, reg, float(np.mean(scores)), True, int(idx.size), n_det, acc)
+        )
         mask = mask * eng.suppression_mask(est[None], width)
     return out
