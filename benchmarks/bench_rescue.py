@@ -553,6 +553,7 @@ def section_track(ctx: Context) -> dict:
         tracker = Tracker("far", dim=2, keep_history=True)
         track_err, frame_err, assoc_ids, near_ids, matched = [], [], [], [], []
         prim_err, prim_frame_err, prim_ids, prim_all = [], [], [], []
+        alive = []  # (detected frame, ids of the confirmed tracks there)
         n_det, prev = 0, None
         cpu = time.process_time()
         for i in range(ev.times.size):
@@ -565,6 +566,7 @@ def section_track(ctx: Context) -> dict:
             if not det:
                 continue
             n_det += 1
+            alive.append((i, [tr.id for tr in tracks]))
             if prim is not None:
                 prim_ids.append(prim.id)
                 prim_err.append(float(_angle(prim.position, truth[i])))
@@ -590,6 +592,23 @@ def section_track(ctx: Context) -> dict:
         ]  # fmt: skip
         sw, n_ids = switches(assoc_ids)
         sw_near, _ = switches(near_ids)
+        # the same association on every track's smoothed path (the offline output,
+        # `vinejax localize --track --smooth`): a filter's brief lag or overshoot past
+        # 20 deg, after which the same track takes its source back, is not a handover there
+        all_paths = {tid: tracker.smoothed(tid) for tid in {k for _, ids in alive for k in ids}}
+        smooth_ids, prev = [], None
+        for i, ids in alive:
+            e = [float(_angle(all_paths[k].positions[np.searchsorted(all_paths[k].times,
+                                                                     centre_t[i])], truth[i]))
+                 for k in ids]  # fmt: skip
+            j = next((q for q, k in enumerate(ids) if k == prev and e[q] <= 20.0),
+                     int(np.argmin(e)) if ids else -1)  # fmt: skip
+            if j < 0 or e[j] > 20.0:
+                smooth_ids.append(-1)
+                continue
+            prev = ids[j]
+            smooth_ids.append(prev)
+        sw_smooth, _ = switches(smooth_ids)
         use = ev.detected & ev.valid
         all_frame = _angle(ev.estimates[use], truth[use])
         bias = np.abs(mic_bias_deg(true_mics, np.arctan2(truth[use, 1], truth[use, 0])))
@@ -626,6 +645,7 @@ def section_track(ctx: Context) -> dict:
             "ratio_smoothed_per_frame": s_ratio,
             "track_switches": sw,
             "track_switches_nearest_reading": sw_near,
+            "track_switches_smoothed_paths": sw_smooth,
             "distinct_track_ids_on_source": n_ids,
             "mic_error_bias_deg": float(np.mean(bias)),
             "mic_error_bias_over_per_frame": float(np.mean(bias) / np.mean(all_frame)),
@@ -634,12 +654,14 @@ def section_track(ctx: Context) -> dict:
             "verdict_error": _verdict(ratio is not None and ratio <= 0.7),
             "verdict_error_smoothed": _verdict(s_ratio is not None and s_ratio <= 0.7),
             "verdict_switches": _verdict(sw <= allowed),
+            "verdict_switches_smoothed": _verdict(sw_smooth <= allowed),
         }
         out.append(row)
         print(
             f"  track {kind:6s} mic error {sigma:g} m: filter {te} deg, smoothed {se} deg"
             f" vs per-frame {fe} deg"
-            f" (x{ratio}, x{s_ratio}), {sw} switches ({sw_near} nearest reading),"
+            f" (x{ratio}, x{s_ratio}), {sw} switches ({sw_near} nearest reading,"
+            f" {sw_smooth} on the smoothed paths),"
             f" {len(track_err)}/{n_det} frames on a track; mic-error bias"
             f" {row['mic_error_bias_deg']:.2f} deg; primary track {p_te} deg vs {p_fe} deg"
             f" (x{p_ratio}), {p_switches} switches",
@@ -916,13 +938,17 @@ def _markdown(res: dict) -> str:
             " used). Error budget: the azimuth bias that the microphone position error alone"
             " gives (noise-free TDOAs of the scene's microphones fitted with the nominal"
             " array), mean over the same frames: it follows the azimuth, so a tracker that"
-            " follows a walker cannot average it away.",
+            " follows a walker cannot average it away. Switches of the smoothed paths: the"
+            " same association on every track's RTS-smoothed path (what `vinejax localize"
+            " --track --smooth` reports, offline), where a filter's brief lag or overshoot past"
+            " 20 deg after which the same track takes its source back is no handover.",
             "",
             "| source | microphones | SNR | seconds | frames on a track / detected |"
             " per-frame error (same frames) | filter error (ratio) | smoothed error (ratio) |"
-            " switches | mic-error bias (/ per-frame) | verdicts filter / smoothed / switches |"
+            " switches | switches, smoothed paths | mic-error bias (/ per-frame) |"
+            " verdicts filter / smoothed / switches / smoothed-path switches |"
             " primary: error / per-frame / ratio / switches |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in tr["rows"]:
             ms = r.get("mic_sigma_m")
@@ -935,10 +961,11 @@ def _markdown(res: dict) -> str:
                 f" {_fmt(fe)} | {_fmt(r['track_error_deg'])} ({_fmt(ratio, '')}) |"
                 f" {_fmt(r.get('smoothed_track_error_deg'))} ({_fmt(s_ratio, '')}) |"
                 f" {r['track_switches']} ({r.get('track_switches_nearest_reading', '-')}) |"
+                f" {r.get('track_switches_smoothed_paths', '-')} |"
                 f" {_fmt(r.get('mic_error_bias_deg'))}"
                 f" ({_fmt(r.get('mic_error_bias_over_per_frame'), '')}) |"
                 f" {r['verdict_error']} / {r.get('verdict_error_smoothed', '-')} /"
-                f" {r['verdict_switches']} |"
+                f" {r['verdict_switches']} / {r.get('verdict_switches_smoothed', '-')} |"
                 f" {_fmt(r['primary_track_error_deg'])} / "
                 f"{_fmt(r['primary_per_frame_error_same_frames_deg'])} /"
                 f" {_fmt(r['primary_ratio'], '')} / {r['primary_switches']} |"
