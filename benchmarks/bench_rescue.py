@@ -26,7 +26,10 @@ Sections (each number beside its requirement from the issue, PASS / FALLS SHORT)
   whose source energy is above the clip's median at the 1 % false-alarm threshold
   (and the false-alarm rate the threshold actually gives on the scene's own noise).
 * ``two``: two static sources 60 degrees apart at 2 m, far field, 1 s windows:
-  share of windows in which :func:`vinejax.rescue.find_sources` finds both within 5 deg.
+  share of windows in which :func:`vinejax.rescue.find_sources` finds both within 5 deg,
+  and the spurious-second rate of one source alone, per detector calibration
+  (:data:`READING_NAMES`: simulated, a site recording, each without the accumulated
+  test, a second calibration seed, and a diffuse-only diagnostic).
 * ``track``: a source walking around the array at 1 m/s on a 2 m circle for 60 s, far
   field: the track error (mean angular error of the track over time) against the
   per-frame error on the same frames, and the number of track switches.
@@ -396,11 +399,29 @@ def section_two(ctx: Context) -> dict:
         noise = _noise_recording(ctx, src, seed, kind, snr, mics, "same")
         return calibrate_detector(ctx.mics, FS, grid=ctx.grid["far"], engine=eng, noise=noise)
 
+    # the same detectors without the accumulated-window test (the per-frame window tests
+    # alone: find_sources before it), and the simulated calibration on a second noise seed
+    def frames_only(e):
+        return e._replace(detector=e.detector._replace(accumulated_rate=None))
+
+    sim = {"grid": ctx.grid["far"], "engine": eng, "seconds": ctx.args.calibration_s}
+    det_seed2 = calibrate_detector(ctx.mics, FS, seed=54321, **sim)
+    # diagnostic: calibrated on diffuse + sensor noise only (no directional noise source),
+    # the stop rule's null without the static noise that accumulates like a source
+    det_diffuse = calibrate_detector(ctx.mics, FS, seed=12345, noise_sources=None, **sim)
+    readings = tuple(READINGS)
+
+    def variants(e, e_rec, signals):
+        e2 = frame_evidence(signals, ctx.mics, FS, detector=det_seed2, **kw)
+        e3 = frame_evidence(signals, ctx.mics, FS, detector=det_diffuse, **kw)
+        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3)
+        return dict(zip(readings, evs, strict=True))
+
     for kind in ("white", "speech"):
         for snr in ctx.args.two_snrs:
-            c = {k: 0 for k in ("wins", "both", "both_rec", "forced", "extra", "one_wins")}
-            c.update(spurious=0, spurious_rec=0, one_first=0, one_first_rec=0)
-            hist = {"sim": [], "rec": [], "one_sim": [], "one_rec": []}
+            c = {k: 0 for k in ("wins", "forced", "extra", "one_wins")}
+            c.update({f"{k}{t}": 0 for k in ("both", "spurious", "one_first") for t in readings})
+            hist = {f"{k}{t}": [] for k in ("two", "one") for t in readings}
             for i in range(ctx.args.two_scenes):
                 seed = 5000 + 100 * (kind == "speech") + 10 * int(snr + 10) + i
                 rng = np.random.default_rng([seed, 6])
@@ -413,16 +434,15 @@ def section_two(ctx: Context) -> dict:
                     sc.signals, ctx.mics, FS, detector=recorded(src, kind, snr, seed, mics), **kw
                 )
                 truth = sc.directions[:, 0]  # (2, 2)
+                evs = variants(ev, ev_rec, sc.signals)
                 for _, _, idx in window_indices(ev, 1.0):
                     win = (ev.times[idx[0]], ev.times[idx[-1]] + ev.frame_s)
-                    found = find_sources(ev, win, k_max=4, seed=seed, bootstrap=0)
-                    found_rec = find_sources(ev_rec, win, k_max=4, seed=seed, bootstrap=0)
                     c["wins"] += 1
-                    hist["sim"].append(len(found))
-                    hist["rec"].append(len(found_rec))
-                    c["both"] += _both_within([s.estimate for s in found], truth, 5.0)
-                    c["both_rec"] += _both_within([s.estimate for s in found_rec], truth, 5.0)
-                    c["extra"] += max(len(found) - 2, 0)
+                    for tag, e in evs.items():
+                        found = find_sources(e, win, k_max=4, seed=seed, bootstrap=0)
+                        hist["two" + tag].append(len(found))
+                        c["both" + tag] += _both_within([s.estimate for s in found], truth, 5.0)
+                        c["extra"] += max(len(found) - 2, 0) if tag == "" else 0
                     forced = find_sources(ev, win, k_max=2, detector=det_all, bootstrap=0)
                     c["forced"] += _both_within([s.estimate for s in forced], truth, 5.0)
                 # one source alone: its own scene (seed + 50000), the pair's first source
@@ -433,12 +453,13 @@ def section_two(ctx: Context) -> dict:
                     sc1.signals, ctx.mics, FS, detector=recorded(src[:1], kind, snr, s1, mics), **kw
                 )
                 u1 = sc1.directions[0, 0]
+                evs1 = variants(ev1, ev1_rec, sc1.signals)
                 for _, _, idx in window_indices(ev1, 1.0):
                     win = (ev1.times[idx[0]], ev1.times[idx[-1]] + ev1.frame_s)
                     c["one_wins"] += 1
-                    for tag, e in (("", ev1), ("_rec", ev1_rec)):
+                    for tag, e in evs1.items():
                         f1 = find_sources(e, win, k_max=4, seed=s1, bootstrap=0)
-                        hist["one_sim" if not tag else "one_rec"].append(len(f1))
+                        hist["one" + tag].append(len(f1))
                         c["spurious" + tag] += len(f1) >= 2
                         c["one_first" + tag] += bool(f1) and _angle(f1[0].estimate, u1) <= 5.0
             w, w1 = max(c["wins"], 1), max(c["one_wins"], 1)
@@ -446,23 +467,22 @@ def section_two(ctx: Context) -> dict:
                 "kind": kind,
                 "snr_db": snr,
                 "windows": c["wins"],
-                "both_within_5deg": c["both"] / w,
-                "both_within_5deg_recording": c["both_rec"] / w,
-                "sources_found_hist": np.bincount(hist["sim"], minlength=5).tolist(),
-                "sources_found_hist_recording": np.bincount(hist["rec"], minlength=5).tolist(),
                 "extra_sources_per_window": c["extra"] / w,
                 "both_within_5deg_forced_k2": c["forced"] / w,
                 "one_source_windows": c["one_wins"],
-                "one_source_spurious_second": c["spurious"] / w1,
-                "one_source_spurious_second_recording": c["spurious_rec"] / w1,
-                "one_source_found_within_5deg": c["one_first"] / w1,
-                "one_source_found_within_5deg_recording": c["one_first_rec"] / w1,
-                "one_source_hist": np.bincount(hist["one_sim"], minlength=5).tolist(),
-                "one_source_hist_recording": np.bincount(hist["one_rec"], minlength=5).tolist(),
                 "stated_window_false_alarm": 0.01,
                 "verdict": _verdict(c["both"] / w >= 0.8),
                 "verdict_recording": _verdict(c["both_rec"] / w >= 0.8),
             }
+            for tag, name in READINGS.items():
+                row["both_within_5deg" + name] = c["both" + tag] / w
+                row["sources_found_hist" + name] = np.bincount(
+                    hist["two" + tag], minlength=5
+                ).tolist()
+                row["one_source_spurious_second" + name] = c["spurious" + tag] / w1
+                row["one_source_found_within_5deg" + name] = c["one_first" + tag] / w1
+                row["one_source_hist" + name] = np.bincount(hist["one" + tag], minlength=5).tolist()
+                row["verdict" + name] = _verdict(c["both" + tag] / w >= 0.8)
             out.append(row)
             print(
                 f"  two {kind:6s} {snr:+5.0f} dB: both within 5 deg {row['both_within_5deg']:.0%}"
@@ -479,6 +499,29 @@ def section_two(ctx: Context) -> dict:
         "detector": ctx.detector["far"].to_dict(),
         "seconds": time.perf_counter() - t_start,
     }
+
+
+#: the two-source section's readings (count tag -> row key suffix): simulated calibration
+#: (the default), a noise-only recording of the site, each without the accumulated-window
+#: test (per-frame window tests alone, as find_sources was before it), the simulated
+#: calibration on a second noise seed
+READINGS = {
+    "": "",
+    "_rec": "_recording",
+    "_pf": "_frames_only",
+    "_rec_pf": "_recording_frames_only",
+    "_seed2": "_seed2",
+    "_diffuse": "_diffuse_only",
+}
+#: their names in the tables
+READING_NAMES = {
+    "": "simulated",
+    "_recording": "recording",
+    "_frames_only": "simulated, per-frame tests alone (before)",
+    "_recording_frames_only": "recording, per-frame tests alone (before)",
+    "_seed2": "simulated, 2nd calibration seed",
+    "_diffuse_only": "diagnostic: simulated diffuse noise only (no directional source)",
+}
 
 
 def _both_within(ests, truth, tol_deg: float) -> bool:
@@ -889,7 +932,12 @@ def _markdown(res: dict) -> str:
             " (window_false_alarm). Detector: simulated calibration (default) or a"
             f" {NOISE_RECORDING_S:g} s noise-only recording of the same site (another"
             " noise realisation); its further-source thresholds are calibrated on the same"
-            " noise with the GCC suppressed around random directions.",
+            " noise with the GCC suppressed around random directions. A window's source is"
+            " reported when the per-frame window tests pass (binomial, at 1 % - 0.5 %) or the"
+            " accumulated-window test does (the peak of the window's mean map against the"
+            " 99.5 % quantile of random noise windows as long, as many random directions"
+            " suppressed; detect.accumulated_score); 'before': the per-frame tests alone at"
+            " 1 %.",
             "",
             "| sources | SNR | windows | calibration | both within 5 deg | sources found"
             " 0/1/2/3/4 | verdict | one source: found within 5 deg | one source: spurious"
@@ -897,7 +945,7 @@ def _markdown(res: dict) -> str:
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in two["rows"]:
-            for tag, name in (("", "simulated"), ("_recording", "recording")):
+            for tag, name in READING_NAMES.items():
                 lines.append(
                     f"| {r['kind']} x2 | {r['snr_db']:g} dB | {r['windows']} | {name} |"
                     f" {r['both_within_5deg' + tag]:.0%} |"
