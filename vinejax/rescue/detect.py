@@ -24,7 +24,14 @@ Every frame is scored with the same jitted pass that scores a recording
 frame length) and the levels' rise is run over the noise in order, as it is in use. The
 detector also keeps the per-frame thresholds of a further source once ``k`` found sources
 are suppressed (:attr:`Detector.next_thresholds`, the stop rule of
-:func:`vinejax.rescue.find_sources`).
+:func:`vinejax.rescue.find_sources`), and the thresholds of its accumulated-window test
+(:func:`accumulated_score`, the peak of a window's mean map) per window length and ``k``
+(:attr:`Detector.accumulated_thresholds`, calibrated on random windows of the same noise:
+:func:`accumulated_nulls`). The noise's directional sources are static, so they
+accumulate like a source: the simulated default's far-field threshold (paper circle,
+44.1 kHz, 2048-sample frames) falls only from 0.210 (one frame) to 0.164 (16 frames,
+what a 1 s window of 21 uses) and 0.156 (64), towards the two free-field ducts' own
+coherence (``benchmarks/bench_rescue.py --sections two``).
 
 Why the rise term (measured, ``benchmarks/bench_rescue.py --sections evidence``): in a
 reverberant room (RT60 0.3 s) PHAT map statistics of a 0 dB voice and of the room's own
