@@ -28,7 +28,9 @@ first calibration for a geometry simulates 90 s of noise: ~10-20 s once per geom
 then read from disk). Both caches live in a private temporary folder
 (``VINEJAX_CACHE_DIR``, ``VINEJAX_DETECTOR_CACHE``), so the run neither uses nor
 changes the user's. The figure is the median of ``--repeat`` runs of each variant
-(default 3), and the ratio is median(variant) / median(plain).
+(default 3), and the ratio is median(variant) / median(plain); each run's CPU time
+(user + system of the command, all its threads) is recorded too, with its median ratio:
+on a machine that others load the wall time of a run varies ~2x, its CPU time ~10 %.
 
 Run: ``python benchmarks/bench_rescue_cost.py`` (writes
 ``benchmarks/results/rescue/cost.md`` and ``cost.json``; ``--no-write`` only prints;
