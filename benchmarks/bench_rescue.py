@@ -384,6 +384,12 @@ def section_two(ctx: Context) -> dict:
     # diagnostic: a detector that detects everything, so find_sources returns k_max peaks
     # (localization of both sources, separated from the detection that stops the search)
     det_all = Detector(-math.inf, 0.01, ctx.detector["far"].statistic, "none (diagnostic)", 0)
+    # diagnostic: two peaks forced, each estimated from the frames that carry it (the
+    # default accumulate="detected": the evidence's detections, then the frames whose
+    # suppressed score passes the loose threshold): an accumulated test that always passes
+    d0 = ctx.detector["far"]
+    always = tuple((-math.inf,) * len(r) for r in d0.accumulated_thresholds)
+    det_carry = d0._replace(accumulated_thresholds=always)
     eng = ctx.engine["far"]
     kw = {"grid": ctx.grid["far"], "config": ctx.config["far"], "frame": FRAME, "engine": eng}
     out = []
@@ -419,7 +425,7 @@ def section_two(ctx: Context) -> dict:
 
     for kind in ("white", "speech"):
         for snr in ctx.args.two_snrs:
-            c = {k: 0 for k in ("wins", "forced", "extra", "one_wins")}
+            c = {k: 0 for k in ("wins", "forced", "forced_carry", "extra", "one_wins")}
             c.update({f"{k}{t}": 0 for k in ("both", "spurious", "one_first") for t in readings})
             hist = {f"{k}{t}": [] for k in ("two", "one") for t in readings}
             for i in range(ctx.args.two_scenes):
@@ -445,6 +451,10 @@ def section_two(ctx: Context) -> dict:
                         c["extra"] += max(len(found) - 2, 0) if tag == "" else 0
                     forced = find_sources(ev, win, k_max=2, detector=det_all, bootstrap=0)
                     c["forced"] += _both_within([s.estimate for s in forced], truth, 5.0)
+                    carry = find_sources(
+                        ev._replace(detector=det_carry), win, k_max=2, bootstrap=0
+                    )  # fmt: skip
+                    c["forced_carry"] += _both_within([s.estimate for s in carry], truth, 5.0)
                 # one source alone: its own scene (seed + 50000), the pair's first source
                 s1 = seed + 50_000
                 sc1 = scene(src[:1], kind, snr, s1, mics)
@@ -469,6 +479,7 @@ def section_two(ctx: Context) -> dict:
                 "windows": c["wins"],
                 "extra_sources_per_window": c["extra"] / w,
                 "both_within_5deg_forced_k2": c["forced"] / w,
+                "both_within_5deg_forced_k2_carrying_frames": c["forced_carry"] / w,
                 "one_source_windows": c["one_wins"],
                 "stated_window_false_alarm": 0.01,
                 "verdict": _verdict(c["both"] / w >= 0.8),
@@ -956,9 +967,12 @@ def _markdown(res: dict) -> str:
                 )
         lines += [
             "",
-            "Two peaks forced (no detection; diagnostic of the localization alone): "
+            "Two peaks forced (no detection; diagnostic of the localization alone),"
+            " accumulated over every valid frame / over the frames that carry each source"
+            " (find_sources' default accumulate='detected'): "
             + ", ".join(
                 f"{r['kind']} x2 {r['snr_db']:g} dB {r['both_within_5deg_forced_k2']:.0%}"
+                f" / {r.get('both_within_5deg_forced_k2_carrying_frames', math.nan):.0%}"
                 for r in two["rows"]
             )
             + ".",
