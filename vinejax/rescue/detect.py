@@ -92,9 +92,12 @@ DEFAULT_NEXT_SOURCES = 3
 #: the looser per-frame rate of the window test (window_test; bench_rescue --sections two)
 DEFAULT_WINDOW_RATE = 0.2
 #: window lengths (frames) at which the accumulated-window thresholds are calibrated
-#: (Detector.accumulated_thresholds): about sqrt(2) apart; a window of n frames uses the
-#: longest calibrated length <= n (the null's quantile falls with n: conservative)
-DEFAULT_WINDOW_FRAMES = (1, 2, 3, 4, 6, 8, 11, 16, 22, 32, 45, 64)
+#: (Detector.accumulated_thresholds): powers of two; a window of n frames uses the
+#: longest calibrated length <= n (the null's quantile falls with n: conservative). At the
+#: paper's 2048-sample hop and 44.1 kHz a 1 s window (21 frames) uses 16, a 2 s one (43)
+#: 32, as with lengths sqrt(2) apart, for 7/12 of their calibration time (the maps of
+#: 2000 draws x 5 suppressions per length are most of a first run's calibration)
+DEFAULT_WINDOW_FRAMES = (1, 2, 4, 8, 16, 32, 64)
 #: random noise windows drawn per calibrated length for the accumulated null
 DEFAULT_WINDOW_DRAWS = 2000
 #: the accumulated-window test's rate per window and source (find_sources gives the
