@@ -109,7 +109,7 @@ def follow(ev, truth, **kw) -> dict:
         if det:
             frames.append((i, [tr.id for tr in tracks]))
             filt.update({(tr.id, i): tr.position for tr in tracks})
-    paths = {k: tracker.smoothed(k) for _, ids in frames for k in ids}
+    paths = {k: tracker.smoothed(k) for k in {k for _, ids in frames for k in ids}}
 
     def smooth(k, i):
         p = paths[k]
