@@ -212,18 +212,21 @@ def test_bad_input(tmp_path):
         write_listen(tmp_path / "a.wav", y, 44100.5)
 
 
-def _das_blocks_reference(x, mics, fs, times, pos, field, block=2048, c=343.0):
+def _das_blocks_reference(x, mics, fs, times, pos, field, block=None, c=343.0):
     """A plain float64 transcription of the documented block delay-and-sum (one block and
     one microphone at a time): Hann block at the middle of a zero buffer of ``nfft``
     (a power of two holding the block and twice the largest delay plus 8 samples), its
     spectrum times ``exp(j w tau_m)``, the mean over microphones back in time, overlap-
-    added at hop ``block / 2``; the target at each block's centre."""
+    added at hop ``block / 2``; the target at each block's centre. ``block`` None: the
+    longest even block that the buffer of a 2048-sample block holds beside the padding."""
     import math
 
     m_count, n_t = x.shape
-    hop = block // 2
     span = np.max(np.linalg.norm(mics[:, None] - mics[None], axis=-1))
     pad = int(math.ceil(span / c * fs)) + 8
+    if block is None:
+        block = ((1 << (2048 + 2 * pad - 1).bit_length()) - 2 * pad) // 2 * 2
+    hop = block // 2
     nfft = 1 << (block + 2 * pad - 1).bit_length()
     off = (nfft - block) // 2
     w = np.fft.rfftfreq(nfft, 1.0 / fs) * 2 * np.pi
@@ -242,17 +245,23 @@ def _das_blocks_reference(x, mics, fs, times, pos, field, block=2048, c=343.0):
     return out[off + block : off + block + n_t]
 
 
+@pytest.mark.parametrize("block", [2048, None])
 @pytest.mark.parametrize("field", ["near", "far", "fixed"])
-def test_track_output_equals_the_block_by_block_reference(field):
+def test_track_output_equals_the_block_by_block_reference(field, block):
     """A track (positions changing every block), or a fixed target ("fixed": a near-field
     point, the same delays in every block), over more blocks than one jitted call takes
     (and a padded last call): the output equals the float64 transcription to float32
     precision (measured 1.7e-7 of the signal's rms, 2.1e-6 at most on the 60 s benchmark
-    recording; the float32 phases of the steering before gave 3e-6 and 1.7e-5)."""
-    from vinejax.rescue.listen import KERNEL_BLOCKS
+    recording; the float32 phases of the steering before gave 3e-6 and 1.7e-5). The
+    default block (None) is the longest the same 4096-point buffer holds (3918 samples
+    for this 0.33 m circle at 44.1 kHz)."""
+    from vinejax.rescue.listen import KERNEL_BLOCKS, _buffer_size, _delay_pad, auto_block
 
     rng = np.random.default_rng(5)
-    n_t = (KERNEL_BLOCKS + 2) * 1024 + 300  # blocks of 2048 at hop 1024: two calls
+    pad = _delay_pad(MICS, FS, 343.0)
+    hop = (auto_block(pad) if block is None else block) // 2
+    assert block is not None or _buffer_size(2 * hop, pad) == _buffer_size(2048, pad)
+    n_t = (KERNEL_BLOCKS + 2) * hop + 300  # two calls, the second padded
     x = rng.standard_normal((len(MICS), n_t)).astype(np.float32)
     times = np.linspace(0.0, n_t / FS, 7)
     ang = np.linspace(0.3, 2.5, 7)
@@ -262,8 +271,9 @@ def test_track_output_equals_the_block_by_block_reference(field):
         pos = direction(ang)
     else:
         field, times, pos = "near", None, np.array([[0.9, -0.6]])
-    y = delay_and_sum(x, MICS, FS, pos if times is not None else pos[0], times=times, field=field)
-    ref = _das_blocks_reference(x, MICS, FS, times, pos, field)
+    target = pos if times is not None else pos[0]
+    y = delay_and_sum(x, MICS, FS, target, times=times, field=field, block=block)
+    ref = _das_blocks_reference(x, MICS, FS, times, pos, field, block=block)
     assert y.shape == (n_t,)
     rms = np.sqrt(np.mean(ref**2))
     assert np.sqrt(np.mean((y - ref) ** 2)) < 1e-6 * rms

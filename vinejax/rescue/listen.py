@@ -40,7 +40,7 @@ import numpy as np
 
 from vinejax.constants import SPEED_OF_SOUND
 
-__all__ = ["beam_delays", "delay_and_sum", "target_at", "write_listen"]
+__all__ = ["auto_block", "beam_delays", "delay_and_sum", "target_at", "write_listen"]
 
 _UNIT_TOL = 1e-3
 
@@ -132,6 +132,33 @@ def beam_delays(mics, target, field: str = "near", c: float = SPEED_OF_SOUND) ->
     raise ValueError(f"field must be 'near' or 'far', got {field!r}")
 
 
+#: the block whose FFT buffer :func:`auto_block` fills (the paper's frame length)
+BASE_BLOCK = 2048
+
+
+def _delay_pad(mics: np.ndarray, fs: float, c: float) -> int:
+    """Zero samples each side of a block: the largest delay any target can give (the
+    array's aperture / c) plus 8."""
+    m = np.asarray(mics, np.float64)
+    span = np.max(np.linalg.norm(m[:, None] - m[None], axis=-1)) if m.shape[0] > 1 else 0.0
+    return int(math.ceil(span / c * fs)) + 8
+
+
+def _buffer_size(block: int, pad_each: int) -> int:
+    """FFT points of a block: the power of two holding it and ``pad_each`` on each side."""
+    return 1 << (int(block) + 2 * int(pad_each) - 1).bit_length()
+
+
+def auto_block(pad_each: int) -> int:
+    """The default block: the longest even block that :data:`BASE_BLOCK`'s FFT buffer
+    holds beside ``pad_each`` zero samples each side. The buffer, not the block, sets
+    the cost of a transform, so this block needs about half the transforms of
+    :data:`BASE_BLOCK` for the same output (a block longer than 2048 samples follows a
+    moving target at hop ``block / 2``: 45 ms for the paper's circle at 44.1 kHz)."""
+    n = _buffer_size(BASE_BLOCK, pad_each)
+    return (n - 2 * int(pad_each)) // 2 * 2
+
+
 def delay_and_sum(
     signals,
     mics,
@@ -141,7 +168,7 @@ def delay_and_sum(
     field: str = "near",
     c: float = SPEED_OF_SOUND,
     times=None,
-    block: int = 2048,
+    block: int | None = None,
     method: str = "das",
     noise=None,
     loading: float = 1e-2,
@@ -160,7 +187,12 @@ def delay_and_sum(
         field: ``"near"`` or ``"far"``.
         c: speed of sound, m/s.
         times: ``(L,)`` seconds from the first sample, for a ``(L, D)`` target.
-        block: samples per block (even, >= 16; hop = block / 2).
+        block: samples per block (even, >= 16; hop = block / 2); None (default): the
+            longest even block that the FFT buffer of a 2048-sample block holds beside
+            twice the largest delay (:func:`auto_block`: 3982 samples for the paper's
+            circle at 44.1 kHz in a 4096-point buffer), half the transforms of 2048;
+            MVDR's default stays 2048 (its covariance needs the blocks: with the longer
+            block its gain fell 0.4 dB in the tests' diffuse scene).
         method: ``"das"`` (delay-and-sum) or ``"mvdr"`` (see the module docstring).
         noise: ``(M, Tn)`` noise-only samples for MVDR's covariance (default: the signals).
         loading: MVDR diagonal loading, a fraction of the mean noise power per bin.
@@ -184,23 +216,23 @@ def delay_and_sum(
     c = _positive_number("c", c, "a speed of sound (m/s)")
     if field not in ("near", "far"):
         raise ValueError(f"field must be 'near' or 'far', got {field!r}")
-    if int(block) != block or block < 16 or block % 2:
+    if block is not None and (int(block) != block or block < 16 or block % 2):
         raise ValueError(f"block must be an even number of samples >= 16, got {block!r}")
     if method not in ("das", "mvdr"):
         raise ValueError(f"method must be 'das' or 'mvdr', got {method!r}")
     if not (isinstance(loading, (int, float)) and math.isfinite(loading) and loading >= 0):
         raise ValueError(f"loading must be a number >= 0, got {loading!r}")
     tt, pos = _check_target(target, times, dim, field)
+    pad_each = _delay_pad(mics, fs, c)
+    if block is None:  # MVDR keeps 2048: twice the snapshots for its covariance
+        block = auto_block(pad_each) if method == "das" else BASE_BLOCK
     block = int(block)
     hop = block // 2
     n_t = x.shape[1]
     if n_t == 0:
         return np.zeros(0)
 
-    # the largest delay the target can give (any position: the array's aperture / c)
-    span = np.max(np.linalg.norm(mics[:, None] - mics[None], axis=-1)) if m_count > 1 else 0.0
-    pad_each = int(math.ceil(span / c * fs)) + 8
-    nfft = 1 << (block + 2 * pad_each - 1).bit_length()
+    nfft = _buffer_size(block, pad_each)
     starts = np.arange(0, n_t + block, hop)
     centres = (starts + block / 2 - block) / fs  # seconds in the unpadded signal
     aim = target_at(centres, tt, pos, field)  # (nb, D)
