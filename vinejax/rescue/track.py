@@ -75,13 +75,16 @@ DEFAULT_PROCESS_NOISE = {"near": 1.0, "far": 0.1}
 #: the errors of consecutive frames are correlated (a reflection holds its place for
 #: several frames), so a filter that averages them sees sd * sqrt(1 + 2 sum_k rho_k), not
 #: the frame's sd. On the in-gate (< 20 deg) per-frame errors of six 60 s moving speech
-#: scenes of benchmarks/bench_rescue.py (13 dB, RT60 0.3; five with 1.5 cm microphone
-#: error, one exact) that is 4.4-11.3 deg, median 8.1 deg (sd 3.8-6.2 deg, tau 1.3-3.3
-#: frames). The former 5 degrees made the velocity swing with such runs, the track lag or
-#: overshoot its source, and a second track take it: 2, 0, 1, 6, 2, 4 switches on those
-#: scenes; 8 degrees (with the track merging below): 0, 0, 0, 3, 0, 0 (7 deg: 1, 0, 0, 4,
-#: 2, 0; 9 deg: 0, 0, 2, 3, 0, 0). The white-noise scenes' filter error moves 0.97x ->
-#: 1.01x (1.5 cm error) and 0.83x -> 0.75x (exact array) of the per-frame error.
+#: scenes (benchmarks/bench_track_seeds.py: bench_rescue's scene over seeds and start
+#: angles, 13 dB, RT60 0.3; five with 1.5 cm microphone error, one exact) that is
+#: 4.4-11.3 deg, median 8.1 deg (sd 3.8-6.2 deg, tau 1.3-3.3 frames). The former 5
+#: degrees made the velocity swing with such runs, the track lag or overshoot its source,
+#: and a second track take it: 2, 0, 1, 6, 2, 4 switches on those scenes; 8 degrees (with
+#: the track merging below): 0, 0, 0, 3, 0, 0 (7 deg: 1, 0, 0, 4, 2, 0; 9 deg: 0, 0, 2, 3,
+#: 0, 0). On three scenes rendered afterwards (held out; white-noise equivalent 8.7-10.7
+#: deg): 3, 4, 2 -> 0, 4, 2 switches, and 0, 0, 0 on the smoothed paths. The white-noise
+#: scenes' filter error moves 0.97x -> 1.01x (1.5 cm error) and 0.83x -> 0.75x (exact
+#: array) of the per-frame error.
 DEFAULT_MEASUREMENT_NOISE = {"near": 0.15, "far": math.radians(8.0)}
 #: default position standard deviation at which a track dies: m / rad. Far: 60 degrees
 #: (the 99 % interval is then half the circle: the direction is lost); with the former
