@@ -255,12 +255,15 @@ def test_track_output_equals_the_block_by_block_reference(field, block):
     recording; the float32 phases of the steering before gave 3e-6 and 1.7e-5). The
     default block (None) is the longest the same 4096-point buffer holds (3918 samples
     for this 0.33 m circle at 44.1 kHz)."""
-    from vinejax.rescue.listen import KERNEL_BLOCKS, _buffer_size, _delay_pad, auto_block
+    import math
+
+    from vinejax.rescue.listen import KERNEL_BLOCKS, auto_block
 
     rng = np.random.default_rng(5)
-    pad = _delay_pad(MICS, FS, 343.0)
+    span = np.max(np.linalg.norm(MICS[:, None] - MICS[None], axis=-1))
+    pad = int(math.ceil(span / 343.0 * FS)) + 8
     hop = (auto_block(pad) if block is None else block) // 2
-    assert block is not None or _buffer_size(2 * hop, pad) == _buffer_size(2048, pad)
+    assert block is not None or 2 * hop == 4096 - 2 * pad  # the 2048 block's buffer, full
     n_t = (KERNEL_BLOCKS + 2) * hop + 300  # two calls, the second padded
     x = rng.standard_normal((len(MICS), n_t)).astype(np.float32)
     times = np.linspace(0.0, n_t / FS, 7)
