@@ -1067,9 +1067,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--mic-sigmas",
         default="0,0.015",
-        help="microphone position errors (m) of the evidence section, comma list; the other"
-        " sections use the last (default 0,0.015: the issue's exact array, the project's"
-        " impairment)",
+        help="microphone position errors (m), comma list: the evidence and track sections"
+        " run each, the two-sources section the last (default 0,0.015: the issue's exact"
+        " array, the project's impairment)",
     )
     ap.add_argument("--scenes", type=int, default=None, help="evidence scenes per condition")
     ap.add_argument("--track-seconds", type=float, default=None, help="moving scene length")
