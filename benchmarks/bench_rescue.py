@@ -546,6 +546,24 @@ def _both_within(ests, truth, tol_deg: float) -> bool:
 # ----------------------------------------------------------------------------- tracks
 
 
+def matched_ids(frames, position, truth, gate_deg: float = 20.0) -> list[int]:
+    """CLEAR-MOT association of the source with a track at each detected frame: the
+    previous frame's match is kept while within ``gate_deg`` of the truth, else the
+    nearest track within it, else -1. ``frames``: ``(frame index, track ids)`` pairs;
+    ``position(track id, frame index)`` a track's unit vector there."""
+    out, prev = [], None
+    for i, ids in frames:
+        e = [float(_angle(position(k, i), truth[i])) for k in ids]
+        j = next((q for q, k in enumerate(ids) if k == prev and e[q] <= gate_deg),
+                 int(np.argmin(e)) if ids else -1)  # fmt: skip
+        if j < 0 or e[j] > gate_deg:
+            out.append(-1)
+            continue
+        prev = ids[j]
+        out.append(prev)
+    return out
+
+
 def section_track(ctx: Context) -> dict:
     """A source at 1 m/s on a 2 m circle: track error vs per-frame error, switches.
 
@@ -650,19 +668,11 @@ def section_track(ctx: Context) -> dict:
         # `vinejax localize --track --smooth`): a filter's brief lag or overshoot past
         # 20 deg, after which the same track takes its source back, is not a handover there
         all_paths = {tid: tracker.smoothed(tid) for tid in {k for _, ids in alive for k in ids}}
-        smooth_ids, prev = [], None
-        for i, ids in alive:
-            e = [float(_angle(all_paths[k].positions[np.searchsorted(all_paths[k].times,
-                                                                     centre_t[i])], truth[i]))
-                 for k in ids]  # fmt: skip
-            j = next((q for q, k in enumerate(ids) if k == prev and e[q] <= 20.0),
-                     int(np.argmin(e)) if ids else -1)  # fmt: skip
-            if j < 0 or e[j] > 20.0:
-                smooth_ids.append(-1)
-                continue
-            prev = ids[j]
-            smooth_ids.append(prev)
-        sw_smooth, _ = switches(smooth_ids)
+
+        def smoothed_at(k, i, paths=all_paths, t=centre_t):
+            return paths[k].positions[np.searchsorted(paths[k].times, t[i])]
+
+        sw_smooth, _ = switches(matched_ids(alive, smoothed_at, truth))
         use = ev.detected & ev.valid
         all_frame = _angle(ev.estimates[use], truth[use])
         bias = np.abs(mic_bias_deg(true_mics, np.arctan2(truth[use, 1], truth[use, 0])))
@@ -1120,13 +1130,14 @@ def main(argv: list[str] | None = None) -> int:
     res["total_s"] = time.perf_counter() - t
     args.out.mkdir(parents=True, exist_ok=True)
     stem = args.tag or ("rescue_quick" if q else "rescue")
-    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=_json))
+    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=json_default))
     (args.out / f"{stem}.md").write_text(_markdown(res))
     print(_markdown(res))
     return 0
 
 
-def _json(o):
+def json_default(o):
+    """``json.dumps``'s ``default`` for numpy scalars and arrays (anything else as str)."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

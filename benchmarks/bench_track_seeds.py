@@ -42,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
+import bench_rescue as br  # noqa: E402 - the association and helpers of the benchmark
 
 #: (seed, start azimuth deg, microphone error m, held out)
 SCENES = (
@@ -76,21 +77,6 @@ def _angle(u, v) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def _matched(frames, position, truth) -> list[int]:
-    """bench_rescue's association: ids of the track matched to the source per detected frame."""
-    out, prev = [], None
-    for i, ids in frames:
-        e = [float(_angle(position(k, i), truth[i])) for k in ids]
-        j = next((q for q, k in enumerate(ids) if k == prev and e[q] <= 20.0),
-                 int(np.argmin(e)) if ids else -1)  # fmt: skip
-        if j < 0 or e[j] > 20.0:
-            out.append(-1)
-            continue
-        prev = ids[j]
-        out.append(prev)
-    return out
-
-
 def _switches(ids) -> int:
     ids = [k for k in ids if k > 0]
     return sum(1 for a, b in zip(ids, ids[1:], strict=False) if a != b)
@@ -115,12 +101,12 @@ def follow(ev, truth, **kw) -> dict:
         p = paths[k]
         return p.positions[np.searchsorted(p.times, t_mid[i])]
 
-    ids = _matched(frames, lambda k, i: filt[k, i], truth)
+    ids = br.matched_ids(frames, lambda k, i: filt[k, i], truth)
     on = [(i, k) for (i, _), k in zip(frames, ids, strict=True) if k > 0]
     fe = np.mean([_angle(ev.estimates[i], truth[i]) for i, _ in on])
     return {
         "switches": _switches(ids),
-        "switches_smoothed_paths": _switches(_matched(frames, smooth, truth)),
+        "switches_smoothed_paths": _switches(br.matched_ids(frames, smooth, truth)),
         "frames_on_source": len(on),
         "filter_ratio": float(np.mean([_angle(filt[k, i], truth[i]) for i, k in on]) / fe),
         "smoothed_ratio": float(np.mean([_angle(smooth(k, i), truth[i]) for i, k in on]) / fe),
@@ -145,38 +131,7 @@ def white_equivalent_deg(ev, truth) -> dict:
     return {"sd_deg": math.sqrt(s2), "tau_frames": tau, "white_equivalent_deg": math.sqrt(s2 * tau)}
 
 
-def _machine() -> dict:
-    import platform
-    import subprocess
-
-    import jax
-
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, cwd=ROOT, check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        head = ""
-    return {
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-        "jax": jax.__version__,
-        "cpu_count": os.cpu_count(),
-        "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "git_head": head,
-    }
-
-
-def _json(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def main(argv: list[str] | None = None) -> int:
-    import bench_rescue as br
-
     from vinejax.rescue import scenes
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -221,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "track_seeds_quick" if args.quick else "track_seeds"
-    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=_json))
+    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=br.json_default))
     (args.out / f"{stem}.md").write_text(markdown(res))
     print(markdown(res))
     return 0
