@@ -417,11 +417,22 @@ def section_two(ctx: Context) -> dict:
     det_diffuse = calibrate_detector(ctx.mics, FS, seed=12345, noise_sources=None, **sim)
     readings = tuple(READINGS)
 
-    def variants(e, e_rec, signals):
-        e2 = frame_evidence(signals, ctx.mics, FS, detector=det_seed2, **kw)
-        e3 = frame_evidence(signals, ctx.mics, FS, detector=det_diffuse, **kw)
+    def readings_of(src, kind, snr, seed, mics):
+        """The scene and its evidence under every reading (simulated calibration, the
+        site recording's, each without the accumulated test, second seed, diffuse only)."""
+        sc = scene(src, kind, snr, seed, mics)
+        e = ctx.evidence(sc.signals, "far")
+        e_rec = frame_evidence(
+            sc.signals, ctx.mics, FS, detector=recorded(src, kind, snr, seed, mics), **kw
+        )
+        e2 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_seed2, **kw)
+        e3 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_diffuse, **kw)
         evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3)
-        return dict(zip(readings, evs, strict=True))
+        return sc, e, dict(zip(readings, evs, strict=True))
+
+    def windows_1s(e):  # (t0, t1) of each 1 s window of whole frames
+        for _, _, idx in window_indices(e, 1.0):
+            yield e.times[idx[0]], e.times[idx[-1]] + e.frame_s
 
     for kind in ("white", "speech"):
         for snr in ctx.args.two_snrs:
@@ -434,15 +445,9 @@ def section_two(ctx: Context) -> dict:
                 az = rng.uniform(0.0, 360.0)
                 src = np.array([scenes.ring_point(2.0, az), scenes.ring_point(2.0, az + 60.0)])
                 mics = ctx.true_mics(seed)
-                sc = scene(src, kind, snr, seed, mics)
-                ev = ctx.evidence(sc.signals, "far")
-                ev_rec = frame_evidence(
-                    sc.signals, ctx.mics, FS, detector=recorded(src, kind, snr, seed, mics), **kw
-                )
+                sc, ev, evs = readings_of(src, kind, snr, seed, mics)
                 truth = sc.directions[:, 0]  # (2, 2)
-                evs = variants(ev, ev_rec, sc.signals)
-                for _, _, idx in window_indices(ev, 1.0):
-                    win = (ev.times[idx[0]], ev.times[idx[-1]] + ev.frame_s)
+                for win in windows_1s(ev):
                     c["wins"] += 1
                     for tag, e in evs.items():
                         found = find_sources(e, win, k_max=4, seed=seed, bootstrap=0)
@@ -457,15 +462,9 @@ def section_two(ctx: Context) -> dict:
                     c["forced_carry"] += _both_within([s.estimate for s in carry], truth, 5.0)
                 # one source alone: its own scene (seed + 50000), the pair's first source
                 s1 = seed + 50_000
-                sc1 = scene(src[:1], kind, snr, s1, mics)
-                ev1 = ctx.evidence(sc1.signals, "far")
-                ev1_rec = frame_evidence(
-                    sc1.signals, ctx.mics, FS, detector=recorded(src[:1], kind, snr, s1, mics), **kw
-                )
+                sc1, ev1, evs1 = readings_of(src[:1], kind, snr, s1, mics)
                 u1 = sc1.directions[0, 0]
-                evs1 = variants(ev1, ev1_rec, sc1.signals)
-                for _, _, idx in window_indices(ev1, 1.0):
-                    win = (ev1.times[idx[0]], ev1.times[idx[-1]] + ev1.frame_s)
+                for win in windows_1s(ev1):
                     c["one_wins"] += 1
                     for tag, e in evs1.items():
                         f1 = find_sources(e, win, k_max=4, seed=s1, bootstrap=0)
