@@ -58,6 +58,7 @@ __all__ = [
     "cache_root",
     "localizer_dir",
     "localizer_key",
+    "module_tag",
     "cached_compile",
     "reset_warnings",
 ]
@@ -128,6 +129,21 @@ def _source_digest() -> str:
                 h.update(b"missing")
         _SOURCE_DIGEST = h.hexdigest()
     return _SOURCE_DIGEST
+
+
+_MODULE_TAGS: dict[str, str] = {}
+
+
+def module_tag(path: str) -> str:
+    """SHA-256 (16 hex digits) of one source file, for the key of an executable built from
+    a module outside :data:`SOURCE_MODULES` (e.g. ``module_tag(__file__)`` in
+    :mod:`vinejax.rescue`), so that an edited module does not load the executables of the
+    one before. Read once per process and path."""
+    tag = _MODULE_TAGS.get(path)
+    if tag is None:
+        with open(path, "rb") as fh:
+            tag = _MODULE_TAGS[path] = hashlib.sha256(fh.read()).hexdigest()[:16]
+    return tag
 
 
 def _cpu() -> str:

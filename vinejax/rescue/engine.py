@@ -113,16 +113,14 @@ def band_level(spec):
     return 10.0 * xp.log10(power + 1e-30)
 
 
-@functools.lru_cache(maxsize=1)
 def source_tag() -> str:
     """SHA-256 (16 hex digits) of this module's source, part of the keys of the engine's
     executables on disk: :mod:`vinejax.localizer_cache`'s own source digest covers
     :mod:`vinejax.srp` and the modules it names, not :mod:`vinejax.rescue`, so without
     it an edited engine would load the executables of the one before."""
-    import hashlib
+    from vinejax.localizer_cache import module_tag
 
-    with open(__file__, "rb") as fh:
-        return hashlib.sha256(fh.read()).hexdigest()[:16]
+    return module_tag(__file__)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -29,7 +29,6 @@ reads back with :func:`vinejax.wavio.read_wav`).
 from __future__ import annotations
 
 import functools
-import hashlib
 import math
 import os
 import wave
@@ -463,8 +462,7 @@ def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _
         jax.ShapeDtypeStruct((k_blocks, m_count, n_coarse), np.complex64),
         jax.ShapeDtypeStruct((k_blocks, m_count, split), np.complex64),
     )
-    with open(__file__, "rb") as fh:
-        tag = hashlib.sha256(fh.read()).hexdigest()[:16]
+    tag = localizer_cache.module_tag(__file__)
     key = localizer_cache.localizer_key(
         np.zeros((m_count, 2), np.float32), np.zeros((1, 2), np.float32), 1.0,
         f"rescue.listen block kernel nfft={nfft} split={split} listen {tag}",
