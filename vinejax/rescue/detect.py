@@ -498,13 +498,11 @@ def suppressed_scores(
     n_grid = engine.grid.shape[0]
     k = min(int(k), n_grid)
     pick = np.stack([rng.choice(n_grid, size=k, replace=False) for _ in range(g.shape[0])])
-    # the masks of EvidenceEngine.suppression_mask, all frames at once: (L, k, P) TDOAs
+    # all frames' (L, k, P) TDOAs at once, their masks chunk by chunk
     tau = engine.pair_tdoas(engine.grid[pick.reshape(-1)]).reshape(g.shape[0], k, -1)
-    lag_t = engine.lags * engine.lag_seconds
     out = []
     for i in range(0, g.shape[0], 256):  # maps in chunks (G values per frame)
-        near = np.abs(lag_t[None, None, None, :] - tau[i : i + 256, :, :, None]) <= width_s
-        mask = (~np.any(near, axis=1)).astype(np.float32)  # (n, P, W)
+        mask = engine.suppression_masks(tau[i : i + 256], width_s)  # (n, P, W)
         maps = engine.maps(g[i : i + 256] * mask)
         out.append(np.asarray(activity_score(maps, engine.num_pairs, statistic)))
     return np.concatenate(out)
@@ -520,9 +518,7 @@ def random_masks(engine: EvidenceEngine, count: int, k: int, width_s: float, rng
         return np.ones((int(count), p, w), np.float32)
     pick = np.stack([rng.choice(engine.grid.shape[0], size=k, replace=False) for _ in range(count)])
     tau = engine.pair_tdoas(engine.grid[pick.reshape(-1)]).reshape(int(count), k, -1)
-    lag_t = engine.lags * engine.lag_seconds
-    near = np.abs(lag_t[None, None, None, :] - tau[:, :, :, None]) <= width_s
-    return (~np.any(near, axis=1)).astype(np.float32)
+    return engine.suppression_masks(tau, width_s)
 
 
 def accumulated_score(

@@ -512,10 +512,14 @@ class EvidenceEngine:
     def suppression_mask(self, points, width_s: float) -> np.ndarray:
         """``(P, L)`` float32, 0 at the window lags within ``width_s`` seconds of each
         point's pair TDOA (points ``(K, D)``), 1 elsewhere: ODAS-style GCC suppression."""
-        t = self.pair_tdoas(points)  # (K, P)
-        lag_t = self.lags[None, None, :] * self.lag_seconds  # (1, 1, L)
-        near = np.abs(lag_t - t[:, :, None]) <= width_s  # (K, P, L)
-        return (~np.any(near, axis=0)).astype(np.float32)
+        return self.suppression_masks(self.pair_tdoas(points)[None], width_s)[0]
+
+    def suppression_masks(self, tdoas, width_s: float) -> np.ndarray:
+        """:meth:`suppression_mask` of many point sets at once, from their pair TDOAs
+        ``tdoas (B, K, P)`` seconds (:meth:`pair_tdoas`): ``(B, P, L)`` float32."""
+        lag_t = self.lags * self.lag_seconds  # (L,)
+        near = np.abs(lag_t[None, None, None, :] - tdoas[:, :, :, None]) <= width_s
+        return (~np.any(near, axis=1)).astype(np.float32)  # (B, P, L)
 
 
 def make_engine(
