@@ -682,13 +682,13 @@ def integrate(
     _region_kind(region, evidence.engine.field, evidence.engine.mics.shape[1])
     if not 0 < float(window_false_alarm) < 1:
         raise ValueError(f"window_false_alarm must be in (0, 1), got {window_false_alarm!r}")
-    sd = float(mic_sigma) if _mic_model(evidence.engine, mic_model) == "bootstrap" else 0.0
+    eng = evidence.engine
+    model = _mic_model(eng, mic_model)
+    sd = float(mic_sigma) if model == "bootstrap" else 0.0
     windows = window_indices(evidence, window_s, hop_s)
     n_max = max(idx.size for _, _, idx in windows)
     rng = np.random.default_rng(seed)
     p = None if evidence.detector is None else evidence.detector.false_alarm
-    eng = evidence.engine
-    model = _mic_model(eng, mic_model)
     rows, jobs = [], []  # jobs: (window, frames used, bootstrap weights, mic draws)
     for t0, t1, idx in windows:
         used = idx[evidence.detected[idx] & evidence.valid[idx]]
