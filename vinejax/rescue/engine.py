@@ -379,21 +379,11 @@ class EvidenceEngine:
         perturbs the assumed microphone positions per row (a draw of the position error;
         default none): each row is then searched with its own geometry.
         """
-        r = weights.shape[0]
-        sel = self.neighbourhood(index)
-        if dmics is None:
-            dmics = np.zeros((r, *self.mics.shape), np.float32)
-        search = np.arange(r) > 0
         w = np.asarray(weights, np.float32)
-        g = np.asarray(gccs, np.float32)
-        n = w.shape[1]
-        size = padded_size(n)  # zero-weight frames: a few compiled shapes
-        if size > n:
-            w = np.concatenate([w, np.zeros((r, size - n), np.float32)], axis=1)
-            g = np.concatenate([g, np.zeros((size - n, *g.shape[1:]), np.float32)])
-        args = (w, g, np.asarray(dmics, np.float32), search, self.grid[sel])
-        est = self._call("weighted_peaks", lambda: self._weighted, args)
-        return np.asarray(est, np.float64)
+        if dmics is None:
+            dmics = np.zeros((w.shape[0], *self.mics.shape), np.float32)
+        g, d = np.asarray(gccs, np.float32), np.asarray(dmics, np.float32)
+        return self.weighted_peaks_batch(w[None], g[None], [index], d[None])[0]
 
     def weighted_peaks_batch(self, weights, gccs, indices, dmics) -> np.ndarray:
         """:meth:`weighted_peaks` of several windows: ``weights (W, R, n)``, ``gccs (W, n,
