@@ -317,6 +317,16 @@ def _move_on_sphere(u, e1, e2, step):
     return u2, e1, e2
 
 
+def _sphere_log(base: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The tangent vector at unit vector ``base`` pointing to unit vector ``target``, of
+    length their angle (rad): the logarithmic map of the sphere (zero when they coincide
+    or are opposite)."""
+    c = float(np.clip(np.dot(target, base), -1.0, 1.0))
+    r = target - c * base
+    nr = float(np.linalg.norm(r))
+    return np.zeros(3) if nr < 1e-15 else math.acos(c) * r / nr
+
+
 class _Step(NamedTuple):
     """One update of a track, kept with ``keep_history`` (the smoother's input)."""
 
@@ -676,10 +686,7 @@ class Tracker:
             return z - st.x[: self.dim]
         if self.space == "circle":
             return np.array([wrap_angle(math.atan2(z[1], z[0]) - st.x[0])])
-        c = float(np.clip(np.dot(z, st.u), -1.0, 1.0))
-        r = z - c * st.u
-        nr = float(np.linalg.norm(r))
-        y = np.zeros(3) if nr < 1e-15 else math.acos(c) * r / nr
+        y = _sphere_log(st.u, z)
         return np.array([np.dot(y, st.e1), np.dot(y, st.e2)])
 
     def _sigma2(self, st: _State) -> float:
@@ -776,10 +783,7 @@ class Tracker:
             return self._state_diff(st.x, None, ref.x, None), st.p
         d = self._state_diff(st.x, self._frame(st), ref.x, self._frame(ref))
         # st's tangent basis carried to ref's direction, then rotated onto ref's basis
-        c = float(np.clip(np.dot(st.u, ref.u), -1.0, 1.0))
-        r = ref.u - c * st.u
-        nr = float(np.linalg.norm(r))
-        step = np.zeros(3) if nr < 1e-15 else math.acos(c) * r / nr
+        step = _sphere_log(st.u, ref.u)
         _, t1, t2 = _move_on_sphere(st.u, st.e1, st.e2, step)
         rot = np.array([[ref.e1 @ t1, ref.e1 @ t2], [ref.e2 @ t1, ref.e2 @ t2]])
         big = np.zeros((4, 4))
@@ -1021,10 +1025,7 @@ class Tracker:
             return np.array([wrap_angle(float(x[0] - x_ref[0])), x[1] - x_ref[1]])
         u, e1, e2 = frame
         ur, r1, r2 = frame_ref
-        c = float(np.clip(np.dot(u, ur), -1.0, 1.0))
-        r = u - c * ur
-        nr = float(np.linalg.norm(r))
-        y = np.zeros(3) if nr < 1e-15 else math.acos(c) * r / nr
+        y = _sphere_log(ur, u)
         w = x[2] * e1 + x[3] * e2  # velocity at u, in the reference basis transported to u
         _, t1, t2 = _move_on_sphere(ur, r1, r2, y)
         return np.array([y @ r1, y @ r2, w @ t1 - x_ref[2], w @ t2 - x_ref[3]])
@@ -1062,14 +1063,9 @@ class Tracker:
         md = self._mdim()
         cost = np.full((len(group), z.shape[0]), np.inf)
         cache = {}
-        cap2 = None if self.gate_sigma is None else self.gate_sigma**2
         for i, st in enumerate(group):
             s_base = st.p[:md, :md]  # H P H^T with H = [I 0]
-            s_gate = s_base  # the prediction's part of the gate, capped at gate_sigma^2
-            if cap2 is not None:
-                big = self._sigma2(st)
-                if big > cap2:
-                    s_gate = s_base * (cap2 / big)
+            s_gate = self._capped(st, s_base)  # the prediction's part, capped at gate_sigma
             shared = None  # without per-detection covariances S is the same for all
             if cov is None:
                 shared = _inv_logdet(s_base + self._r_default)
