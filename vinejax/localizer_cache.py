@@ -394,11 +394,7 @@ class _FirstCallChecked:
                     try:
                         out = jax.block_until_ready(self._f(*args))
                     except Exception as exc:  # noqa: BLE001 - a loaded entry that does not run
-                        _warn_once(
-                            "bad:" + self._path,
-                            f"ignored the cached localizer {self._path}: it does not run"
-                            f" ({type(exc).__name__}: {exc}); compiling and replacing it",
-                        )
+                        _warn_bad(self._path, f"it does not run ({type(exc).__name__}: {exc})")
                         self._f = self._rebuild()
                         out = self._f(*args)
                     self._checked = True
@@ -456,11 +452,15 @@ def cached_compile(
                 compiled = _FirstCallChecked(compiled, rebuild, path)
             return compiled, "loaded"
         if why is not None:
-            _warn_once(
-                "bad:" + path,
-                f"ignored the cached localizer {path}: {why}; compiling and replacing it",
-            )
+            _warn_bad(path, why)
     return _build(build, example, folder, path, key_text)
+
+
+def _warn_bad(path: str, why: str) -> None:
+    """Say once that the entry at ``path`` is not used (``why``) and is being replaced."""
+    _warn_once(
+        "bad:" + path, f"ignored the cached localizer {path}: {why}; compiling and replacing it"
+    )
 
 
 def _build(build, example, folder, path, key_text) -> tuple[Callable, str]:
