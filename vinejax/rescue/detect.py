@@ -821,7 +821,7 @@ def calibrate_detector(
         if sup is None:
             sup = float(width)
     if floor_s is None:
-        threshold = float(np.quantile(scores[ok], 1.0 - p, method="higher"))
+        threshold = quantile(scores[ok], p)
         return Detector(threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc)
     w = max(1, round(float(floor_s) * engine.fs / engine.frame))
     rises = level_rise(levels, w)
