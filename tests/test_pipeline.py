@@ -199,3 +199,30 @@ def test_aligned_zeros_are_aligned_zeros_of_any_shape():
         assert a.ctypes.data % align == 0 and not a.any()
         a[...] = 1  # writable, its own memory
         assert a.sum() == a.size
+
+
+def test_thread_map_keeps_order_runs_the_first_alone_and_raises_the_first_error():
+    import threading
+    import time
+
+    started, first_done = [], threading.Event()
+
+    def fn(i):
+        started.append((i, first_done.is_set()))
+        if i == 0:
+            time.sleep(0.05)  # the others must wait for it (first_alone)
+            first_done.set()
+        return i * i
+
+    assert pipeline.thread_map(fn, 9, workers=3) == [i * i for i in range(9)]
+    assert all(done for i, done in started if i > 0)
+    assert pipeline.thread_map(fn, 0, workers=2) == []
+    assert pipeline.thread_map(lambda i: -i, 4, workers=1, first_alone=False) == [0, -1, -2, -3]
+
+    def bad(i):
+        if i == 3:
+            raise ValueError("frame 3 is bad")
+        return i
+
+    with pytest.raises(ValueError, match="frame 3 is bad"):
+        pipeline.thread_map(bad, 8, workers=2)

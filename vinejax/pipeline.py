@@ -46,6 +46,7 @@ __all__ = [
     "run_localizer",
     "aligned_zeros",
     "default_workers",
+    "thread_map",
     "compiled_localizer",
     "clear_compiled",
 ]
@@ -412,6 +413,30 @@ def aligned_zeros(shape, dtype=np.float32, align: int = INPUT_ALIGN) -> np.ndarr
     raw = np.zeros(n + align, np.uint8)
     off = (-raw.ctypes.data) % align
     return raw[off : off + n].view(dtype).reshape(shape)
+
+
+def thread_map(fn, n: int, *, workers: int | None = None, first_alone: bool = True) -> list:
+    """``[fn(i) for i in range(n)]``, the calls on ``workers`` threads (default
+    :func:`default_workers`), the results in order: for calls of compiled XLA programs,
+    which run on one core each and release the GIL. With ``first_alone`` the first call
+    runs before the others start (it loads or compiles the program once). The first
+    error is raised once every thread has stopped."""
+    out: list = [None] * int(n)
+
+    def task(i: int) -> None:
+        out[i] = fn(i)
+
+    first = 1 if first_alone and n > 0 else 0
+    for i in range(first):
+        task(i)
+    rest = int(n) - first
+    w = max(1, min(default_workers() if workers is None else int(workers), rest))
+    if w == 1:
+        for i in range(first, int(n)):
+            task(i)
+    elif rest > 0:
+        _run_threads(lambda i: task(first + i), rest, w)
+    return out
 
 
 def _run_threads(task, n_tasks: int, workers: int) -> None:

@@ -754,12 +754,15 @@ def _windows(ev, args, level: float, integrate) -> tuple[list, list[list[dict]]]
     reported. A window in which not even the strongest peak is a source reports the
     window's estimate and region, as ``integrate`` computes them without skipping (the
     same random draws: recomputed only if such a window was skipped)."""
+    from vinejax.pipeline import thread_map
+
     sources = args.sources is not None
     windows = integrate(ev, window_s=args.integrate, level=level, skip_detected=sources)
     full = []
     found = []
-    for w, win in enumerate(windows):
-        items = _window_sources(ev, win, args, level)
+    # the windows on every core (each one's random draws are its own: the same numbers)
+    each = thread_map(lambda w: _window_sources(ev, windows[w], args, level), len(windows))
+    for w, (win, items) in enumerate(zip(windows, each, strict=True)):
         if items is None:  # no source: the window's own estimate, not detected
             if win.estimate is None:  # skipped: the windows as integrate gives them
                 full = full or integrate(ev, window_s=args.integrate, level=level)

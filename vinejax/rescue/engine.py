@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -63,6 +64,9 @@ from vinejax.srp.lagwindow import (
     table_gcc,
     window_table,
 )
+
+#: held while an engine builds or loads an executable (calls on several threads)
+_COMPILE_LOCK = threading.RLock()
 
 #: activity statistics of a map (see the module docstring)
 STATISTICS = ("contrast", "peak")
@@ -388,10 +392,10 @@ class EvidenceEngine:
     def weighted_peaks_batch(self, weights, gccs, indices, dmics) -> np.ndarray:
         """:meth:`weighted_peaks` of several windows: ``weights (W, R, n)``, ``gccs (W, n,
         P, L)``, grid maxima ``indices (W,)``, ``dmics (W, R, M, D)`` -> ``(W, R, D)``, the
-        numbers of one :meth:`weighted_peaks` per window (the same compiled call), every
-        call dispatched before the first result is read (the next window's inputs are
-        made while one runs). One call of many windows (``vmap``) ran 2.7x slower on
-        XLA:CPU than as many calls of one (16 windows: 291 vs 108 ms)."""
+        numbers of one :meth:`weighted_peaks` per window (the same compiled call), the
+        calls on every core (:func:`vinejax.pipeline.thread_map`: one XLA:CPU call runs
+        on one core). One call of many windows (``vmap``) ran 2.7x slower on XLA:CPU
+        than as many calls of one (16 windows: 291 vs 108 ms)."""
         w = np.asarray(weights, np.float32)
         g = np.asarray(gccs, np.float32)
         d = np.asarray(dmics, np.float32)
@@ -401,15 +405,15 @@ class EvidenceEngine:
             w = np.concatenate([w, np.zeros((n_win, r, size - n), np.float32)], axis=2)
             g = np.concatenate([g, np.zeros((n_win, size - n, *g.shape[2:]), np.float32)], 1)
         search = np.arange(r) > 0
-        out = []
-        for j in range(n_win):
+
+        def one(j: int) -> np.ndarray:
             pts = self.grid[self.neighbourhood(int(indices[j]))]
-            out.append(
-                self._call(
-                    "weighted_peaks", lambda: self._weighted, (w[j], g[j], d[j], search, pts)
-                )
-            )
-        return np.stack([np.asarray(e, np.float64) for e in out])
+            args = (w[j], g[j], d[j], search, pts)
+            return np.asarray(self._call("weighted_peaks", lambda: self._weighted, args))
+
+        from vinejax.pipeline import thread_map
+
+        return np.stack(thread_map(one, n_win)).astype(np.float64)
 
     def _call(self, name: str, jitted, args: tuple):
         """``jitted()(*args)``; with :attr:`cache`, the executable compiled for the
@@ -437,6 +441,13 @@ class EvidenceEngine:
         """The executable of ``build()`` for ``example``, kept in the engine under ``memo``
         and on disk by :mod:`vinejax.localizer_cache` under a key naming ``what``, this
         engine's statistic, geometry and configuration, and :func:`source_tag`."""
+        fn = self._compiled.get(memo)
+        if fn is not None:
+            return fn
+        with _COMPILE_LOCK:  # calls on several threads (thread_map) build it once
+            return self._disk_compiled_locked(memo, what, batch_shape, build, example)
+
+    def _disk_compiled_locked(self, memo, what: str, batch_shape, build, example):
         fn = self._compiled.get(memo)
         if fn is None:
             from vinejax import localizer_cache
