@@ -498,6 +498,53 @@ def test_smoother_on_the_circle_and_the_sphere_matches_unwrapped_rts():
     np.testing.assert_allclose(s.velocities[:, :2], c.velocities, atol=1e-7)
 
 
+def test_fixed_lag_smoother_matches_numpy_and_spans_filter_to_rts():
+    """smoothed(id, lag=L): each state is the textbook RTS pass over the moments up to L s
+    after it (numpy, gaps included); lag 0 is the filter, a lag past the track's end the
+    fixed-interval smoother; lagged() is the latest such state; bad lags are refused."""
+    rng = np.random.default_rng(13)
+    times = np.cumsum(rng.uniform(0.02, 0.08, 60))
+    truth = np.array([0.3, -0.2]) + np.outer(times, [0.6, -0.3])
+    z = truth + rng.normal(0, 0.05, truth.shape)
+    z[[10, 11, 30, 59]] = np.nan  # coasting steps, the last one included
+    q, r, s0 = 0.2, 0.05, 1.5
+    tr = Tracker("near", birth_n=1, process_noise=q, measurement_noise=r, initial_speed=s0,
+                 gate=1 - 1e-9, keep_history=True)  # fmt: skip
+    for k, t in enumerate(times):
+        tr.update(t, None if np.isnan(z[k, 0]) else z[k : k + 1])
+    moments = _numpy_kalman_moments(times, z, q, r, s0)
+    lag = 0.2
+    want = []
+    for k in range(len(times)):
+        m = int(np.searchsorted(times, times[k] + lag, side="right"))  # moments up to t_k + L
+        want.append(_numpy_rts(*(a[:m] for a in moments))[0][k])
+    path = tr.smoothed(1, lag=lag)
+    np.testing.assert_allclose(path.times, times)
+    np.testing.assert_allclose(path.positions, np.stack(want)[:, :2], atol=1e-10)
+    np.testing.assert_allclose(path.velocities, np.stack(want)[:, 2:], atol=1e-9)
+    np.testing.assert_allclose(tr.smoothed(1, lag=0).positions, tr.history(1)[1], atol=1e-12)
+    np.testing.assert_allclose(tr.smoothed(1, lag=1e3).positions, tr.smoothed(1).positions)
+    # lagged: the last state at least L before the last update, smoothed with every
+    # detection since (here the end of the track: the fixed-interval state)
+    last = tr.lagged(1, lag)
+    k = int(np.searchsorted(times, times[-1] - lag, side="right")) - 1
+    assert last.times.tolist() == [times[k]]
+    np.testing.assert_allclose(last.positions[0], _numpy_rts(*moments)[0][k][:2], atol=1e-10)
+    assert tr.lagged(1, 1e3).times.size == 0  # the track is younger than the lag
+    # between the filter and the smoother on the constant-velocity truth
+    ok = ~np.isnan(z[:, 0])
+    err = {L: np.linalg.norm(tr.smoothed(1, lag=L).positions - truth, axis=1)[ok].mean()
+           for L in (0.0, lag, None)}  # fmt: skip
+    assert err[None] < err[lag] < 0.9 * err[0.0]
+    for bad in (-0.1, float("nan"), "soon", None):
+        with pytest.raises(ValueError, match="lag must be a delay in seconds"):
+            tr.lagged(1, bad)
+    with pytest.raises(ValueError, match="lag must be a delay in seconds"):
+        tr.smoothed(1, lag=-1.0)
+    with pytest.raises(ValueError, match="keep_history"):
+        Tracker("far").lagged(1, 0.1)
+
+
 def _talker(times, az0, rate, talk, rng, sd=0.035):
     """Unit-vector detections of a source at azimuth az0 + rate t (rad, rad/s; noise sd
     rad, 2 degrees), present where ``talk``."""

@@ -961,17 +961,26 @@ class Tracker:
         hist = self._hist(track_id, "history")
         return np.array([h.t for h in hist]), np.stack([h.position for h in hist])
 
-    def smoothed(self, track_id: int) -> TrackPath:
-        """A confirmed track's path smoothed over all its updates (Rauch-Tung-Striebel).
+    def smoothed(self, track_id: int, lag: float | None = None) -> TrackPath:
+        """A confirmed track's path smoothed over its updates (Rauch-Tung-Striebel).
 
-        The fixed-interval smoother of the track's constant-velocity filter: each state
-        uses every detection the track took, before and after it (offline only: a live
-        stream can only filter). Run backwards over the kept filtered and predicted
-        moments, ``G_k = P_k F_k^T P_{k+1|k}^-1``, ``x^s_k = x_k + G_k (x^s_{k+1} -
-        x_{k+1|k})``, ``P^s_k = P_k + G_k (P^s_{k+1} - P_{k+1|k}) G_k^T``; on the circle
-        the azimuth difference is wrapped, on the sphere the differences are taken in the
-        predicted state's tangent basis (logarithmic map) and added back with the
-        filtered state's (exponential map), as the filter does.
+        ``lag=None``: the fixed-interval smoother of the track's constant-velocity filter:
+        each state uses every detection the track took, before and after it (offline
+        only). Run backwards over the kept filtered and predicted moments, ``G_k = P_k
+        F_k^T P_{k+1|k}^-1``, ``x^s_k = x_k + G_k (x^s_{k+1} - x_{k+1|k})``, ``P^s_k = P_k +
+        G_k (P^s_{k+1} - P_{k+1|k}) G_k^T``; on the circle the azimuth difference is
+        wrapped, on the sphere the differences are taken in the predicted state's tangent
+        basis (logarithmic map) and added back with the filtered state's (exponential
+        map), as the filter does.
+
+        ``lag`` (s, >= 0): the fixed-lag smoother: the state at update ``k`` uses the
+        detections up to ``t_k + lag`` only (the same backward pass, started from the
+        filtered state of the last update at or before ``t_k + lag``): what a live display
+        that shows each state ``lag`` seconds late gives (:meth:`lagged` is its latest
+        state). ``lag=0`` gives the filtered states; a lag longer than the track gives
+        the fixed-interval path. On bench_rescue's 60 s white-noise orbit (exact array,
+        truth at the arrival time) the error is 0.71x the per-frame error with the filter,
+        0.58x with a 0.1 s lag, 0.27x with 0.5 s (see the module docstring).
 
         Needs ``keep_history=True``. The last state is the filter's; states after the
         track's last detection (coasting to its death) are predictions smoothed back.
@@ -980,26 +989,75 @@ class Tracker:
             :class:`TrackPath` at the times of :meth:`history`.
         """
         hist = self._hist(track_id, "smoothed")
-        md = self._mdim()
         n = len(hist)
-        xs, ps, frs = [None] * n, [None] * n, [None] * n
-        xs[-1], ps[-1], frs[-1] = hist[-1].x, hist[-1].p, hist[-1].frame
+        if lag is None:
+            states = self._rts(hist, 0, n - 1)
+        else:
+            lag = self._lag(lag)
+            times = np.array([h.t for h in hist])
+            ends = np.searchsorted(times, times + lag, side="right") - 1
+            states = [self._rts(hist, k, int(ends[k]))[0] for k in range(n)]
+        return self._path(hist, states)
+
+    def lagged(self, track_id: int, lag: float) -> TrackPath:
+        """The fixed-lag smoothed state of a track ``lag`` seconds before the last update.
+
+        The state at the latest kept update ``k`` with ``t_k <= t - lag`` (``t``: the last
+        update's time), smoothed with every detection up to ``t`` (the backward pass of
+        :meth:`smoothed` over the updates since ``t_k`` only, so a live stream pays for
+        the lag's updates, not the whole track). With ``lag=0`` the filtered state.
+        Needs ``keep_history=True``.
+
+        Returns:
+            :class:`TrackPath` of one state (``times[0]`` = ``t_k``), or of none when the
+            track is younger than ``lag``.
+        """
+        hist = self._hist(track_id, "lagged")
+        lag = self._lag(lag)
+        t_now = hist[-1].t
+        k = len(hist) - 1
+        while k >= 0 and hist[k].t > t_now - lag:
+            k -= 1
+        if k < 0:
+            return self._path([], [])
+        return self._path(hist[k : k + 1], self._rts(hist, k, len(hist) - 1)[:1])
+
+    @staticmethod
+    def _lag(lag) -> float:
+        try:
+            v = float(lag)
+        except (TypeError, ValueError):
+            v = float("nan")
+        if not (v >= 0 and not math.isnan(v)):
+            raise ValueError(
+                f"lag must be a delay in seconds >= 0 (0: the filter), or None, got {lag!r}"
+            )
+        return v
+
+    def _rts(self, hist: list, lo: int, hi: int) -> list[tuple]:
+        """``(x, P, frame)`` of updates ``lo..hi`` smoothed backwards from the filtered
+        state of update ``hi`` (Rauch-Tung-Striebel; see :meth:`smoothed`)."""
+        md = self._mdim()
         eye = np.eye(2 * md)
-        for k in range(n - 2, -1, -1):
+        x, p, fr = hist[hi].x, hist[hi].p, hist[hi].frame
+        out = [(x, p, fr)]
+        for k in range(hi - 1, lo - 1, -1):
             h, nxt = hist[k], hist[k + 1]
             dt = nxt.t - h.t
             f = _cv_matrices(dt, md, self.process_noise)[0] if dt > 0 else eye
             g = np.linalg.solve(nxt.p_pred, f @ h.p).T  # P_k F^T P_pred^-1 (symmetric P)
-            delta = self._state_diff(xs[k + 1], frs[k + 1], nxt.x_pred, nxt.frame_pred)
-            xs[k], frs[k] = self._state_add(h.x, h.frame, g @ delta)
-            pk = h.p + g @ (ps[k + 1] - nxt.p_pred) @ g.T
-            ps[k] = 0.5 * (pk + pk.T)
-        pos, vel, pcov = [], [], []
-        for x, p, fr in zip(xs, ps, frs, strict=True):
-            a, b, c = self._moments(x, p, fr)
-            pos.append(a)
-            vel.append(b)
-            pcov.append(c)
+            delta = self._state_diff(x, fr, nxt.x_pred, nxt.frame_pred)
+            x_new, fr = self._state_add(h.x, h.frame, g @ delta)
+            pk = h.p + g @ (p - nxt.p_pred) @ g.T
+            x, p = x_new, 0.5 * (pk + pk.T)
+            out.append((x, p, fr))
+        return out[::-1]
+
+    def _path(self, hist: list, states: list[tuple]) -> TrackPath:
+        d = self.dim or 2
+        if not states:
+            return TrackPath(np.zeros(0), np.zeros((0, d)), np.zeros((0, d)), np.zeros((0, d, d)))
+        pos, vel, pcov = zip(*(self._moments(x, p, fr) for x, p, fr in states), strict=True)
         return TrackPath(
             np.array([h.t for h in hist]), np.stack(pos), np.stack(vel), np.stack(pcov)
         )
