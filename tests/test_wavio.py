@@ -149,3 +149,18 @@ def test_stream_of_a_truncated_file_and_bad_files(tmp_path):
         open_wav(tmp_path)
     with pytest.raises(FileNotFoundError):
         open_wav(tmp_path / "missing.wav")
+
+
+def test_stream_as_array_over_several_conversion_blocks(tmp_path):
+    """np.asarray(WavStream) converts in blocks of 65536 samples: a recording of a few
+    blocks and a ragged end gives read_wav's floats, channels first."""
+    from vinejax.wavio import open_wav
+
+    for dtype in (np.uint8, np.int16):
+        x = _signal(dtype, n=140_001)
+        wavfile.write(tmp_path / "long.wav", FS, x)
+        full, _, _, _ = read_wav(tmp_path / "long.wav")
+        with open_wav(tmp_path / "long.wav") as w:
+            got = np.asarray(w)
+        assert got.dtype == np.float32 and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, wav_to_float(full).T)

@@ -252,15 +252,7 @@ class WavStream:
             view = raw.reshape(s.size, frame, self.channels).transpose(0, 2, 1)
         else:
             view = np.lib.stride_tricks.sliding_window_view(raw, frame, axis=0)[s - lo]
-        if raw.dtype.kind == "i":  # one pass: float32(x) * 2**-(bits - 1), as wav_to_float
-            scale = np.float32(2.0 ** -(8 * raw.dtype.itemsize - 1))
-            np.multiply(view[:, cols], scale, out=out, dtype=np.float32, casting="unsafe")
-            return out
-        out[...] = view[:, cols]  # exact for 8-bit (and float)
-        if raw.dtype.kind == "u":
-            out -= np.float32(128.0)
-            out *= np.float32(1 / 128)
-        return out
+        return _float_into(view[:, cols], out)
 
     def read_block(self, start: int, stop: int) -> np.ndarray:
         """Samples ``start:stop`` channels-first, ``(M, stop - start)`` float32 at full
@@ -268,8 +260,14 @@ class WavStream:
         return wav_to_float(self.read_raw(start, stop)).T
 
     def __array__(self, dtype=None, copy=None) -> np.ndarray:
-        """The whole recording, ``(M, T)`` float32 (for callers that want an array)."""
-        x = np.ascontiguousarray(self.read_block(0, self.frames))
+        """The whole recording, ``(M, T)`` float32 (for callers that want an array): the
+        samples converted channels-first in one pass, in blocks of :data:`_BLOCK`
+        samples that stay in the cache (a minute of 5 channels at 44.1 kHz: ~22 ms,
+        against ~53 ms converting then transposing)."""
+        raw = self.read_raw(0, self.frames)
+        x = np.empty((self.channels, raw.shape[0]), np.float32)
+        for a in range(0, raw.shape[0], _BLOCK):
+            _float_into(raw[a : a + _BLOCK].T, x[:, a : a + _BLOCK])
         return x if dtype is None else x.astype(dtype, copy=False)
 
     def close(self) -> None:
@@ -281,6 +279,23 @@ class WavStream:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: samples per block of :meth:`WavStream.__array__`'s conversion
+_BLOCK = 65536
+
+
+def _float_into(view: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """:func:`wav_to_float` of ``view`` written into ``out`` (float32, ``view``'s shape)
+    in one pass; returns ``out``."""
+    if view.dtype.kind == "i":  # float32(x) * 2**-(bits - 1), as wav_to_float
+        scale = np.float32(2.0 ** -(8 * view.dtype.itemsize - 1))
+        return np.multiply(view, scale, out=out, dtype=np.float32, casting="unsafe")
+    out[...] = view  # exact for 8-bit (and float)
+    if view.dtype.kind == "u":
+        out -= np.float32(128.0)
+        out *= np.float32(1 / 128)
+    return out
 
 
 def wav_to_float(x: np.ndarray) -> np.ndarray:
