@@ -451,9 +451,12 @@ def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _
             axis=-1,
         )
         y = jnp.fft.irfft(y, n=nfft, axis=-1)
-        y = jnp.pad(y, ((0, 0), (0, n_piece * hop - nfft))).reshape(k_blocks, n_piece, hop)
-        return sum(  # overlap-add: piece j of block k on row k + j
-            jnp.pad(y[:, j], ((j, n_piece - 1 - j), (0, 0))) for j in range(n_piece)
+        # overlap-add: piece j of block k (samples j hop .. (j + 1) hop) on row k + j, the
+        # pieces cut from y as they are (padding y to n_piece hop first cost ~10 % more)
+        cuts = [(j * hop, min((j + 1) * hop, nfft)) for j in range(n_piece)]
+        return sum(
+            jnp.pad(y[:, a:b], ((j, n_piece - 1 - j), (0, hop - (b - a))))
+            for j, (a, b) in enumerate(cuts)
         )
 
     example = (
