@@ -401,9 +401,17 @@ def section_two(ctx: Context) -> dict:
             src, kinds=kind, seconds=seconds, snr_db=snr, seed=seed, mics=mics, **ctx.scene_kw()
         )  # fmt: skip
 
-    def recorded(src, kind, snr, seed, mics):  # the site's noise-only recording: its detector
+    def recorded(src, kind, snr, seed, mics):
+        """The site's noise-only recording's detectors: with its known interferers learned
+        (the default for a recording) and without (interferers=0, as before)."""
         noise = _noise_recording(ctx, src, seed, kind, snr, mics, "same")
-        return calibrate_detector(ctx.mics, FS, grid=ctx.grid["far"], engine=eng, noise=noise)
+        cal = {"grid": ctx.grid["far"], "engine": eng, "noise": noise}
+        return (
+            calibrate_detector(ctx.mics, FS, **cal),
+            calibrate_detector(ctx.mics, FS, interferers=0, **cal),
+        )
+
+    learned = []  # per site recording: interferers learned, bearing error to the machine
 
     # the same detectors without the accumulated-window test (the per-frame window tests
     # alone: find_sources before it), and the simulated calibration on a second noise seed
@@ -422,12 +430,16 @@ def section_two(ctx: Context) -> dict:
         site recording's, each without the accumulated test, second seed, diffuse only)."""
         sc = scene(src, kind, snr, seed, mics)
         e = ctx.evidence(sc.signals, "far")
-        e_rec = frame_evidence(
-            sc.signals, ctx.mics, FS, detector=recorded(src, kind, snr, seed, mics), **kw
-        )
+        d_rec, d_rec0 = recorded(src, kind, snr, seed, mics)
+        e_rec = frame_evidence(sc.signals, ctx.mics, FS, detector=d_rec, **kw)
+        # the per-frame detection is the same with or without interferers (never suppressed)
+        e_rec0 = e_rec._replace(detector=d_rec0)
+        machine = sc.noise_positions - sc.mics.mean(axis=0)
+        err = [float(np.min(_angle(np.asarray(p)[None], machine))) for p in d_rec.interferers]
+        learned.append({"kind": kind, "snr_db": snr, "seed": seed, "bearing_error_deg": err})
         e2 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_seed2, **kw)
         e3 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_diffuse, **kw)
-        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3)
+        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3, e_rec0)
         return sc, e, dict(zip(readings, evs, strict=True))
 
     def windows_1s(e):  # (t0, t1) of each 1 s window of whole frames
@@ -507,6 +519,7 @@ def section_two(ctx: Context) -> dict:
     return {
         "rows": out,
         "detector": ctx.detector["far"].to_dict(),
+        "interferers_learned": learned,
         "seconds": time.perf_counter() - t_start,
     }
 
@@ -522,6 +535,7 @@ READINGS = {
     "_rec_pf": "_recording_frames_only",
     "_seed2": "_seed2",
     "_diffuse": "_diffuse_only",
+    "_rec0": "_recording_no_interferers",
 }
 #: their names in the tables
 READING_NAMES = {
@@ -531,6 +545,7 @@ READING_NAMES = {
     "_recording_frames_only": "recording, per-frame tests alone (before)",
     "_seed2": "simulated, 2nd calibration seed",
     "_diffuse_only": "diagnostic: simulated diffuse noise only (no directional source)",
+    "_recording_no_interferers": "recording, no known interferers (interferers=0, before)",
 }
 
 
@@ -563,6 +578,42 @@ def matched_ids(frames, position, truth, gate_deg: float = 20.0) -> list[int]:
     return out
 
 
+#: fixed-lag readings of section_track (s): each state uses the detections up to this late
+TRACK_LAGS_S = (0.1, 0.5)
+
+
+def arrival_directions(sc, t) -> np.ndarray:
+    """``(L, D)`` unit vectors from the microphones' centroid to a moving scene's source at
+    the time its sound left it to reach the centroid at ``t`` (s): ``t - r / c`` (``r``:
+    the orbit's radius, the source's constant distance to the centroid). The scene's
+    ``directions`` are the source at ``t`` itself; the frame's samples were emitted
+    ``r / c`` (5.8 ms at 2 m) earlier, when a source at 1 m/s on a 2 m circle was 0.17
+    deg behind: a lag that no estimator from the array's data can see past (far field:
+    no range), the same for every frame."""
+    from vinejax.constants import SPEED_OF_SOUND
+
+    radius = sc.orbit[0]
+    p = sc.positions_at(np.asarray(t, np.float64) - radius / SPEED_OF_SOUND)[0]
+    v = p - np.mean(sc.mics, axis=0)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def track_ratios(pos, estimates, idx, truth, arrival) -> dict:
+    """Mean errors (deg) of ``pos`` ``(n, D)`` at frames ``idx`` and their ratios to the
+    per-frame ``estimates``' on the same frames, against ``truth`` and ``arrival``."""
+    if not len(idx):
+        return {"error_deg": None, "ratio": None, "arrival_error_deg": None, "arrival_ratio": None}
+    pos = np.asarray(pos)
+    e, ea = _angle(pos, truth[idx]).mean(), _angle(pos, arrival[idx]).mean()
+    f, fa = _angle(estimates[idx], truth[idx]).mean(), _angle(estimates[idx], arrival[idx]).mean()
+    return {
+        "error_deg": float(e),
+        "ratio": float(e / f),
+        "arrival_error_deg": float(ea),
+        "arrival_ratio": float(ea / fa),
+    }
+
+
 def section_track(ctx: Context) -> dict:
     """A source at 1 m/s on a 2 m circle: track error vs per-frame error, switches.
 
@@ -575,6 +626,12 @@ def section_track(ctx: Context) -> dict:
     error alone gives (noise-free TDOAs of the scene's real microphones fitted with the
     nominal ones), a bias that follows the azimuth and that no tracker following a walker
     can average away, against the per-frame error.
+
+    Every error twice: against the scene's truth (the source at the frame centre) and
+    against the direction the frame's sound arrives from (:func:`arrival_directions`, the
+    source ``r / c`` earlier), and for the fixed-lag readings too (``Tracker.smoothed(id,
+    lag=)`` for each lag of :data:`TRACK_LAGS_S`: a live display that shows each state
+    that late).
 
     Each scene twice, one row per microphone error of ``--mic-sigmas`` (default 0 and
     1.5 cm): the exact array (microphone error 0, the issue's condition, which names no
@@ -621,6 +678,8 @@ def section_track(ctx: Context) -> dict:
         ev = ctx.evidence(sc.signals, "far")
         truth = sc.directions[0]  # (L, 2) at frame centres
         centre_t = ev.times + ev.frame_s / 2
+        arrival = arrival_directions(sc, centre_t)
+        filt_pos = []
         tracker = Tracker("far", dim=2, keep_history=True)
         track_err, frame_err, assoc_ids, near_ids, matched = [], [], [], [], []
         prim_err, prim_frame_err, prim_ids, prim_all = [], [], [], []
@@ -652,6 +711,7 @@ def section_track(ctx: Context) -> dict:
             prev = tracks[j].id
             assoc_ids.append(prev)
             matched.append((i, prev))
+            filt_pos.append(tracks[j].position)
             track_err.append(float(errs[j]))
             frame_err.append(float(_angle(ev.estimates[i], truth[i])))
         tracker_cpu_s = time.process_time() - cpu
@@ -672,6 +732,30 @@ def section_track(ctx: Context) -> dict:
             return paths[k].positions[np.searchsorted(paths[k].times, t[i])]
 
         sw_smooth, _ = switches(matched_ids(alive, smoothed_at, truth))
+        # the same readings against the direction the sound arrives from, and fixed lags
+        m_idx = np.array([i for i, _ in matched], np.int64)
+
+        ids_all = {k for _, ids in alive for k in ids}
+        readings = {
+            "filter": track_ratios(filt_pos, ev.estimates, m_idx, truth, arrival),
+            "smoothed": track_ratios(
+                [smoothed_at(tid, i) for i, tid in matched], ev.estimates, m_idx, truth, arrival
+            ),
+        }
+        for lag in TRACK_LAGS_S:
+            lp = {tid: tracker.smoothed(tid, lag=lag) for tid in ids_all}
+
+            def lag_at(k, i, paths=lp, t=centre_t):
+                return paths[k].positions[np.searchsorted(paths[k].times, t[i])]
+
+            pos = [lag_at(tid, i) for i, tid in matched]
+            readings[f"lag_{lag:g}s"] = track_ratios(pos, ev.estimates, m_idx, truth, arrival)
+            readings[f"lag_{lag:g}s"]["switches_paths"] = switches(
+                matched_ids(alive, lag_at, truth)
+            )[0]
+        arrival_frame = (
+            float(np.mean(_angle(ev.estimates[m_idx], arrival[m_idx]))) if m_idx.size else None
+        )
         use = ev.detected & ev.valid
         all_frame = _angle(ev.estimates[use], truth[use])
         bias = np.abs(mic_bias_deg(true_mics, np.arctan2(truth[use, 1], truth[use, 0])))
@@ -718,6 +802,8 @@ def section_track(ctx: Context) -> dict:
             "verdict_error_smoothed": _verdict(s_ratio is not None and s_ratio <= 0.7),
             "verdict_switches": _verdict(sw <= allowed),
             "verdict_switches_smoothed": _verdict(sw_smooth <= allowed),
+            "readings": readings,
+            "arrival_per_frame_error_same_frames_deg": arrival_frame,
         }
         out.append(row)
         print(
@@ -727,7 +813,12 @@ def section_track(ctx: Context) -> dict:
             f" {sw_smooth} on the smoothed paths),"
             f" {len(track_err)}/{n_det} frames on a track; mic-error bias"
             f" {row['mic_error_bias_deg']:.2f} deg; primary track {p_te} deg vs {p_fe} deg"
-            f" (x{p_ratio}), {p_switches} switches",
+            f" (x{p_ratio}), {p_switches} switches; against the arrival direction: "
+            + ", ".join(
+                f"{k} x{v['arrival_ratio']:.3f}"
+                for k, v in readings.items()
+                if v["arrival_ratio"] is not None
+            ),
             flush=True,
         )
     return {"rows": out, "seconds": time.perf_counter() - t_start}
@@ -957,7 +1048,11 @@ def _markdown(res: dict) -> str:
             " accumulated-window test does (the peak of the window's mean map against the"
             " 99.5 % quantile of random noise windows as long, as many random directions"
             " suppressed; detect.accumulated_score); 'before': the per-frame tests alone at"
-            " 1 %.",
+            " 1 %. 'recording': the site's KNOWN INTERFERERS learned from its recording"
+            " (calibrate_detector's default interferers for a recording,"
+            " detect.learn_interferers): suppressed in every window before the search and in"
+            " the noise of the further-source and accumulated thresholds; 'no known"
+            " interferers': the same recording with interferers=0.",
             "",
             "| sources | SNR | windows | calibration | both within 5 deg | sources found"
             " 0/1/2/3/4 | verdict | one source: found within 5 deg | one source: spurious"
@@ -987,6 +1082,17 @@ def _markdown(res: dict) -> str:
             + ".",
             "",
         ]
+        lr = two.get("interferers_learned") or []
+        if lr:
+            n_int = np.bincount([len(r["bearing_error_deg"]) for r in lr], minlength=3).tolist()
+            errs = [e for r in lr for e in r["bearing_error_deg"]]
+            lines += [
+                f"Known interferers learned from the {len(lr)} site recordings (one machine"
+                f" each): 0/1/2 learned in {'/'.join(map(str, n_int))}; bearing error to the"
+                f" nearest machine median {np.median(errs) if errs else math.nan:.1f} deg,"
+                f" max {max(errs, default=math.nan):.1f} deg.",
+                "",
+            ]
     tr = res.get("track")
     if tr:
         lines += [
@@ -1042,6 +1148,47 @@ def _markdown(res: dict) -> str:
                 f" {_fmt(r['primary_ratio'], '')} / {r['primary_switches']} |"
             )
         lines.append("")
+        rows_r = [r for r in tr["rows"] if r.get("readings")]
+        lag_keys = [k for k in (rows_r[0]["readings"] if rows_r else {}) if k.startswith("lag_")]
+        if rows_r:
+            lines += [
+                "Against the direction the sound arrives from: each frame's samples left the"
+                " source r / c = 5.8 ms before they reach the array (the scene's truth is the"
+                " source at the frame centre itself, 0.17 deg ahead at 1 m/s on the 2 m"
+                " circle: a lag no estimator from the array's data can see past, in both the"
+                " per-frame and the track errors). Same frames, same association. Fixed lag"
+                " L: `Tracker.smoothed(id, lag=L)`, each state smoothed with the detections up"
+                " to L s after it (a live display L s late; `Tracker.lagged`). In brackets the"
+                " ratio against the scene's truth (the table above).",
+                "",
+                "| source | microphones | per-frame error | filter (ratio) | "
+                + " | ".join(f"fixed lag {k[4:]} (ratio)" for k in lag_keys)
+                + " | smoothed (ratio) | switches, fixed-lag paths | verdicts filter / "
+                + " / ".join(k[4:] for k in lag_keys)
+                + " / smoothed |",
+                "|---|---|---|---|" + "---|" * len(lag_keys) + "---|---|---|",
+            ]
+            for r in rows_r:
+                ms = r.get("mic_sigma_m")
+                mic = "-" if ms is None else ("exact" if ms == 0 else f"{100 * ms:g} cm error")
+                rd = r["readings"]
+                keys = ["filter", *lag_keys, "smoothed"]
+                cells = [
+                    f"{_fmt(rd[k]['arrival_error_deg'])} ({_fmt(rd[k]['arrival_ratio'], '')};"
+                    f" {_fmt(rd[k]['ratio'], '')})"
+                    for k in keys
+                ]
+                verdicts = [
+                    _verdict(rd[k]["arrival_ratio"] is not None and rd[k]["arrival_ratio"] <= 0.7)
+                    for k in keys
+                ]
+                lines.append(
+                    f"| {r['kind']} | {mic} | {_fmt(r['arrival_per_frame_error_same_frames_deg'])}"
+                    f" | {' | '.join(cells)} |"
+                    f" {' / '.join(str(rd[k]['switches_paths']) for k in lag_keys)} |"
+                    f" {' / '.join(verdicts)} |"
+                )
+            lines.append("")
     for c in (res.get("cost") or {}).values():
         b = c["best_s"]
         lines += [

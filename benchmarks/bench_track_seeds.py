@@ -82,8 +82,10 @@ def _switches(ids) -> int:
     return sum(1 for a, b in zip(ids, ids[1:], strict=False) if a != b)
 
 
-def follow(ev, truth, **kw) -> dict:
-    """One tracker setting over a scene's evidence: switches and error ratios."""
+def follow(ev, truth, arrival=None, lags=(), **kw) -> dict:
+    """One tracker setting over a scene's evidence: switches and error ratios (and, with
+    ``arrival`` (L, 2), the ratios against the direction the sound arrives from; with
+    ``lags``, the same for the fixed-lag paths ``Tracker.smoothed(id, lag=)``)."""
     from vinejax.rescue import Tracker
 
     t_mid = ev.times + ev.frame_s / 2
@@ -104,7 +106,28 @@ def follow(ev, truth, **kw) -> dict:
     ids = br.matched_ids(frames, lambda k, i: filt[k, i], truth)
     on = [(i, k) for (i, _), k in zip(frames, ids, strict=True) if k > 0]
     fe = np.mean([_angle(ev.estimates[i], truth[i]) for i, _ in on])
-    return {
+    extra = {}
+    if arrival is not None:
+        idx = np.array([i for i, _ in on], np.int64)
+        extra["filter_arrival_ratio"] = br.track_ratios(
+            [filt[k, i] for i, k in on], ev.estimates, idx, truth, arrival
+        )["arrival_ratio"]
+        extra["smoothed_arrival_ratio"] = br.track_ratios(
+            [smooth(k, i) for i, k in on], ev.estimates, idx, truth, arrival
+        )["arrival_ratio"]
+        for lag in lags:
+            lp = {k: tracker.smoothed(k, lag=lag) for k in paths}
+
+            def lagged(k, i, lp=lp):
+                return lp[k].positions[np.searchsorted(lp[k].times, t_mid[i])]
+
+            r = br.track_ratios([lagged(k, i) for i, k in on], ev.estimates, idx, truth, arrival)
+            extra[f"lag_{lag:g}s"] = {
+                "ratio": r["ratio"],
+                "arrival_ratio": r["arrival_ratio"],
+                "switches_paths": _switches(br.matched_ids(frames, lagged, truth)),
+            }
+    return extra | {
         "switches": _switches(ids),
         "switches_smoothed_paths": _switches(br.matched_ids(frames, smooth, truth)),
         "frames_on_source": len(on),
@@ -153,7 +176,12 @@ def main(argv: list[str] | None = None) -> int:
         truth = sc.directions[0]
         row = {"seed": seed, "azimuth0_deg": az0, "mic_sigma_m": sigma, "held_out": held_out}
         row.update(white_equivalent_deg(ev, truth))
-        row["settings"] = {name: follow(ev, truth, **kw) for name, kw in SETTINGS.items()}
+        arrival = br.arrival_directions(sc, ev.times + ev.frame_s / 2)
+        row["settings"] = {
+            name: follow(ev, truth, **kw) if name != "defaults" else
+            follow(ev, truth, arrival, br.TRACK_LAGS_S, **kw)
+            for name, kw in SETTINGS.items()
+        }  # fmt: skip
         row["seconds"] = time.perf_counter() - t
         rows.append(row)
         print(
@@ -236,6 +264,41 @@ def markdown(res: dict) -> str:
         + ".",
         "",
     ]
+    dflt = [r["settings"].get("defaults", {}) for r in res["rows"]]
+    lags = [k for k in (dflt[0] if dflt else {}) if k.startswith("lag_")]
+    if lags and all("filter_arrival_ratio" in d for d in dflt):
+        lines += [
+            "The defaults against the direction the sound arrives from (the source r / c ="
+            " 5.8 ms earlier: bench_rescue.arrival_directions), with the fixed-lag paths"
+            " (`Tracker.smoothed(id, lag=L)`: a live display L s late): error ratios, in"
+            " brackets against the scene's truth, and the switches of the fixed-lag paths.",
+            "",
+            "| seed | microphones | filter | "
+            + " | ".join(f"lag {k[4:]}" for k in lags)
+            + " | smoother | switches: filter / "
+            + " / ".join(f"lag {k[4:]}" for k in lags)
+            + " / smoothed |",
+            "|---|---|---|" + "---|" * len(lags) + "---|---|",
+        ]
+        for r, d in zip(res["rows"], dflt, strict=True):
+            mic = "exact" if r["mic_sigma_m"] == 0 else f"{100 * r['mic_sigma_m']:g} cm error"
+            lines.append(
+                f"| {r['seed']} | {mic} | {d['filter_arrival_ratio']:.2f}x"
+                f" ({d['filter_ratio']:.2f}x) | "
+                + " | ".join(f"{d[k]['arrival_ratio']:.2f}x ({d[k]['ratio']:.2f}x)" for k in lags)
+                + f" | {d['smoothed_arrival_ratio']:.2f}x ({d['smoothed_ratio']:.2f}x) |"
+                f" {d['switches']} / "
+                + " / ".join(str(d[k]["switches_paths"]) for k in lags)
+                + f" / {d['switches_smoothed_paths']} |"
+            )
+        ok = {k: sum(d[k]["switches_paths"] <= 1 for d in dflt) for k in lags}
+        lines += [
+            "",
+            "Fixed-lag paths with <= 1 switch: "
+            + ", ".join(f"lag {k[4:]} {ok[k]}/{len(dflt)}" for k in lags)
+            + ".",
+            "",
+        ]
     return "\n".join(lines)
 
 
