@@ -545,6 +545,32 @@ def test_fixed_lag_smoother_matches_numpy_and_spans_filter_to_rts():
         Tracker("far").lagged(1, 0.1)
 
 
+def test_bounded_history_gives_the_same_live_lagged_reading():
+    """history_s keeps a live stream's memory bounded and lagged() unchanged: at every update
+    the lagged state equals the one of a tracker that keeps everything (circle, 200 steps)."""
+    rng = np.random.default_rng(14)
+    times = np.arange(200) * 0.05
+    az = 3.0 + 0.5 * times + rng.normal(0, 0.01, times.shape)  # crosses +180 degrees
+    full = Tracker("far", keep_history=True)
+    bounded = Tracker("far", keep_history=True, history_s=0.5)
+    for k, t in enumerate(times):
+        z = np.array([[np.cos(az[k]), np.sin(az[k])]])
+        full.update(t, z)
+        bounded.update(t, z)
+        if k >= 10:
+            a, b = full.lagged(1, 0.2), bounded.lagged(1, 0.2)
+            np.testing.assert_array_equal(a.times, b.times)
+            np.testing.assert_allclose(b.positions, a.positions, atol=1e-12)
+            np.testing.assert_allclose(b.position_covariances, a.position_covariances, atol=1e-15)
+    kept = bounded.history(1)[0]
+    assert kept[0] >= times[-1] - 0.5 - 1e-9 and kept.size <= 11
+    assert full.history(1)[0].size == 200
+    with pytest.raises(ValueError, match="history_s needs keep_history"):
+        Tracker("far", history_s=1.0)
+    with pytest.raises(ValueError, match="history_s must be"):
+        Tracker("far", keep_history=True, history_s=-1.0)
+
+
 def _talker(times, az0, rate, talk, rng, sd=0.035):
     """Unit-vector detections of a source at azimuth az0 + rate t (rad, rad/s; noise sd
     rad, 2 degrees), present where ``talk``."""

@@ -465,8 +465,13 @@ class Tracker:
             default
             0.95 (:data:`DEFAULT_MERGE_GATE`); ``False``: never merge.
         keep_history: record every track's position at every update (from its first
-            detection), for :meth:`history` (e.g. to aim a beamformer along a track);
-            off by default so that a long live stream does not grow memory.
+            detection), for :meth:`history` (e.g. to aim a beamformer along a track),
+            :meth:`smoothed` and :meth:`lagged`; off by default so that a long live stream
+            does not grow memory.
+        history_s: with ``keep_history``, keep only each track's updates of the last
+            ``history_s`` seconds (s; default None: all): enough for a live
+            :meth:`lagged` reading of a lag up to ``history_s`` at a bounded memory;
+            :meth:`history` and :meth:`smoothed` then cover those seconds only.
     """
 
     def __init__(
@@ -488,6 +493,7 @@ class Tracker:
         primary_s: float = 1.0,
         gate_sigma: float | None = None,
         merge_gate: float | None = None,
+        history_s: float | None = None,
     ) -> None:
         if field not in ("near", "far"):
             raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -563,6 +569,9 @@ class Tracker:
         self._gate_d2: float | None = None
         self._fq: dict = {}  # (dt, axes) -> (F, Q): a stream has one dt
         self.keep_history = bool(keep_history)
+        self.history_s = None if history_s is None else _positive("history_s", history_s, "s")
+        if self.history_s is not None and not self.keep_history:
+            raise ValueError("history_s needs keep_history=True (it bounds the kept history)")
         self._dead_history: dict[int, list] = {}
 
     # -- geometry of the state space ------------------------------------------------
@@ -932,6 +941,9 @@ class Tracker:
                 pred = st.pred if st.pred is not None else (st.x.copy(), st.p.copy(), frame)
                 st.hist.append(_Step(t, self._position(st), st.x.copy(), st.p.copy(), frame, *pred))
                 st.pred = None
+                if self.history_s is not None and st.hist[0].t < t - self.history_s:
+                    k = next(i for i, h in enumerate(st.hist) if h.t >= t - self.history_s)
+                    del st.hist[:k]
         return sorted(self.tracks(), key=lambda tr: tr.id)
 
     def primary(self) -> Track | None:
