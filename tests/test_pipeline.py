@@ -23,8 +23,13 @@ def test_frame_signal_shapes_and_hop():
     f = pipeline.frame_signal(x, 256, 128)
     assert f.shape == (1 + (1000 - 256) // 128, 2, 256)
     np.testing.assert_array_equal(f[1, 0], x[0, 128:384])
+    v = pipeline.frame_view(x, 256, 128)  # the same frames, a view of x
+    assert np.shares_memory(v, x) and not np.shares_memory(f, x)
+    np.testing.assert_array_equal(v, f)
     with pytest.raises(ValueError, match="fewer than one frame"):
         pipeline.frame_signal(x[:, :100], 256, 256)
+    with pytest.raises(ValueError, match="fewer than one frame"):
+        pipeline.frame_view(x[:, :100], 256, 256)
     with pytest.raises(ValueError, match="hop must be"):
         pipeline.frame_signal(x, 256, 0)
 

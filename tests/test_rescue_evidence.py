@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vinejax import geometry, grids, simulate
+from vinejax import geometry, grids, pipeline, simulate
 from vinejax.rescue import evidence as E
 from vinejax.rescue.detect import DEFAULT_NOISE_SOURCES
 from vinejax.rescue.engine import make_engine
@@ -218,6 +218,15 @@ def test_frame_evidence_frames_a_recording_and_counts_gaps(engine, scenes):
     assert gap.valid.tolist() == [True, False, True, True, True, True]
     assert gap.status[1] == 3
     np.testing.assert_allclose(gap.times[2:], np.arange(2, 6) * N / FS + 5 / FS)
+    # the frames are cut as a view, a batch copied at a time: the numbers of the copied
+    # frames, on any number of threads (workers reaches the pass)
+    kw = dict(grid=GRID, engine=engine, batch=4)
+    ref = E.evidence_from_frames(pipeline.frame_signal(signals, N, N), MICS, FS, **kw)
+    one = E.frame_evidence(signals, MICS, FS, frame=N, workers=1, **kw)
+    for name in ("estimates", "scores", "gccs"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(ref, name), err_msg=name)
+    with pytest.raises(ValueError, match="workers must be a positive number of threads"):
+        E.frame_evidence(signals, MICS, FS, frame=N, workers=0, **kw)
 
 
 def test_batches_on_threads_give_the_same_evidence(engine, scenes):

@@ -38,6 +38,7 @@ __all__ = [
     "RecordingWarning",
     "LocalizationResult",
     "frame_signal",
+    "frame_view",
     "frame_times",
     "check_band",
     "resolve_band",
@@ -108,10 +109,16 @@ def _frame_view(x: np.ndarray, frame: int, hop: int) -> np.ndarray:
 
 def frame_signal(signals, frame: int = 2048, hop: int = 2048) -> np.ndarray:
     """Cut ``(M, T)`` into ``(L, M, frame)`` frames every ``hop`` samples (no padding)."""
+    return np.ascontiguousarray(frame_view(signals, frame, hop))
+
+
+def frame_view(signals, frame: int = 2048, hop: int = 2048) -> np.ndarray:
+    """:func:`frame_signal`'s frames ``(L, M, frame)`` as a strided view of ``signals``
+    (no copy: a caller that takes the frames a batch at a time copies only the batch)."""
     x = np.asarray(signals)
     if x.ndim != 2:
         raise ValueError(f"signals must have shape (M, T) (channel, sample), got {x.shape}")
-    return np.ascontiguousarray(_frame_view(x, frame, hop).transpose(1, 0, 2))
+    return _frame_view(x, frame, hop).transpose(1, 0, 2)
 
 
 def _check_gaps(gaps, n_samples: int | None = None) -> np.ndarray:

@@ -204,7 +204,7 @@ def evidence_from_frames(
         raise ValueError(f"workers must be a positive number of threads, got {workers!r}")
 
     def one(i: int) -> dict[str, np.ndarray]:
-        chunk = np.asarray(x[i : i + batch], np.float32)
+        chunk = np.ascontiguousarray(x[i : i + batch], np.float32)  # x may be a view
         pad = batch - chunk.shape[0]
         if pad:  # one compiled shape: pad with silent frames, dropped below
             chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), np.float32)])
@@ -280,13 +280,14 @@ def frame_evidence(
     Returns:
       :class:`FrameEvidence`.
     """
-    from vinejax.pipeline import frame_signal, frame_times
+    from vinejax.pipeline import frame_times, frame_view
 
     hop = frame if hop is None else hop
     x = np.asarray(signals)
     if x.ndim != 2:
         raise ValueError(f"signals must have shape (M, T) (channel, sample), got {x.shape}")
-    frames = frame_signal(x, frame, hop)  # validates frame, hop and the length
+    # a view (validates frame, hop and the length): each batch copies its own frames
+    frames = frame_view(x, frame, hop)
     times, gap_samples = frame_times(frames.shape[0], frame, hop, fs, gaps)
     ev = evidence_from_frames(
         frames,
@@ -299,6 +300,7 @@ def frame_evidence(
         engine=engine,
         batch=batch,
         keep_maps=keep_maps,
+        workers=workers,
         **overrides,
     )
     if np.any(gap_samples):
