@@ -204,8 +204,9 @@ def test_bad_input(tmp_path):
         write_listen(tmp_path / "nope" / "out.wav", y, FS)
     with pytest.raises(ValueError, match="is a folder"):
         write_listen(tmp_path, y, FS)
-    with pytest.raises(ValueError, match="finite"):
-        write_listen(tmp_path / "a.wav", np.array([np.nan]), FS)
+    for bad in (np.array([np.nan]), np.array([0.0, -np.inf, 0.5]), np.array([1.0, np.nan])):
+        with pytest.raises(ValueError, match="finite"):
+            write_listen(tmp_path / "a.wav", bad, FS)
     with pytest.raises(ValueError, match="mono"):
         write_listen(tmp_path / "a.wav", np.zeros((2, 10)), FS)
     with pytest.raises(ValueError, match="whole positive"):

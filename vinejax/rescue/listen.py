@@ -494,7 +494,8 @@ def write_listen(path: str | os.PathLike, signal, fs: float, *, normalize: bool 
     y = np.asarray(signal, dtype=np.float64)
     if y.ndim != 1:
         raise ValueError(f"signal must be (T,) mono samples, got shape {y.shape}")
-    if not np.all(np.isfinite(y)):
+    peak = float(np.max(np.abs(y))) if y.size else 0.0  # NaN or inf if any sample is
+    if not math.isfinite(peak):
         raise ValueError("signal must be finite (no NaN/inf samples)")
     try:
         whole = math.isfinite(float(fs)) and float(fs) >= 1 and float(fs).is_integer()
@@ -508,10 +509,13 @@ def write_listen(path: str | os.PathLike, signal, fs: float, *, normalize: bool 
         raise ValueError(f"listen path {p}: folder {p.parent} does not exist")
     if not os.access(p.parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
         raise ValueError(f"listen path {p} cannot be written (permission denied)")
-    peak = float(np.max(np.abs(y))) if y.size else 0.0
     gain = 0.9 / peak if normalize and peak > 0 else 1.0
-    # full scale +-1 <-> +-32768 as vinejax.wavio.wav_to_float reads it (+1 clips to 32767)
-    q = np.clip(np.round(y * gain * 32768.0), -32768, 32767).astype("<i2")
+    # full scale +-1 <-> +-32768 as vinejax.wavio.wav_to_float reads it (+1 clips to 32767);
+    # in place on one copy (a minute at 44.1 kHz: one pass fewer per step)
+    t = y * gain
+    t *= 32768.0
+    np.round(t, out=t)
+    q = np.clip(t, -32768, 32767, out=t).astype("<i2")
     try:
         with wave.open(str(p), "wb") as w:
             w.setnchannels(1)
