@@ -129,9 +129,9 @@ STAGES = {
     ("engine.py", "make_engine"): "  evidence engine (lag table, checks)",
     ("evidence.py", "frame_evidence"): "  evidence pass (replaces localize)",
     ("evidence.py", "integrate"): "  --integrate windows (estimate + bootstrap region)",
-    ("localize_rescue.py", "_window_sources"): "  --sources per window",
-    ("engine.py", "weighted_peaks"): "    of which bootstrap peaks (windows and sources)",
-    ("engine.py", "maps"): "    of which maps of summed / suppressed GCCs",
+    # the windows' sources run on worker threads, which cProfile does not see: the
+    # stage is timed from the main thread, which waits for them
+    ("localize_rescue.py", "_windows"): "  --integrate / --sources windows, all (every core)",
     ("track.py", "update"): "  --track updates",
     ("localize_rescue.py", "_listen"): "  --listen (delay-and-sum + WAV)",
     ("listen.py", "delay_and_sum"): "    of which delay-and-sum",
