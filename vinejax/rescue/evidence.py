@@ -210,15 +210,12 @@ def evidence_from_frames(
             chunk = np.concatenate([chunk, np.zeros((pad, *chunk.shape[1:]), np.float32)])
         return {k: v[: batch - pad] for k, v in engine.run(chunk, with_map=keep_maps).items()}
 
-    starts = list(range(0, n, batch))
-    outs = [one(starts[0])]  # the first batch loads (or compiles) the pass, once
-    if int(workers) > 1 and len(starts) > 2:  # batches on threads (XLA releases the GIL)
-        from concurrent.futures import ThreadPoolExecutor
+    from vinejax.pipeline import thread_map
 
-        with ThreadPoolExecutor(min(int(workers), len(starts) - 1)) as pool:
-            outs += list(pool.map(one, starts[1:]))
-    else:
-        outs += [one(i) for i in starts[1:]]
+    starts = list(range(0, n, batch))
+    # batches on threads (XLA releases the GIL); the first one alone loads (or compiles)
+    # the pass, once
+    outs = thread_map(lambda j: one(starts[j]), len(starts), workers=int(workers))
     cat = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     valid = cat["valid"].astype(bool)
     scores = np.where(valid, cat["score"], -np.inf)
