@@ -1174,8 +1174,10 @@ def _markdown(res: dict) -> str:
                 rd = r["readings"]
                 keys = ["filter", *lag_keys, "smoothed"]
                 cells = [
-                    f"{_fmt(rd[k]['arrival_error_deg'])} ({_fmt(rd[k]['arrival_ratio'], '')};"
-                    f" {_fmt(rd[k]['ratio'], '')})"
+                    f"{_fmt(rd[k]['arrival_error_deg'])} ({rd[k]['arrival_ratio']:.3f};"
+                    f" {rd[k]['ratio']:.3f})"
+                    if rd[k]["ratio"] is not None
+                    else "-"
                     for k in keys
                 ]
                 verdicts = [
