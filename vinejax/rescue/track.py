@@ -45,6 +45,24 @@ never merges.
 
 Offline, :meth:`Tracker.smoothed` runs the Rauch-Tung-Striebel smoother over a track's
 whole history (``keep_history=True``): every state then uses the detections after it too.
+With ``lag=L`` it is the fixed-lag smoother: each state uses the detections up to ``L`` s
+after it, what a live display ``L`` s late shows (:meth:`Tracker.lagged` gives the latest
+such state; ``history_s`` bounds the memory a live stream keeps for it).
+
+Measured (``python benchmarks/bench_rescue.py --sections track --tag rescue_b``: a source
+at 1 m/s on a 2 m circle for 60 s, RT60 0.3, 13 dB, errors against the direction the
+frame's sound arrives from, in brackets against the source at the frame centre, which the
+sound left 5.8 ms later): on white noise with the exact array the filter's error is 0.704x
+(0.747x) the per-frame error, a 0.1 s lag 0.578x (0.649x), 0.5 s 0.269x (0.472x), the
+whole-track smoother 0.225x (0.453x); on speech the filter is 0.06x (exact array) and
+0.14x (1.5 cm microphone error). The filter's white-noise figure is set by its bandwidth
+(process noise over measurement noise), not by the birth transient (without the first 30
+frames: 0.694x) nor by the 8 degree measurement noise being larger than the white frames'
+white-noise equivalent error (0.92 deg: sd 0.44 deg, correlation time 4.3 frames): with
+measurement noise 4 / 2 / 1 deg (process noise kept) the filter is 0.86x / 0.94x /
+0.94x, so per-frame measurement noise from the map's peak would smooth these frames
+less, not more; a lower process noise (0.03: 0.56x) is what the walk-and-stand model of
+:data:`DEFAULT_PROCESS_NOISE` rules out.
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
 
@@ -991,8 +1009,8 @@ class Tracker:
         that shows each state ``lag`` seconds late gives (:meth:`lagged` is its latest
         state). ``lag=0`` gives the filtered states; a lag longer than the track gives
         the fixed-interval path. On bench_rescue's 60 s white-noise orbit (exact array,
-        truth at the arrival time) the error is 0.71x the per-frame error with the filter,
-        0.58x with a 0.1 s lag, 0.27x with 0.5 s (see the module docstring).
+        truth at the arrival time) the error is 0.704x the per-frame error with the
+        filter, 0.578x with a 0.1 s lag, 0.269x with 0.5 s (see the module docstring).
 
         Needs ``keep_history=True``. The last state is the filter's; states after the
         track's last detection (coasting to its death) are predictions smoothed back.
@@ -1018,7 +1036,9 @@ class Tracker:
         update's time), smoothed with every detection up to ``t`` (the backward pass of
         :meth:`smoothed` over the updates since ``t_k`` only, so a live stream pays for
         the lag's updates, not the whole track). With ``lag=0`` the filtered state.
-        Needs ``keep_history=True``.
+        Needs ``keep_history=True`` (live: ``history_s`` a little over ``lag`` bounds the
+        memory, e.g. ``vinejax.stream.StreamingLocalizer(..., tracker=Tracker("far",
+        keep_history=True, history_s=1.0))`` and ``stream.tracker.lagged(id, 0.1)``).
 
         Returns:
             :class:`TrackPath` of one state (``times[0]`` = ``t_k``), or of none when the
