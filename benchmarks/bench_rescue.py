@@ -439,7 +439,7 @@ def section_two(ctx: Context) -> dict:
         learned.append({"kind": kind, "snr_db": snr, "seed": seed, "bearing_error_deg": err})
         e2 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_seed2, **kw)
         e3 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_diffuse, **kw)
-        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3, e_rec0)
+        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3, e_rec0, e_rec)
         return sc, e, dict(zip(readings, evs, strict=True))
 
     def windows_1s(e):  # (t0, t1) of each 1 s window of whole frames
@@ -462,7 +462,9 @@ def section_two(ctx: Context) -> dict:
                 for win in windows_1s(ev):
                     c["wins"] += 1
                     for tag, e in evs.items():
-                        found = find_sources(e, win, k_max=4, seed=seed, bootstrap=0)
+                        found = find_sources(
+                            e, win, k_max=4, seed=seed, bootstrap=0, **READING_FIND.get(tag, {})
+                        )  # fmt: skip
                         hist["two" + tag].append(len(found))
                         c["both" + tag] += _both_within([s.estimate for s in found], truth, 5.0)
                         c["extra"] += max(len(found) - 2, 0) if tag == "" else 0
@@ -479,7 +481,9 @@ def section_two(ctx: Context) -> dict:
                 for win in windows_1s(ev1):
                     c["one_wins"] += 1
                     for tag, e in evs1.items():
-                        f1 = find_sources(e, win, k_max=4, seed=s1, bootstrap=0)
+                        f1 = find_sources(
+                            e, win, k_max=4, seed=s1, bootstrap=0, **READING_FIND.get(tag, {})
+                        )  # fmt: skip
                         hist["one" + tag].append(len(f1))
                         c["spurious" + tag] += len(f1) >= 2
                         c["one_first" + tag] += bool(f1) and _angle(f1[0].estimate, u1) <= 5.0
@@ -536,7 +540,12 @@ READINGS = {
     "_seed2": "_seed2",
     "_diffuse": "_diffuse_only",
     "_rec0": "_recording_no_interferers",
+    "_rec_abs": "_recording_no_relative_stop",
 }
+#: find_sources options of a reading (the rest: its defaults, relative_stop included):
+#: the 'before' recording reading has neither known interferers nor the relative stop
+#: rule, the ablation keeps the interferers and drops the rule
+READING_FIND = {"_rec0": {"relative_stop": None}, "_rec_abs": {"relative_stop": None}}
 #: their names in the tables
 READING_NAMES = {
     "": "simulated",
@@ -545,7 +554,8 @@ READING_NAMES = {
     "_recording_frames_only": "recording, per-frame tests alone (before)",
     "_seed2": "simulated, 2nd calibration seed",
     "_diffuse_only": "diagnostic: simulated diffuse noise only (no directional source)",
-    "_recording_no_interferers": "recording, no known interferers (interferers=0, before)",
+    "_recording_no_interferers": "recording, no known interferers, no relative stop (before)",
+    "_recording_no_relative_stop": "recording, known interferers, no relative stop (ablation)",
 }
 
 
@@ -1052,7 +1062,10 @@ def _markdown(res: dict) -> str:
             " (calibrate_detector's default interferers for a recording,"
             " detect.learn_interferers): suppressed in every window before the search and in"
             " the noise of the further-source and accumulated thresholds; 'no known"
-            " interferers': the same recording with interferers=0.",
+            " interferers': the same recording with interferers=0. find_sources' relative"
+            " stop rule (a further source's accumulated score >= relative_stop = 0.35 of the"
+            " first's, calibrated on held-out scenes: bench_two_heldout.py) applies to every"
+            " reading with an accumulated test except the two named 'no relative stop'.",
             "",
             "| sources | SNR | windows | calibration | both within 5 deg | sources found"
             " 0/1/2/3/4 | verdict | one source: found within 5 deg | one source: spurious"

@@ -328,3 +328,122 @@ def test_accumulated_test_bad_input_is_named(engine):
         D.Detector.from_dict(det.to_dict())
     with pytest.raises(ValueError, match="window length 9 needs 1..4"):
         D.accumulated_nulls(engine, g.repeat(2, 0)[:4], (9,), 0, 10, 1e-3, np.random.default_rng())
+
+
+def _plain_learning(engine, g, gd, count, width, rng, n, rate, draws):
+    """Plain-numpy transcription of learn_interferers' test (the same random draws): the
+    diffuse null's quantiles, the recording's random n-frame windows, per candidate the
+    median of their masked mean maps' peaks (np.interp lookup) and the candidate at the
+    grid argmax of the whole recording's masked mean map."""
+    null = D.accumulated_nulls(engine, gd, (n,), count - 1, draws, width, rng)[0]
+    limits = np.quantile(null, 1.0 - rate, axis=-1, method="higher")
+    idx = np.argpartition(rng.random((draws, g.shape[0])), n - 1, axis=1)[:, :n]
+    g64 = g.astype(np.float64)
+    mask = np.ones(g.shape[1:])
+    cells, stats = [], []
+    for j in range(count):
+        cell = int(np.argmax(_plain_map(engine, g64.mean(0) * mask)))
+        peaks = [_plain_map(engine, g64[i].mean(0) * mask).max() for i in idx]
+        stat = float(np.median(peaks)) / engine.num_pairs
+        if not stat > limits[j]:
+            break
+        cells.append(cell)
+        stats.append(stat)
+        mask = mask * engine.suppression_mask(engine.grid[cell][None], width)
+    return cells, stats
+
+
+def test_learn_interferers_matches_a_plain_numpy_transcription(engine):
+    """The learning statistic (median accumulated peak of random recording windows, the
+    found interferers suppressed) and its diffuse null, transcribed with np.interp maps:
+    the same scores, the learned points in the cells of the plain map's argmax."""
+    width = 1.0 / engine.fmax
+    rec = D.noise_frames(MICS, FS, 256, N, seed=21, **MACHINE)[:40]
+    dif = D.noise_frames(MICS, FS, 256, N, seed=22, noise_sources=None)[:40]
+    g = D.score_levels(engine, rec, gcc=True)[2]
+    gd = D.score_levels(engine, dif, gcc=True)[2]
+    kw = {"frames": 8, "rate": 0.05, "draws": 20}
+    pts, scores = D.learn_interferers(engine, g, gd, 3, width, np.random.default_rng(6), **kw)
+    cells, stats = _plain_learning(engine, g, gd, 3, width, np.random.default_rng(6), 8, 0.05, 20)
+    assert len(cells) >= 1 and pts.shape == (len(cells), 2)
+    np.testing.assert_allclose(scores, stats, rtol=1e-4)
+    for p, cell in zip(pts, cells, strict=True):  # refined within the argmax's cell
+        assert np.linalg.norm(p - engine.grid[cell]) <= 1.5 * engine.resolution
+    none = D.learn_interferers(engine, g, gd, 0, width, np.random.default_rng(6), **kw)
+    assert none[0].shape == (0, 2) and none[1].shape == (0,)
+
+
+def _bearing(p) -> float:
+    return float(np.degrees(np.arctan2(p[1], p[0])))
+
+
+def test_interferers_are_learned_from_a_planted_machine_and_not_from_diffuse_noise(engine):
+    """A noise-only recording with two machines (known positions) teaches both: their
+    bearings within 5 degrees; diffuse + sensor noise alone teaches none; the thresholds
+    fall once the machines are suppressed; the dict round trip keeps them and an old
+    cache entry without them loads as a detector without interferers."""
+    kw = {"grid": GRID, "engine": engine, "next_sources": 1, "window_rate": None}
+    kw.update(window_frames=(16,), window_draws=400)
+    rec = D.noise_frames(MICS, FS, 600, N, seed=31, **MACHINE)
+    sig = rec.transpose(1, 0, 2).reshape(MICS.shape[0], -1)
+    before = D.calibrate_detector(MICS, FS, noise=sig, interferers=0, **kw)
+    det = D.calibrate_detector(MICS, FS, noise=sig, interferers=3, **kw)
+    want = sorted(_bearing(p) for p in MACHINE["noise_sources"])
+    got = sorted(_bearing(p) for p in det.interferers)
+    assert len(got) == 2 and np.allclose(got, want, atol=5.0), (got, want)
+    assert before.interferers == () and "2 known interferer(s)" in det.calibration
+    assert det.threshold == before.threshold  # the per-frame detection never suppresses
+    assert det.accumulated_threshold(16, 0) < 0.7 * before.accumulated_threshold(16, 0)
+    assert det.next_threshold(1) < before.next_threshold(1)
+    assert D.Detector.from_dict(det.to_dict()) == det
+    old = {k: v for k, v in det.to_dict().items() if not k.startswith("interferer")}
+    assert D.Detector.from_dict(old).interferers == ()
+    dif = D.noise_frames(MICS, FS, 600, N, seed=32, noise_sources=None)
+    sig = dif.transpose(1, 0, 2).reshape(MICS.shape[0], -1)
+    assert D.calibrate_detector(MICS, FS, noise=sig, interferers=3, **kw).interferers == ()
+    mask = det.interferer_mask(engine)
+    np.testing.assert_array_equal(mask, engine.suppression_mask(det.interferers, det.suppress_s))
+    assert before.interferer_mask(engine) is None
+
+
+def test_interferer_bad_input_is_named(engine):
+    kw = {"grid": GRID, "engine": engine}
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="interferers must be an integer >= 0 or None"):
+            D.calibrate_detector(MICS, FS, interferers=bad, **kw)
+    with pytest.raises(ValueError, match="needs a noise-only recording"):
+        D.calibrate_detector(MICS, FS, interferers=1, **kw)
+    det = D.Detector(0.5, 0.01, "peak", "t", 100, suppress_s=1e-4, interferers=((1.0, 0.0),))
+    with pytest.raises(ValueError, match="interferers must be rows of one length, one score"):
+        D.Detector.from_dict(det.to_dict())  # no score
+    bad = det._replace(interferer_scores=(0.2,), interferers=((1.0, 0.0, 0.0),))
+    with pytest.raises(ValueError, match="do not fit the engine"):
+        bad.interferer_mask(engine)
+    with pytest.raises(ValueError, match="bad value"):
+        D.Detector.from_dict({**det.to_dict(), "interferers": [["x", 1.0]]})
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--interferers", "2", "--integrate", "1"], "give --noise NOISE.wav too"),
+        (["--interferers", "-1", "--noise", "n.wav"], "--interferers"),
+        (["--interferers", "1.5", "--noise", "n.wav"], "--interferers"),
+    ],
+)
+def test_cli_interferers_bad_input_is_one_line(tmp_path, capsys, extra, needle):
+    """`vinejax localize --interferers N` needs --noise and an integer 0..8: one line."""
+    from scipy.io import wavfile
+
+    from vinejax.cli import main
+
+    (tmp_path / "mics.json").write_text("[[0.3, 0], [0, 0.3], [-0.3, 0], [0, -0.3]]")
+    wavfile.write(tmp_path / "a.wav", 16000, np.zeros((4096, 4), np.int16))
+    argv = ["localize", str(tmp_path / "a.wav"), "--mics", str(tmp_path / "mics.json")]
+    try:
+        rc = main([*argv, *extra])
+    except SystemExit as exc:
+        rc = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and "Traceback" not in "\n".join(err)
+    assert err[-1].startswith("vinejax localize: error:") and needle in err[-1], err

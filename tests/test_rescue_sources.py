@@ -205,3 +205,106 @@ def test_bad_input_is_named(setup):
         S.find_sources(ev, (0.0, 1.0), window_false_alarm=0.005)
     with pytest.raises(ValueError, match="accumulate must be 'valid' or 'detected'"):
         S.find_sources(ev, (0.0, 1.0), accumulate="all")
+    for bad in (0.0, 1.0, -0.2, True, "x"):
+        with pytest.raises(ValueError, match=r"relative_stop must be in \(0, 1\) or None"):
+            S.find_sources(ev, (0.0, 1.0), relative_stop=bad)
+
+
+#: a machine 3 m away at 200 degrees (free field), half the noise power; the talkers
+#: stay 80 degrees or more from it (a victim within the suppression width of a known
+#: interferer is suppressed with it: the documented cost)
+MACHINE_AZ = 200.0
+MACHINE = 3.0 * np.array([[math.cos(math.radians(MACHINE_AZ)), math.sin(math.radians(MACHINE_AZ))]])
+
+
+@pytest.fixture(scope="module")
+def machine_setup(setup):
+    """The site's noise-only recording (24 s) teaches the machine; windows of two talkers
+    60 degrees apart (first at -60..60 degrees) and of one talker, over diffuse noise
+    plus the machine."""
+    eng = setup[0]
+    kw = {"noise_sources": MACHINE, "noise_source_fraction": 0.5}
+    rec = D.noise_frames(MICS, FS, 750, N, seed=41, **kw)
+    det = D.calibrate_detector(
+        MICS, FS, grid=GRID, engine=eng, noise=rec.transpose(1, 0, 2).reshape(5, -1),
+        next_sources=2, window_frames=(8, F), window_draws=1000, interferers=2,
+    )  # fmt: skip
+    rng = np.random.default_rng(42)
+    az1 = rng.uniform(-math.pi / 3, math.pi / 3, W)
+    az2 = az1 + math.radians(60.0)
+    keys = jax.random.split(jax.random.PRNGKey(43), W)
+
+    def one(key, a1, a2, gain2):
+        u1 = jnp.stack([jnp.cos(a1), jnp.sin(a1)])
+        u2 = jnp.stack([jnp.cos(a2), jnp.sin(a2)])
+        x1 = simulate.simulate_frames(
+            key, MICS, u1, FS, F, N, snr_db=0.0, field="far", noise="diffuse",
+            sensor_noise_db=16.0, **kw,
+        )  # fmt: skip
+        x2 = simulate.simulate_frames(
+            jax.random.fold_in(key, 7), MICS, u2, FS, F, N, snr_db=80.0,
+            field="far", noise="white",
+        )  # fmt: skip
+        return x1 + gain2 * x2
+
+    sim = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
+    two = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 1.0))
+    one_src = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 0.0))
+    return eng, det, az1, az2, two, one_src
+
+
+def test_a_known_interferer_is_never_reported_and_both_talkers_are_found(machine_setup):
+    """Two free-field talkers + a machine learned from the site's noise recording: both
+    talkers within 5 degrees in >= 11 of 12 windows, the machine never reported; one
+    talker alone: a spurious second in at most 1 of 12 windows (stated 1 %: P(>= 2) is
+    0.6 %). Without the learned machine (same recording, interferers=0) it is reported."""
+    eng, det, az1, az2, two, one_src = machine_setup
+    assert len(det.interferers) >= 1
+    assert abs(_az_err(det.interferers[0], math.radians(MACHINE_AZ))) <= 5.0
+    both, machine = 0, 0
+    ev = _evidence(machine_setup, two)
+    for k, (a1, a2) in enumerate(zip(az1, az2, strict=True)):
+        found = S.find_sources(ev, (k * F * N / FS, (k + 1) * F * N / FS), k_max=4, bootstrap=0)
+        e1 = min((_az_err(s.estimate, a1) for s in found), default=180.0)
+        e2 = min((_az_err(s.estimate, a2) for s in found), default=180.0)
+        both += e1 <= 5.0 and e2 <= 5.0
+        machine += any(_az_err(s.estimate, math.radians(MACHINE_AZ)) <= 10.0 for s in found)
+    assert both >= W - 1 and machine == 0, (both, machine)
+    ev1 = _evidence(machine_setup, one_src)
+    counts = [
+        len(S.find_sources(ev1, (k * F * N / FS, (k + 1) * F * N / FS), k_max=3, bootstrap=0))
+        for k in range(W)
+    ]
+    assert sum(c >= 2 for c in counts) <= 1 and sum(c >= 1 for c in counts) >= W - 1, counts
+    # the same detector without its interferers (thresholds as calibrated with them
+    # suppressed): the machine comes back as a source
+    plain = ev1._replace(detector=det._replace(interferers=(), interferer_scores=()))
+    hits = sum(
+        any(
+            _az_err(s.estimate, math.radians(MACHINE_AZ)) <= 10.0
+            for s in S.find_sources(plain, (k * F * N / FS, (k + 1) * F * N / FS), bootstrap=0)
+        )
+        for k in range(W)
+    )
+    assert hits >= W - 1, hits
+
+
+def test_relative_stop_keeps_further_sources_near_the_first_ones_score(machine_setup):
+    """relative_stop: every further source reported has an accumulated score of at least
+    relative_stop times the first's; a rule stricter than the second talker's ratio stops
+    at one; with the rule off the search is the absolute tests' alone (no fewer)."""
+    ev = _evidence(machine_setup, machine_setup[4])
+    for k in range(4):
+        win = (k * F * N / FS, (k + 1) * F * N / FS)
+        off = S.find_sources(ev, win, k_max=4, bootstrap=0, relative_stop=None)
+        on = S.find_sources(ev, win, k_max=4, bootstrap=0, relative_stop=0.3)
+        assert len(on) <= len(off) and len(off) >= 2
+        first = on[0].accumulated_score
+        assert all(s.accumulated_score >= 0.3 * first for s in on[1:])
+        for a, b in zip(on, off, strict=False):  # the same search up to where it stops
+            np.testing.assert_array_equal(a.estimate, b.estimate)
+        ratio = off[1].accumulated_score / off[0].accumulated_score
+        strict = S.find_sources(
+            ev, win, k_max=4, bootstrap=0, relative_stop=min(ratio * 1.01, 0.999)
+        )
+        assert len(strict) == 1

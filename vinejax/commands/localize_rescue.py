@@ -43,6 +43,7 @@ FLAGS = {
     "figure": "--figure",
     "false_alarm": "--false-alarm",
     "noise": "--noise",
+    "interferers": "--interferers",
     "level": "--level",
 }
 
@@ -89,6 +90,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " of simulated noise: a recording calibrates the site it was made at only. It needs"
         " enough frames for the false-alarm rate (e.g. 30 s for 1 %%); not cached"
         " (default: simulated noise)",
+    )
+    g.add_argument(
+        "--interferers",
+        type=int_range(0, MAX_SOURCES),
+        default=None,
+        metavar="N",
+        help="with --noise: learn at most N known interferers from the recording (the"
+        " site's machinery: persistent directional peaks above the diffuse noise), never"
+        " reported as sources and suppressed before every search; a victim within ~10"
+        " degrees of a machine's direction is suppressed with it; 0: none (default: the"
+        " library's rescue.detect.DEFAULT_INTERFERERS)",
     )
     g.add_argument(
         "--integrate",
@@ -191,6 +203,11 @@ def check_early(args: argparse.Namespace, inputs: list[str]) -> None:
             f"{', '.join(given)} accumulate SRP maps over a grid held in memory: they need"
             " --search exhaustive (the default); drop --search coarse-to-fine or use a grid"
             " of at most 1,000,000 points"
+        )
+    if args.interferers is not None and args.noise is None:
+        raise CommandError(
+            f"--interferers {args.interferers} learns the site's machinery from a noise-only"
+            " recording: give --noise NOISE.wav too, or drop --interferers"
         )
     if args.noise is not None and not os.path.isfile(args.noise):
         raise CommandError(
@@ -361,8 +378,9 @@ def calibrate(engine, false_alarm: float):
     return det
 
 
-def calibrate_on_recording(engine, false_alarm: float, path: str):
-    """:func:`vinejax.rescue.detect.calibrate_detector` on the noise-only WAV ``path``.
+def calibrate_on_recording(engine, false_alarm: float, path: str, interferers: int | None = None):
+    """:func:`vinejax.rescue.detect.calibrate_detector` on the noise-only WAV ``path``
+    (``interferers``: its known interferers to learn, None: the library's default).
 
     Raises:
       ValueError: an unreadable WAV, another sample rate or channel count than the
@@ -392,7 +410,7 @@ def calibrate_on_recording(engine, false_alarm: float, path: str):
         return calibrate_detector(
             engine.mics, engine.fs, grid=engine.grid, config=engine.config,
             false_alarm=false_alarm, frame=engine.frame, statistic=engine.statistic,
-            engine=engine, noise=wav_to_float(raw).T,
+            engine=engine, noise=wav_to_float(raw).T, interferers=interferers,
         )  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"--noise {path}: {exc}") from None
@@ -673,7 +691,7 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
         )
         detector = None if args.noise is not None else cached_detector(engine, p_fa)
         if args.noise is not None:  # said after it: a bad recording is one error line
-            detector = calibrate_on_recording(engine, p_fa, args.noise)
+            detector = calibrate_on_recording(engine, p_fa, args.noise, args.interferers)
             _say(f"detector calibrated for {p_fa:g} false alarms per frame on {args.noise}")
         elif detector is None:
             _say(

@@ -33,6 +33,19 @@ accumulate like a source: the simulated default's far-field threshold (paper cir
 what a 1 s window of 21 uses) and 0.156 (64), towards the two free-field ducts' own
 coherence (``benchmarks/bench_rescue.py --sections two``).
 
+KNOWN INTERFERERS (a noise-only recording, ``calibrate_detector(interferers=)``): a
+site's machinery is static and always on, so the recording's accumulated map peaks at
+it; :func:`learn_interferers` keeps the peaks whose accumulated score stays above what
+diffuse noise alone accumulates to (at most :data:`DEFAULT_INTERFERERS`). Their TDOAs are
+then suppressed in the calibration noise of the further-source, window and accumulated
+thresholds (which fall to the level the diffuse field leaves: 0.09-0.13 -> 0.05-0.06 at
+16 frames in the benchmark's rooms) and in every window
+:func:`vinejax.rescue.find_sources` searches (the machinery is never reported). The
+cost: a victim within the suppression width of a machine's direction is suppressed too
+(far field, paper circle, ``1 / f_max`` at 3.47 kHz: within ~10 degrees it loses >= 86 %
+of the pairs' lags at its TDOAs, at ~17 degrees half of them). The simulated default has
+no site machinery to learn (its ducts are assumed, not known): it learns none.
+
 Why the rise term (measured, ``benchmarks/bench_rescue.py --sections evidence``): in a
 reverberant room (RT60 0.3 s) PHAT map statistics of a 0 dB voice and of the room's own
 noise overlap (the reverberant voice spreads its coherence), so the score's threshold
@@ -100,6 +113,16 @@ DEFAULT_WINDOW_RATE = 0.2
 DEFAULT_WINDOW_FRAMES = (1, 2, 4, 8, 16, 32, 64)
 #: random noise windows drawn per calibrated length for the accumulated null
 DEFAULT_WINDOW_DRAWS = 2000
+#: most KNOWN INTERFERERS learned from a noise-only recording (calibrate_detector's
+#: interferers; learn_interferers): chosen by measurement, benchmarks/bench_rescue.py
+#: --sections two (see calibrate_detector)
+DEFAULT_INTERFERERS = 2
+#: frames per window of the interferer learning test, its rate per candidate and draws
+INTERFERER_FRAMES = 64
+INTERFERER_RATE = 0.005
+INTERFERER_DRAWS = 400
+#: simulated diffuse-only frames of the learning test's null
+INTERFERER_DIFFUSE_FRAMES = 256
 #: the accumulated-window test's rate per window and source (find_sources gives the
 #: per-frame window tests the rest of its window_false_alarm, 1 %: Bonferroni)
 DEFAULT_ACCUMULATED_RATE = 0.005
@@ -138,6 +161,17 @@ class Detector(NamedTuple):
         ``1 - accumulated_rate`` quantile of :func:`accumulated_score` over random
         windows of that many calibration frames, each with the GCC suppressed around
         ``k`` random directions (:func:`accumulated_nulls`).
+      interferers: ``(K, D)`` KNOWN INTERFERERS (positions, m, or unit vectors) learned
+        from a noise-only recording (:func:`learn_interferers`: the site's machinery,
+        persistent directional peaks above the diffuse field's accumulated level); empty:
+        none (always for simulated noise, whose ducts are the simulation's, not a site's).
+        :func:`vinejax.rescue.find_sources` suppresses their TDOAs (``suppress_s`` wide)
+        in every window before searching, and the further-source, window and accumulated
+        thresholds above were calibrated with them suppressed too (so they fall to the
+        level the diffuse noise leaves). The cost: a victim within the suppression width
+        of an interferer's direction is suppressed with it. ``threshold`` and ``rise_db``
+        (the per-frame detection) never suppress them. interferer_scores: each one's
+        learning statistic (median accumulated score, :func:`learn_interferers`).
     """
 
     threshold: float
@@ -154,6 +188,21 @@ class Detector(NamedTuple):
     accumulated_rate: float | None = None
     accumulated_frames: tuple[int, ...] = ()
     accumulated_thresholds: tuple[tuple[float, ...], ...] = ()
+    interferers: tuple[tuple[float, ...], ...] = ()
+    interferer_scores: tuple[float, ...] = ()
+
+    def interferer_mask(self, engine: EvidenceEngine) -> np.ndarray | None:
+        """``(P, W)`` float32 GCC mask suppressing the :attr:`interferers` (``suppress_s``
+        wide, :meth:`EvidenceEngine.suppression_mask`), None without interferers."""
+        if not self.interferers:
+            return None
+        pts = np.asarray(self.interferers, np.float64)
+        if pts.shape[1] != engine.mics.shape[1] or self.suppress_s is None:
+            raise ValueError(
+                f"detector's interferers {pts.shape} do not fit the engine's {engine.field}"
+                f" field grid (D = {engine.mics.shape[1]}) or lack suppress_s: recalibrate"
+            )
+        return engine.suppression_mask(pts, float(self.suppress_s))
 
     def accumulated_threshold(self, n_frames: int, k: int) -> float | None:
         """Threshold of :func:`accumulated_score` for a window of ``n_frames`` valid frames
@@ -202,6 +251,8 @@ class Detector(NamedTuple):
             ),
             "accumulated_frames": [int(v) for v in self.accumulated_frames],
             "accumulated_thresholds": [[float(v) for v in r] for r in self.accumulated_thresholds],
+            "interferers": [[float(v) for v in r] for r in self.interferers],
+            "interferer_scores": [float(v) for v in self.interferer_scores],
         }
 
     @classmethod
@@ -225,6 +276,8 @@ class Detector(NamedTuple):
                 None if d.get("accumulated_rate") is None else float(d["accumulated_rate"]),
                 tuple(int(v) for v in d.get("accumulated_frames", ())),
                 tuple(tuple(float(v) for v in r) for r in d.get("accumulated_thresholds", ())),
+                tuple(tuple(float(v) for v in r) for r in d.get("interferers", ())),
+                tuple(float(v) for v in d.get("interferer_scores", ())),
             )
         except KeyError as e:
             raise ValueError(f"detector dict lacks {e.args[0]!r}") from None
@@ -243,6 +296,14 @@ class Detector(NamedTuple):
             raise ValueError(
                 "detector dict's accumulated_thresholds must hold one non-empty row per"
                 f" accumulated_frames length: {d!r}"
+            )
+        if len(det.interferer_scores) != len(det.interferers) or (
+            det.interferers
+            and (det.suppress_s is None or len({len(r) for r in det.interferers}) != 1)
+        ):
+            raise ValueError(
+                "detector dict's interferers must be rows of one length, one score each, with"
+                f" suppress_s: {d!r}"
             )
         return det
 
@@ -580,6 +641,65 @@ def accumulated_nulls(
     return out
 
 
+def learn_interferers(
+    engine: EvidenceEngine,
+    gccs,
+    diffuse_gccs,
+    max_count: int,
+    width_s: float,
+    rng,
+    *,
+    frames: int = INTERFERER_FRAMES,
+    rate: float = INTERFERER_RATE,
+    draws: int = INTERFERER_DRAWS,
+    statistic: str = DEFAULT_STATISTIC,
+) -> tuple[np.ndarray, np.ndarray]:
+    """KNOWN INTERFERERS of a noise-only recording: its persistent directional peaks.
+
+    A site's machinery is static and always on, so the accumulated map of a noise-only
+    recording's frames ``gccs (L, P, W)`` peaks at it. Candidate ``j = 0, 1, ...`` is the
+    (sub-grid refined) peak of the whole recording's accumulated map with candidates
+    ``0 .. j - 1`` suppressed (``width_s`` half-width); it is learned when the median of
+    :func:`accumulated_score` over ``draws`` random windows of ``n = min(frames, L)``
+    recording frames (the same suppressions) is above the ``1 - rate`` quantile of the
+    same statistic on DIFFUSE noise alone (``diffuse_gccs (L_d, P, W)``: windows of ``n``
+    of its frames with ``j`` random directions suppressed, :func:`accumulated_nulls`):
+    persistent excess coherence, not the diffuse field's fluctuation. The search stops
+    at the first candidate that fails, or after ``max_count``.
+
+    Returns:
+      ``(points (K, D), scores (K,))``: the interferers (positions, m, or unit vectors)
+      and their medians, ``K <= max_count`` (``(0, D)`` when none).
+    """
+    g = np.asarray(gccs, np.float32)
+    gd = np.asarray(diffuse_gccs, np.float32)
+    dim = engine.mics.shape[1]
+    count = int(max_count)
+    if count < 1:
+        return np.zeros((0, dim)), np.zeros(0)
+    n = min(int(frames), g.shape[0], gd.shape[0])
+    if n < 1:
+        raise ValueError("learn_interferers needs at least one frame of each noise")
+    null = accumulated_nulls(engine, gd, (n,), count - 1, int(draws), width_s, rng, statistic)
+    limits = np.quantile(null[0], 1.0 - float(rate), axis=-1, method="higher")  # (count,)
+    idx = np.argpartition(rng.random((int(draws), g.shape[0])), n - 1, axis=1)[:, :n]
+    means = np.stack([g[i].mean(axis=0) for i in idx])  # (draws, P, W)
+    mean_all = g.mean(axis=0)
+    mask = np.ones(g.shape[1:], np.float32)
+    points, scores = [], []
+    for j in range(count):
+        est = engine.peaks(engine.maps((mean_all * mask)[None]))[0][0]
+        stat = float(
+            np.median(activity_score(engine.maps(means * mask), engine.num_pairs, statistic))
+        )
+        if not stat > limits[j]:
+            break
+        points.append(est)
+        scores.append(stat)
+        mask = mask * engine.suppression_mask(est[None], width_s)
+    return np.asarray(points, np.float64).reshape(-1, dim), np.asarray(scores, np.float64)
+
+
 def union_thresholds(scores, rises, false_alarm: float) -> tuple[float, float, float]:
     """Thresholds ``(t_score, t_rise, q)`` on two statistics of the same noise-only frames
     such that ``score > t_score or rise > t_rise`` holds in at most a ``false_alarm`` share
@@ -665,6 +785,7 @@ def calibrate_detector(
     accumulated_rate: float | None = DEFAULT_ACCUMULATED_RATE,
     window_frames=DEFAULT_WINDOW_FRAMES,
     window_draws: int = DEFAULT_WINDOW_DRAWS,
+    interferers: int | None = None,
 ) -> Detector:
     """Threshold for a per-frame false-alarm rate on noise-only input: a recording of the
     site with nobody calling (``noise``) or, by default, simulated noise.
@@ -712,6 +833,20 @@ def calibrate_detector(
         machinery's (a recording of the site knows the real machinery; the simulated
         free-field ducts are more coherent than a machine heard through a room's
         reverberation, so there the threshold is conservative).
+      interferers: with a noise recording, the most KNOWN INTERFERERS to learn from it
+        (:func:`learn_interferers`; default None: :data:`DEFAULT_INTERFERERS`, chosen by
+        measurement; 0: none, the thresholds as before). The site's machinery is
+        persistent and directional: learned, its TDOAs are suppressed in the noise the
+        further-source, window and accumulated thresholds are calibrated on (so they fall
+        to what the diffuse field leaves, instead of the machinery's own accumulated
+        coherence) and in every window :func:`vinejax.rescue.find_sources` searches (so
+        the machinery is never reported as a source). The cost: a victim within the
+        suppression width (``suppress_s``) of a machine's direction is suppressed too
+        and not found. The diffuse null of the learning test is simulated
+        (:data:`INTERFERER_DIFFUSE_FRAMES` frames of diffuse + sensor noise, as
+        :func:`noise_frames` without directional sources). Simulated calibration noise
+        has no site machinery to learn (its ducts are the simulation's assumption):
+        None means 0 there and a positive value is an error.
 
     Returns:
       :class:`Detector`. Without a rise term its threshold is the ``1 - false_alarm``
@@ -734,6 +869,21 @@ def calibrate_detector(
         raise ValueError(f"statistic {statistic!r} differs from the engine's {engine.statistic!r}")
     if isinstance(next_sources, bool) or int(next_sources) != next_sources or next_sources < 0:
         raise ValueError(f"next_sources must be an integer >= 0, got {next_sources!r}")
+    if interferers is None:
+        n_int = DEFAULT_INTERFERERS if noise is not None else 0
+    elif (
+        isinstance(interferers, bool)
+        or not isinstance(interferers, int | np.integer)
+        or (interferers < 0)
+    ):
+        raise ValueError(f"interferers must be an integer >= 0 or None, got {interferers!r}")
+    elif interferers > 0 and noise is None:
+        raise ValueError(
+            f"interferers={interferers!r} needs a noise-only recording (noise=): simulated"
+            " noise has no site machinery to learn; give noise= or interferers=0"
+        )
+    else:
+        n_int = int(interferers)
     width = 1.0 / engine.fmax if suppress_s is None else suppress_s
     if not (np.isscalar(width) and math.isfinite(width) and width > 0):
         raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
@@ -794,11 +944,28 @@ def calibrate_detector(
             f" sensor noise {SENSOR_BELOW_AMBIENT_DB:g} dB below, seed {seed}"
         )
     what += f"; statistic {statistic}"
+    gcal = gccs[ok]
+    known: tuple = ((), ())
+    if n_int:
+        diffuse = noise_frames(
+            engine.mics, engine.fs, INTERFERER_DIFFUSE_FRAMES, engine.frame,
+            seed=int(seed) + 7919, noise_sources=None,
+        )  # fmt: skip
+        d_scores, _, d_gccs = score_levels(engine, diffuse, gcc=True)
+        pts, isc = learn_interferers(
+            engine, gcal, d_gccs[np.isfinite(d_scores)], n_int, float(width),
+            np.random.default_rng([int(seed), 59]), statistic=statistic,
+        )  # fmt: skip
+        if pts.shape[0]:
+            known = (tuple(tuple(float(v) for v in r) for r in pts), tuple(float(v) for v in isc))
+            gcal = gcal * engine.suppression_mask(pts, float(width))
+        what += f"; {pts.shape[0]} known interferer(s) learned (at most {n_int})"
     rng = np.random.default_rng([int(seed), 31])
-    nulls = [scores[ok]] + [
-        suppressed_scores(engine, gccs[ok], k, width, rng, statistic)
+    null0 = scores[ok] if not known[0] else _chunked_scores(engine, gcal, statistic)
+    nulls = [null0] + [
+        suppressed_scores(engine, gcal, k, width, rng, statistic)
         for k in range(1, int(next_sources) + 1)
-    ]  # the score with 0, 1, 2, ... random directions suppressed
+    ]  # the score with 0, 1, 2, ... random directions (and the interferers) suppressed
 
     def quantile(x, rate):
         return float(np.quantile(x, 1.0 - rate, method="higher"))
@@ -811,7 +978,7 @@ def calibrate_detector(
     if accumulated_rate is not None:
         use = tuple(v for v in lengths if v <= int(ok.sum()))
         samples = accumulated_nulls(
-            engine, gccs[ok], use, int(next_sources), int(window_draws), float(width),
+            engine, gcal, use, int(next_sources), int(window_draws), float(width),
             np.random.default_rng([int(seed), 47]), statistic,
         )  # fmt: skip
         rows = tuple(
@@ -820,14 +987,30 @@ def calibrate_detector(
         acc = (float(accumulated_rate), use, rows)
         if sup is None:
             sup = float(width)
+    if known[0] and sup is None:
+        sup = float(width)
     if floor_s is None:
         threshold = quantile(scores[ok], p)
-        return Detector(threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc)
+        return Detector(
+            threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc, *known
+        )
     w = max(1, round(float(floor_s) * engine.fs / engine.frame))
     rises = level_rise(levels, w)
     threshold, rise_db, q = union_thresholds(scores[ok], rises[ok], p)
     what += f" or level rise over a {w}-frame floor (each at {q:.3g})"
-    return Detector(threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc)
+    return Detector(
+        threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc, *known
+    )
+
+
+def _chunked_scores(engine: EvidenceEngine, gccs, statistic: str, chunk: int = 256) -> np.ndarray:
+    """Scores ``(L,)`` of the maps of GCCs ``(L, P, W)``, ``chunk`` frames per map call."""
+    g = np.asarray(gccs, np.float32)
+    out = [
+        np.asarray(activity_score(engine.maps(g[i : i + chunk]), engine.num_pairs, statistic))
+        for i in range(0, g.shape[0], chunk)
+    ]
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def _check_lengths(window_frames) -> tuple[int, ...]:
@@ -853,3 +1036,5 @@ __all__ += ["level_rise", "union_thresholds", "suppressed_scores", "window_test"
 __all__ += ["DEFAULT_FLOOR_S", "DEFAULT_NEXT_SOURCES", "DEFAULT_WINDOW_RATE"]
 __all__ += ["accumulated_score", "accumulated_nulls", "random_masks"]
 __all__ += ["DEFAULT_WINDOW_FRAMES", "DEFAULT_WINDOW_DRAWS", "DEFAULT_ACCUMULATED_RATE"]
+__all__ += ["learn_interferers", "DEFAULT_INTERFERERS", "INTERFERER_FRAMES", "INTERFERER_RATE"]
+__all__ += ["INTERFERER_DRAWS", "INTERFERER_DIFFUSE_FRAMES"]

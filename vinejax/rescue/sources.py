@@ -61,7 +61,19 @@ from vinejax.rescue.evidence import (
     estimate_window,
 )
 
-__all__ = ["SourceEstimate", "find_sources", "default_suppression"]
+__all__ = ["SourceEstimate", "find_sources", "default_suppression", "DEFAULT_RELATIVE_STOP"]
+
+#: find_sources' relative stop rule: a further source's accumulated score must be at least
+#: this share of the first source's. Calibrated on held-out single-source scenes, none of
+#: the benchmark's (``python benchmarks/bench_two_heldout.py --scenes 4 --interferers 0,2
+#: --relative 0.3,0.35,0.4,0.45,0.5``: seeds 9000+, rooms 7 x 6 x 3 m / 9 x 8 x 3.2 m /
+#: 8.5 x 6.5 x 2.8 m at RT60 0.3 / 0.45 / 0.35 s, white and speech at 13 and 0 dB, site
+#: recordings with the known interferers learned): the second found source's score over
+#: the first's in 96 one-source windows is at most 0.348 (6 windows have a second; 99th
+#: percentile 0.32), so 0.35, the smallest 0.05 step above all of them; two-talker
+#: windows there keep their seconds (ratios ~0.6-0.8 at 13 dB; speech 13 dB both-found
+#: 67 % with the rule and without it)
+DEFAULT_RELATIVE_STOP = 0.35
 
 
 class SourceEstimate(NamedTuple):
@@ -133,6 +145,7 @@ def find_sources(
     window_false_alarm: float = 0.01,
     seed: int = 0,
     accumulate: str = "detected",
+    relative_stop: float | None = DEFAULT_RELATIVE_STOP,
 ) -> list[SourceEstimate]:
     """Up to ``k_max`` sources in a window, strongest first.
 
@@ -158,6 +171,14 @@ def find_sources(
         passes the detector's loose :meth:`~vinejax.rescue.detect.Detector.
         window_threshold`; every valid frame when none does). A source found by the
         per-frame tests alone is estimated from their detections either way.
+      relative_stop: a RELATIVE stop rule (None: off): a further source (``k >= 1``) is
+        reported only when its accumulated score is at least ``relative_stop`` times the
+        first source's (as ODAS weighs its sources by energy), so a reflection or the
+        rest of the first source's peak, which its absolute tests may pass once the
+        thresholds are at the diffuse level, stops the search. It applies where the
+        accumulated scores exist (a detector with an accumulated-window test, a window
+        at least its shortest calibrated length), else no source is stopped by it.
+        Default :data:`DEFAULT_RELATIVE_STOP` (measured, see there).
 
     Returns:
       list of :class:`SourceEstimate` (empty when not even the first peak is detected).
@@ -185,6 +206,13 @@ def find_sources(
         )
     if accumulate not in ("valid", "detected"):
         raise ValueError(f"accumulate must be 'valid' or 'detected', got {accumulate!r}")
+    if relative_stop is not None:
+        try:
+            rel = float(relative_stop)
+        except (TypeError, ValueError):
+            rel = math.nan
+        if isinstance(relative_stop, bool) or not 0 < rel < 1:
+            raise ValueError(f"relative_stop must be in (0, 1) or None, got {relative_stop!r}")
     width = default_suppression(evidence) if suppress_s is None else suppress_s
     if not (np.isscalar(width) and math.isfinite(width) and width > 0):
         raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
@@ -194,14 +222,15 @@ def find_sources(
     if valid.size == 0:
         return []
     gccs = evidence.gccs[valid]
-    mask = np.ones(gccs.shape[1:], np.float32)
+    known = detector.interferer_mask(eng)  # the site's machinery, suppressed from the start
+    mask = np.ones(gccs.shape[1:], np.float32) if known is None else known
     rng = np.random.default_rng(seed)
     out: list[SourceEstimate] = []
     for k in range(int(k_max)):
-        if k == 0 and detector.statistic == eng.statistic:
+        if k == 0 and detector.statistic == eng.statistic and known is None:
             scores = evidence.scores[valid]  # the evidence pass scored these very maps
         else:
-            maps = evidence.frame_maps(valid) if k == 0 else eng.maps(gccs * mask)
+            maps = evidence.frame_maps(valid) if k == 0 and known is None else eng.maps(gccs * mask)
             scores = activity_score(maps, eng.num_pairs, detector.statistic)
         if k == 0 and detector == evidence.detector:
             det = evidence.detected[valid]  # score or level rise, as the evidence decided
@@ -225,6 +254,10 @@ def find_sources(
         acc_pass = acc is not None and acc > acc_t
         if not acc_pass and passed is None:
             break
+        first_acc = out[0].accumulated_score if out else None
+        if relative_stop is not None and k and acc is not None and first_acc is not None:
+            if acc < float(relative_stop) * first_acc:
+                break  # weaker than the first by more than the rule allows
         if not acc_pass:
             det = tests[passed][0]
         elif accumulate == "valid":
