@@ -54,15 +54,20 @@ at 1 m/s on a 2 m circle for 60 s, RT60 0.3, 13 dB, errors against the direction
 frame's sound arrives from, in brackets against the source at the frame centre, which the
 sound left 5.8 ms later): on white noise with the exact array the filter's error is 0.704x
 (0.747x) the per-frame error, a 0.1 s lag 0.578x (0.649x), 0.5 s 0.269x (0.472x), the
-whole-track smoother 0.225x (0.453x); on speech the filter is 0.06x (exact array) and
-0.14x (1.5 cm microphone error). The filter's white-noise figure is set by its bandwidth
-(process noise over measurement noise), not by the birth transient (without the first 30
-frames: 0.694x) nor by the 8 degree measurement noise being larger than the white frames'
-white-noise equivalent error (0.92 deg: sd 0.44 deg, correlation time 4.3 frames): with
-measurement noise 4 / 2 / 1 deg (process noise kept) the filter is 0.86x / 0.94x /
-0.94x, so per-frame measurement noise from the map's peak would smooth these frames
-less, not more; a lower process noise (0.03: 0.56x) is what the walk-and-stand model of
-:data:`DEFAULT_PROCESS_NOISE` rules out.
+whole-track smoother 0.225x (0.453x); with 1.5 cm microphone error every reading stays
+above 0.89x (the microphone error's azimuth bias alone is 0.85x); on speech the filter is
+0.06x (exact array) and 0.14x (1.5 cm error). The filter's white-noise figure is set by
+its bandwidth (process noise over measurement noise), not by a lag (signed mean error
+-0.001 deg), the birth transient (without the first 30 frames: 0.694x) or the 8 degree
+measurement noise being larger than the white frames' white-noise equivalent error (0.92
+deg: sd 0.44 deg, correlation time 4.3 frames): with measurement noise 4 / 2 / 1 deg
+(process noise kept) the filter is 0.86x / 0.94x / 0.94x, so a per-frame measurement
+noise from the map's peak would smooth these frames less, not more; a lower process noise
+(0.03: 0.56x) is what the walk-and-stand model of :data:`DEFAULT_PROCESS_NOISE` rules
+out. Over nine 60 s speech scenes (``python benchmarks/bench_track_seeds.py``) the live
+tracks switch at most once on 6/9, the 0.1 s fixed-lag paths on 6/9, the 0.5 s ones on
+8/9, the whole-track smoothed ones on 9/9.
+
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
 
