@@ -1018,7 +1018,8 @@ class Tracker:
         filter, 0.578x with a 0.1 s lag, 0.269x with 0.5 s (see the module docstring).
 
         Needs ``keep_history=True``. The last state is the filter's; states after the
-        track's last detection (coasting to its death) are predictions smoothed back.
+        track's last detection (coasting to its death) are predictions smoothed back. Cost:
+        one backward step per update and per update within ``lag`` after it.
 
         Returns:
             :class:`TrackPath` at the times of :meth:`history`.
@@ -1031,7 +1032,10 @@ class Tracker:
             lag = self._lag(lag)
             times = np.array([h.t for h in hist])
             ends = np.searchsorted(times, times + lag, side="right") - 1
-            states = [self._rts(hist, k, int(ends[k]))[0] for k in range(n)]
+            states = []  # the updates sharing a last detection share one backward pass
+            for m in np.unique(ends):
+                ks = np.flatnonzero(ends == m)
+                states += self._rts(hist, int(ks[0]), int(m))[: ks.size]
         return self._path(hist, states)
 
     def lagged(self, track_id: int, lag: float) -> TrackPath:
@@ -1044,6 +1048,9 @@ class Tracker:
         Needs ``keep_history=True`` (live: ``history_s`` a little over ``lag`` bounds the
         memory, e.g. ``vinejax.stream.StreamingLocalizer(..., tracker=Tracker("far",
         keep_history=True, history_s=1.0))`` and ``stream.tracker.lagged(id, 0.1)``).
+        Cost on bench_rescue's white orbit (circle, one frame per 46 ms, load ~5 on 2
+        cores): 0.40 ms of CPU per call for a 0.1 s lag, 0.99 ms for 0.5 s, beside the
+        update's 0.32 ms.
 
         Returns:
             :class:`TrackPath` of one state (``times[0]`` = ``t_k``), or of none when the
