@@ -1073,9 +1073,7 @@ class Tracker:
         except (TypeError, ValueError):
             v = float("nan")
         if not (v >= 0 and not math.isnan(v)):
-            raise ValueError(
-                f"lag must be a delay in seconds >= 0 (0: the filter), or None, got {lag!r}"
-            )
+            raise ValueError(f"lag must be a delay in seconds >= 0 (0: the filter), got {lag!r}")
         return v
 
     def _rts(self, hist: list, lo: int, hi: int) -> list[tuple]:
