@@ -4,6 +4,7 @@ input, and a source moving at 1 m/s around the array at 2 m in free-field simula
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -357,12 +358,13 @@ def test_covariances_weigh_detections():
 # ----------------------------------------------------------------------------
 
 
-def _moving_source_frames(seconds: float, snr_db: float, seed: int, noise: str = "white"):
+@functools.lru_cache(maxsize=2)
+def _moving_source_signals(seconds: float, snr_db: float, seed: int, noise: str = "white"):
+    """``(t (n,), phi (n,), mics (5, 2), frames (n, 5, N))``: a point source at 1 m/s on a
+    2 m circle around the paper's circle, free field, one simulated frame per hop."""
     import jax
 
-    from vinejax.grids import azimuth_grid, azimuth_of
     from vinejax.simulate import simulate_frames
-    from vinejax.srp import localize_frames
 
     az = np.deg2rad(72.0 * np.arange(5))  # the paper's circle, r = 0.33 m
     mics = 0.33 * np.stack([np.cos(az), np.sin(az)], axis=1)
@@ -373,7 +375,14 @@ def _moving_source_frames(seconds: float, snr_db: float, seed: int, noise: str =
     one = lambda k, s: simulate_frames(k, mics, s, FS, 1, N, snr_db=snr_db, noise=noise)[0]  # noqa: E731
     sim = jax.jit(jax.vmap(one))
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    frames = np.asarray(sim(keys, src))
+    return t, phi, mics, np.asarray(sim(keys, src))
+
+
+def _moving_source_frames(seconds: float, snr_db: float, seed: int, noise: str = "white"):
+    from vinejax.grids import azimuth_grid, azimuth_of
+    from vinejax.srp import localize_frames
+
+    t, phi, mics, frames = _moving_source_signals(seconds, snr_db, seed, noise)
     est = localize_frames(frames, mics, azimuth_grid(1.0), FS, field="far", method="fast")
     return t, phi, np.asarray(est.estimate, np.float64), np.asarray(est.valid), azimuth_of
 
@@ -569,6 +578,41 @@ def test_bounded_history_gives_the_same_live_lagged_reading():
         Tracker("far", history_s=1.0)
     with pytest.raises(ValueError, match="history_s must be"):
         Tracker("far", keep_history=True, history_s=-1.0)
+
+
+def test_live_stream_gives_the_fixed_lag_reading():
+    """StreamingLocalizer(track_lag=0.1): each estimate carries the primary track's state 3
+    frames (0.14 s, the latest at least 0.1 s) back, smoothed with the frames since; on the
+    moving source at -10 dB it is closer to the source than the filtered reading at the
+    same frames. Bad track_lag input is refused."""
+    from vinejax.metrics import azimuth_error
+    from vinejax.stream import StreamingLocalizer
+
+    t, phi, mics, frames = _moving_source_signals(20.0, -10.0, 7)
+    stream = StreamingLocalizer(mics, FS, field="far", track_lag=0.1)
+    out = stream.push(np.concatenate(list(frames), axis=1), 0)
+    assert stream.tracker.history_s == 1.1 and len(out) == len(t)
+    lag_t = np.array([o.lagged_time_s for o in out])
+    ok = np.isfinite(lag_t)
+    assert ok.mean() > 0.95 and all(
+        (o.lagged is None) == (not k) for o, k in zip(out, ok, strict=True)
+    )
+    back = np.searchsorted(t, lag_t[ok])  # the frame each lagged state belongs to
+    np.testing.assert_allclose(t[np.flatnonzero(ok)] - t[back], 3 * N / FS)
+    lagged = np.stack([o.lagged for o in out if o.lagged is not None])
+    filtered = np.stack([out[i].smoothed for i in back])
+
+    def err(u):
+        return np.degrees(azimuth_error(np.arctan2(u[:, 1], u[:, 0]), phi[back])).mean()
+
+    assert err(lagged) < 0.85 * err(filtered), (err(lagged), err(filtered))
+    for bad in (-0.1, float("inf"), "0.1", True):
+        with pytest.raises(ValueError, match="track_lag must be a delay"):
+            StreamingLocalizer(mics, FS, field="far", track_lag=bad)
+    with pytest.raises(ValueError, match="track_lag needs the Kalman tracker"):
+        StreamingLocalizer(mics, FS, field="far", track_lag=0.1, tracker=False)
+    with pytest.raises(ValueError, match="keep_history=True"):
+        StreamingLocalizer(mics, FS, field="far", track_lag=0.1, tracker=Tracker("far"))
 
 
 def _talker(times, az0, rate, talk, rng, sd=0.035):

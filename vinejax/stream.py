@@ -56,6 +56,10 @@ class StreamEstimate(NamedTuple):
             detector.
         detected: the detector found a source in this frame (True without a detector;
             False for invalid frames). Only detected frames feed the tracker.
+        lagged: with ``track_lag``: (D,) the primary track's fixed-lag smoothed position
+            ``track_lag`` s back (``Tracker.lagged``: smoothed with the detections up to
+            this frame), else None (also while the track is younger than the lag).
+        lagged_time_s: the time (s) of ``lagged`` (NaN when None).
     """
 
     start_index: int
@@ -72,6 +76,8 @@ class StreamEstimate(NamedTuple):
     tracks: tuple = ()
     score: float = float("nan")
     detected: bool = True
+    lagged: np.ndarray | None = None
+    lagged_time_s: float = float("nan")
 
 
 class StreamingLocalizer:
@@ -111,6 +117,13 @@ class StreamingLocalizer:
             its running floor) do not feed the tracker (they only let the tracks coast),
             so silence and machinery noise do not start tracks. Default None: every
             valid frame feeds it, as before.
+        track_lag: optional delay (s, >= 0) of a fixed-lag reading: each estimate also
+            carries the primary track's position ``track_lag`` s back, smoothed with the
+            frames since (``lagged``; ``vinejax.rescue.track.Tracker.lagged``): a display
+            that late but closer to the source (bench_rescue's white-noise orbit: 0.58x
+            the per-frame error at 0.1 s, the filter 0.70x). With ``tracker=True`` the
+            tracker keeps ``track_lag + 1`` s of history; a given ``Tracker`` needs
+            ``keep_history=True``. Default None: no lagged reading.
     """
 
     def __init__(
@@ -128,6 +141,7 @@ class StreamingLocalizer:
         max_outliers: int = 3,
         return_map: bool = False,
         detector: Any = None,
+        track_lag: float | None = None,
         **overrides: Any,
     ) -> None:
         from vinejax.grids import default_grid
@@ -166,7 +180,16 @@ class StreamingLocalizer:
         self.smoothing = float(smoothing)
         self.gate = gate
         self.max_outliers = int(max_outliers)
-        self.tracker = self._make_tracker(tracker, field, gate) if smoothing == 0 else None
+        if track_lag is not None:
+            ok = isinstance(track_lag, (int, float)) and not isinstance(track_lag, bool)
+            if not (ok and 0 <= track_lag < float("inf")):
+                raise ValueError(f"track_lag must be a delay in seconds >= 0, got {track_lag!r}")
+            if smoothing > 0 or tracker in (False, None):
+                raise ValueError("track_lag needs the Kalman tracker (tracker=True or a Tracker)")
+        self.track_lag = None if track_lag is None else float(track_lag)
+        self.tracker = (
+            self._make_tracker(tracker, field, gate, self.track_lag) if smoothing == 0 else None
+        )
         self.return_map = return_map
         if detector is not None:
             from vinejax.rescue.detect import Detector
@@ -202,12 +225,14 @@ class StreamingLocalizer:
         self.outliers = 0
 
     @staticmethod
-    def _make_tracker(tracker, field: str, gate: float | None):
+    def _make_tracker(tracker, field: str, gate: float | None, lag: float | None = None):
         from vinejax.rescue.track import Tracker
 
         if tracker is None or tracker is False:
             return None
         if tracker is True:
+            if lag is not None:  # the lag's updates, bounded: a live stream runs for hours
+                return Tracker(field, max_distance=gate, keep_history=True, history_s=lag + 1.0)
             return Tracker(field, max_distance=gate)
         if not isinstance(tracker, Tracker):
             raise ValueError(
@@ -219,6 +244,10 @@ class StreamingLocalizer:
         if tracker.field != field:
             raise ValueError(
                 f"tracker.field is {tracker.field!r} but the localizer's field is {field!r}"
+            )
+        if lag is not None and not tracker.keep_history:
+            raise ValueError(
+                "track_lag needs a Tracker(..., keep_history=True) (history_s bounds it)"
             )
         return tracker
 
@@ -312,7 +341,9 @@ class StreamingLocalizer:
                 self.undetected += 1
         if self.tracker is not None:  # an invalid / undetected frame only lets tracks coast
             smoothed, outlier, track_id, tracks = self._kalman(start / self.fs, e, detected)
+            lagged, lagged_t = self._lagged()
         else:
+            lagged, lagged_t = None, float("nan")
             if detected:
                 outlier = self._update_track(e)
             smoothed = e.copy() if self._track is None else self._track.copy()
@@ -333,6 +364,8 @@ class StreamingLocalizer:
             tracks=tracks,
             score=score,
             detected=bool(detected),
+            lagged=lagged,
+            lagged_time_s=lagged_t,
         )
 
     def _online_detector(self):
@@ -347,6 +380,16 @@ class StreamingLocalizer:
             bins = band_bins(self.frame_len, self.fs, band)
             self._online = OnlineDetector(self.detector, bins)
         return self._online
+
+    def _lagged(self) -> tuple[np.ndarray | None, float]:
+        """The primary track's fixed-lag state ``track_lag`` s back (None, NaN: none)."""
+        primary = self.tracker.primary() if self.track_lag is not None else None
+        if primary is None:
+            return None, float("nan")
+        path = self.tracker.lagged(primary.id, self.track_lag)
+        if not path.times.size:
+            return None, float("nan")
+        return path.positions[0], float(path.times[0])
 
     def _kalman(self, t: float, e: np.ndarray, use: bool):
         tr = self.tracker
