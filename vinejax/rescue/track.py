@@ -1046,8 +1046,8 @@ class Tracker:
         :meth:`smoothed` over the updates since ``t_k`` only, so a live stream pays for
         the lag's updates, not the whole track). With ``lag=0`` the filtered state.
         Needs ``keep_history=True`` (live: ``history_s`` a little over ``lag`` bounds the
-        memory, e.g. ``vinejax.stream.StreamingLocalizer(..., tracker=Tracker("far",
-        keep_history=True, history_s=1.0))`` and ``stream.tracker.lagged(id, 0.1)``).
+        memory; ``vinejax.stream.StreamingLocalizer(..., track_lag=0.1)`` builds such a
+        tracker and reports this state for the primary track with every frame).
         Cost on bench_rescue's white orbit (circle, one frame per 46 ms, load ~5 on 2
         cores): 0.40 ms of CPU per call for a 0.1 s lag, 0.99 ms for 0.5 s, beside the
         update's 0.32 ms.
