@@ -20,6 +20,11 @@ of the per-frame errors inside 20 deg, ``sd * sqrt(1 + 2 sum_k rho_k)`` (the sum
 first negative lag), the figure the 8 deg default was read from. Rows marked ``held out``
 were rendered only after that default was chosen.
 
+For the defaults also: the error ratios against the direction the sound arrives from
+(``bench_rescue.arrival_directions``: the source r / c earlier) and the fixed-lag paths
+(``Tracker.smoothed(id, lag=L)`` for bench_rescue's ``TRACK_LAGS_S``, 0.1 and 0.5 s: a live
+display L s late, ``StreamingLocalizer(track_lag=L)``) with their switches.
+
     python benchmarks/bench_track_seeds.py            # 9 scenes, ~15 min on 2 cores
     python benchmarks/bench_track_seeds.py --quick    # 2 scenes of 20 s
 
