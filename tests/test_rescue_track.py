@@ -615,6 +615,65 @@ def test_live_stream_gives_the_fixed_lag_reading():
         StreamingLocalizer(mics, FS, field="far", track_lag=0.1, tracker=Tracker("far"))
 
 
+def test_score_noise_weighs_weak_frames_down():
+    """Tracker(score_noise=threshold): a detection scoring s below the threshold gets the
+    measurement sd ``measurement_noise * threshold / s`` (the same filter as passing those
+    variances), so runs of weak-score reflections 10-40 deg off (as in rooms: frames
+    detected only by the level's rise) no longer make the primary track switch (3 -> 0);
+    NaN scores keep the default; bad input."""
+    rng = np.random.default_rng(15)
+    times = np.arange(600) * 0.05
+    truth = 0.5 * times
+    off, weak = np.zeros(times.size), np.zeros(times.size, bool)
+    for start in rng.choice(times.size - 6, 40, replace=False):  # runs of 4 weak frames
+        weak[start : start + 4] = True
+        off[start : start + 4] = rng.choice([-1, 1]) * np.radians(rng.uniform(10, 40))
+    az = truth + np.where(weak, off, rng.normal(0, np.radians(2.0), times.size))
+    z = np.stack([np.cos(az), np.sin(az)], 1)
+    score = np.where(weak, rng.uniform(0.05, 0.12, times.size), rng.uniform(0.25, 0.4, times.size))
+    thr, r = 0.21, Tracker("far").measurement_noise
+
+    def run(**kw):
+        tr = Tracker("far", **kw)
+        err, ids = [], []
+        for k, t in enumerate(times):
+            tr.update(t, z[k : k + 1], None, score[k : k + 1])
+            p = tr.primary()
+            if p is not None:
+                a = np.arctan2(p.position[1], p.position[0])
+                err.append(abs(wrap_angle(float(a - truth[k]))))
+                ids.append(p.id)
+        return np.degrees(np.mean(err)), int(np.sum(np.diff(ids) != 0)), tr
+
+    plain, plain_switches, _ = run()
+    weighted, weighted_switches, tr = run(score_noise=thr)
+    assert plain_switches >= 2 and weighted_switches == 0, (plain_switches, weighted_switches)
+    assert weighted < 0.7 * plain, (weighted, plain)
+    # the same filter as explicit (K,) variances (r * max(1, thr / s))**2
+    var = (r * np.maximum(1.0, thr / score)) ** 2
+    a, b = Tracker("far", score_noise=thr), Tracker("far")
+    for k, t in enumerate(times[:200]):
+        ta = a.update(t, z[k : k + 1], None, score[k : k + 1])
+        tb = b.update(t, z[k : k + 1], var[k : k + 1], score[k : k + 1])
+        assert [x.id for x in ta] == [x.id for x in tb]
+        for x, y in zip(ta, tb, strict=True):
+            np.testing.assert_allclose(x.position, y.position, atol=1e-12)
+            np.testing.assert_allclose(x.covariance, y.covariance, atol=1e-15)
+    c, d = Tracker("far", score_noise=thr), Tracker("far")  # NaN score: the default noise
+    for k, t in enumerate(times[:50]):
+        tc, td = c.update(t, z[k : k + 1], None, [np.nan]), d.update(t, z[k : k + 1])
+        for x, y in zip(tc, td, strict=True):
+            np.testing.assert_allclose(x.position, y.position, atol=1e-12)
+    for kw, msg in (
+        (dict(score_noise=0.0), "score_noise must be"),
+        (dict(score_noise=thr, score_power=-1.0), "score_power must be"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            Tracker("far", **kw)
+    with pytest.raises(ValueError, match="scores must be > 0 with score_noise"):
+        tr.update(times[-1] + 1.0, z[:1], None, [0.0])
+
+
 def _talker(times, az0, rate, talk, rng, sd=0.035):
     """Unit-vector detections of a source at azimuth az0 + rate t (rad, rad/s; noise sd
     rad, 2 degrees), present where ``talk``."""

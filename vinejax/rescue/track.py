@@ -139,6 +139,19 @@ DEFAULT_INITIAL_SPEED = {"near": 1.0, "far": 1.0}
 #: the same; 0.9: one switch more in one scene). Not with 5 deg: there a lagging track was
 #: replaced and then merged back (two switches for one), 15 -> 17 in all.
 DEFAULT_MERGE_GATE = {"near": 0.95, "far": 0.95}
+#: default exponent of Tracker(score_noise=): a detection whose map peak score s is below the
+#: reference (the detector's threshold) has the measurement standard deviation scaled by
+#: (reference / s) ** this. On nine 60 s moving speech scenes (bench_rescue's and
+#: bench_track_seeds' kind, 13 dB, eight with 1.5 cm microphone error) the detected frames
+#: in the lowest fifth of scores (0.04-0.11, the 1 % false-alarm threshold being 0.21: they
+#: are detected by the level's rise) are 66-74 % outliers (> 20 deg, median error 55-64
+#: deg), those above 0.15-0.17 have a median error of 1-2 deg. Live track switches on
+#: eleven such scenes (the nine of bench_track_seeds less 9501, plus 9801, 9901, 9021):
+#: 13 without score_noise, 7 / 3 / 1 / 0 with exponent 0.5 / 1 / 1.5 / 2 (scenes <= 1
+#: switch: 7 -> 8 / 10 / 11 / 11). 1 is the simplest model (the standard deviation in
+#: proportion to the shortfall), not the best of the sweep; the white-noise scenes' frames
+#: score above the threshold and are unchanged.
+DEFAULT_SCORE_POWER = 1.0
 
 _UNIT_TOL = 1e-3
 
@@ -491,6 +504,16 @@ class Tracker:
             detection), for :meth:`history` (e.g. to aim a beamformer along a track),
             :meth:`smoothed` and :meth:`lagged`; off by default so that a long live stream
             does not grow memory.
+        score_noise: optional reference score (the detector's threshold, e.g.
+            ``Detector.threshold``): a detection without a covariance whose score ``s``
+            (``update(..., scores=)``) is below it gets the measurement standard deviation
+            ``measurement_noise * (score_noise / s) ** score_power``; at or above it,
+            ``measurement_noise`` (default None: every detection ``measurement_noise``).
+            The map says how sure a frame is: on nine moving speech scenes the frames
+            detected with a peak score below the threshold (by the level rise) hold most
+            outliers (see :data:`DEFAULT_SCORE_POWER`).
+        score_power: the exponent of ``score_noise`` (default 1: the standard deviation
+            in proportion to how far the score falls short).
         history_s: with ``keep_history``, keep only each track's updates of the last
             ``history_s`` seconds (s; default None: all): enough for a live
             :meth:`lagged` reading of a lag up to ``history_s`` at a bounded memory;
@@ -517,6 +540,8 @@ class Tracker:
         gate_sigma: float | None = None,
         merge_gate: float | None = None,
         history_s: float | None = None,
+        score_noise: float | None = None,
+        score_power: float | None = None,
     ) -> None:
         if field not in ("near", "far"):
             raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -596,6 +621,12 @@ class Tracker:
         if self.history_s is not None and not self.keep_history:
             raise ValueError("history_s needs keep_history=True (it bounds the kept history)")
         self._dead_history: dict[int, list] = {}
+        self.score_noise = (
+            None if score_noise is None else _positive("score_noise", score_noise, "score")
+        )
+        self.score_power = _positive(
+            "score_power", DEFAULT_SCORE_POWER if score_power is None else score_power, "1"
+        )
 
     # -- geometry of the state space ------------------------------------------------
     @property
@@ -660,6 +691,17 @@ class Tracker:
         if k and self.dim is None:  # only once the input passed every check
             self.dim = int(z.shape[1])
         return z, cov, sc
+
+    def _score_covariances(self, sc: np.ndarray, d: int) -> np.ndarray:
+        """(K, D, D) isotropic detection covariances from the scores (``score_noise``)."""
+        if np.any(sc[np.isfinite(sc)] <= 0):
+            raise ValueError(
+                "scores must be > 0 with score_noise (a detection's map peak score), got "
+                f"{np.round(sc, 4).tolist()}"
+            )
+        ratio = np.where(np.isfinite(sc), self.score_noise / np.where(sc > 0, sc, 1.0), 1.0)
+        sd = self.measurement_noise * np.maximum(ratio, 1.0) ** self.score_power
+        return (sd * sd)[:, None, None] * np.eye(d)
 
     # -- per-space filter pieces ---------------------------------------------------------
     def _meas_cov(self, st: _State | None, z: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
@@ -900,6 +942,8 @@ class Tracker:
         if self.t is not None and t < self.t:
             raise ValueError(f"t must not go back in time: {t} s after {self.t} s")
         z, cov, sc = self._check(detections, covariances, scores)
+        if self.score_noise is not None and cov is None and z.shape[0]:
+            cov = self._score_covariances(sc, z.shape[1])
         self.t = t
         for st in self._states:
             self._predict(st, t)
