@@ -141,9 +141,9 @@ DEFAULT_INITIAL_SPEED = {"near": 1.0, "far": 1.0}
 DEFAULT_MERGE_GATE = {"near": 0.95, "far": 0.95}
 #: default exponent of Tracker(score_noise=): a detection whose map peak score s is below the
 #: reference (the detector's threshold) has the measurement standard deviation scaled by
-#: (reference / s) ** this. On nine 60 s moving speech scenes (bench_rescue's and
-#: bench_track_seeds' kind, 13 dB, eight with 1.5 cm microphone error) the detected frames
-#: in the lowest fifth of scores (0.04-0.11, the 1 % false-alarm threshold being 0.21: they
+#: (reference / s) ** this. On four 60 s moving speech scenes of bench_track_seeds (seeds
+#: 9001, 9201, 9601, 9701; 13 dB, 1.5 cm microphone error) the detected frames in the
+#: lowest fifth of scores (0.04-0.11, the 1 % false-alarm threshold being 0.21: they
 #: are detected by the level's rise) are 66-74 % outliers (> 20 deg, median error 55-64
 #: deg), those above 0.15-0.17 have a median error of 1-2 deg. Live track switches on
 #: eleven such scenes (the nine of bench_track_seeds less 9501, plus 9801, 9901, 9021):
@@ -509,9 +509,9 @@ class Tracker:
             (``update(..., scores=)``) is below it gets the measurement standard deviation
             ``measurement_noise * (score_noise / s) ** score_power``; at or above it,
             ``measurement_noise`` (default None: every detection ``measurement_noise``).
-            The map says how sure a frame is: on nine moving speech scenes the frames
-            detected with a peak score below the threshold (by the level rise) hold most
-            outliers (see :data:`DEFAULT_SCORE_POWER`).
+            The map says how sure a frame is: on moving speech scenes the frames detected
+            with a peak score below the threshold (by the level rise) hold most outliers
+            (see :data:`DEFAULT_SCORE_POWER`).
         score_power: the exponent of ``score_noise`` (default 1: the standard deviation
             in proportion to how far the score falls short).
         history_s: with ``keep_history``, keep only each track's updates of the last
