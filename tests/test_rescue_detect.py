@@ -396,7 +396,8 @@ def test_interferers_are_learned_from_a_planted_machine_and_not_from_diffuse_noi
     assert det.accumulated_threshold(16, 0) < 0.7 * before.accumulated_threshold(16, 0)
     assert det.next_threshold(1) < before.next_threshold(1)
     assert D.Detector.from_dict(det.to_dict()) == det
-    old = {k: v for k, v in det.to_dict().items() if not k.startswith("interferer")}
+    new = ("interferer", "occupied")  # the fields an older cached calibration lacks
+    old = {k: v for k, v in det.to_dict().items() if not k.startswith(new)}
     assert D.Detector.from_dict(old).interferers == ()
     dif = D.noise_frames(MICS, FS, 600, N, seed=32, noise_sources=None)
     sig = dif.transpose(1, 0, 2).reshape(MICS.shape[0], -1)
@@ -421,6 +422,10 @@ def test_interferer_bad_input_is_named(engine):
         bad.interferer_mask(engine)
     with pytest.raises(ValueError, match="bad value"):
         D.Detector.from_dict({**det.to_dict(), "interferers": [["x", 1.0]]})
+    two = det._replace(interferer_scores=(0.2,), accumulated_rate=0.005, accumulated_frames=(4,))
+    two = two._replace(accumulated_thresholds=((0.1,),), occupied_thresholds=((0.1, 0.2),))
+    with pytest.raises(ValueError, match="occupied_thresholds must hold one row per"):
+        D.Detector.from_dict(two.to_dict())
 
 
 @pytest.mark.parametrize(

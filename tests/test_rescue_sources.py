@@ -250,7 +250,28 @@ def machine_setup(setup):
     sim = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
     two = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 1.0))
     one_src = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 0.0))
-    return eng, det, az1, az2, two, one_src
+    at = jnp.full(W, math.radians(MACHINE_AZ))  # one talker in the machine's direction
+    at_machine = np.asarray(sim(keys, at, at, 0.0))
+    return eng, det, az1, az2, two, one_src, at_machine
+
+
+def test_a_victim_in_the_machines_direction_unmasks_it(machine_setup):
+    """A talker exactly in a known machine's direction: the window holds more than the
+    machine there (Detector.occupied), so the machine is not suppressed in it and the
+    talker is found (the louder peak) instead of being suppressed with the machine; in
+    windows of talkers elsewhere the machine stays suppressed."""
+    eng, det = machine_setup[0], machine_setup[1]
+    assert det.occupied_rate == D.OCCUPIED_RATE and len(det.occupied_thresholds) == 2
+    ev = _evidence(machine_setup, machine_setup[6])
+    found, occupied = 0, 0
+    for k in range(W):
+        idx = np.arange(k * F, (k + 1) * F)
+        occupied += bool(det.occupied(eng, ev.gccs[idx])[0])
+        f = S.find_sources(ev, (k * F * N / FS, (k + 1) * F * N / FS), k_max=2, bootstrap=0)
+        found += bool(f) and _az_err(f[0].estimate, math.radians(MACHINE_AZ)) <= 5.0
+    assert occupied >= W - 1 and found >= W - 1, (occupied, found)
+    ev2 = _evidence(machine_setup, machine_setup[4])
+    assert not any(det.occupied(eng, ev2.gccs[k * F : (k + 1) * F])[0] for k in range(W))
 
 
 def test_a_known_interferer_is_never_reported_and_both_talkers_are_found(machine_setup):
@@ -258,7 +279,7 @@ def test_a_known_interferer_is_never_reported_and_both_talkers_are_found(machine
     talkers within 5 degrees in >= 11 of 12 windows, the machine never reported; one
     talker alone: a spurious second in at most 1 of 12 windows (stated 1 %: P(>= 2) is
     0.6 %). Without the learned machine (same recording, interferers=0) it is reported."""
-    eng, det, az1, az2, two, one_src = machine_setup
+    eng, det, az1, az2, two, one_src, _ = machine_setup
     assert len(det.interferers) >= 1
     assert abs(_az_err(det.interferers[0], math.radians(MACHINE_AZ))) <= 5.0
     both, machine = 0, 0

@@ -123,6 +123,9 @@ INTERFERER_RATE = 0.005
 INTERFERER_DRAWS = 400
 #: simulated diffuse-only frames of the learning test's null
 INTERFERER_DIFFUSE_FRAMES = 256
+#: rate per window and interferer at which a noise-only window is taken to hold a victim
+#: in a machine's direction (Detector.occupied): then that machine is not suppressed there
+OCCUPIED_RATE = 0.001
 #: the accumulated-window test's rate per window and source (find_sources gives the
 #: per-frame window tests the rest of its window_false_alarm, 1 %: Bonferroni)
 DEFAULT_ACCUMULATED_RATE = 0.005
@@ -172,6 +175,13 @@ class Detector(NamedTuple):
         of an interferer's direction is suppressed with it. ``threshold`` and ``rise_db``
         (the per-frame detection) never suppress them. interferer_scores: each one's
         learning statistic (median accumulated score, :func:`learn_interferers`).
+        occupied_rate, occupied_thresholds: per accumulated length, per interferer, the
+        ``1 - occupied_rate`` quantile of :func:`occupancy_scores` (the coherence in the
+        machine's own directions) over random noise-only windows (:func:`occupancy_nulls`):
+        a window above it holds more than the machine there (a victim in its direction,
+        :meth:`occupied`), and find_sources does not suppress that machine in it (so
+        such a victim is found at the machine's direction, as the louder peak, instead of
+        being suppressed with it; a noise-only window unmasks a machine at this rate).
     """
 
     threshold: float
@@ -190,10 +200,13 @@ class Detector(NamedTuple):
     accumulated_thresholds: tuple[tuple[float, ...], ...] = ()
     interferers: tuple[tuple[float, ...], ...] = ()
     interferer_scores: tuple[float, ...] = ()
+    occupied_rate: float | None = None
+    occupied_thresholds: tuple[tuple[float, ...], ...] = ()
 
-    def interferer_mask(self, engine: EvidenceEngine) -> np.ndarray | None:
+    def interferer_mask(self, engine: EvidenceEngine, keep=None) -> np.ndarray | None:
         """``(P, W)`` float32 GCC mask suppressing the :attr:`interferers` (``suppress_s``
-        wide, :meth:`EvidenceEngine.suppression_mask`), None without interferers."""
+        wide, :meth:`EvidenceEngine.suppression_mask`; ``keep (K,)`` bool: only those),
+        None without interferers (or none kept)."""
         if not self.interferers:
             return None
         pts = np.asarray(self.interferers, np.float64)
@@ -202,7 +215,29 @@ class Detector(NamedTuple):
                 f"detector's interferers {pts.shape} do not fit the engine's {engine.field}"
                 f" field grid (D = {engine.mics.shape[1]}) or lack suppress_s: recalibrate"
             )
+        if keep is not None:
+            pts = pts[np.asarray(keep, bool)]
+            if not pts.shape[0]:
+                return None
         return engine.suppression_mask(pts, float(self.suppress_s))
+
+    def occupied(self, engine: EvidenceEngine, gccs) -> np.ndarray:
+        """``(K,)`` bool: which :attr:`interferers`' directions hold more than their
+        machine in a window of valid frames' GCCs ``gccs (n, P, W)`` (a victim there):
+        :func:`occupancy_scores` of the window's mean GCC above
+        :attr:`occupied_thresholds` at the longest calibrated length ``<= n`` (the
+        ``1 - occupied_rate`` quantile of the same statistic over random noise-only
+        windows as long). All False without such thresholds or for a shorter window."""
+        k = len(self.interferers)
+        if not k or self.occupied_rate is None or not self.occupied_thresholds:
+            return np.zeros(k, bool)
+        g = np.asarray(gccs, np.float32)
+        j = int(np.searchsorted(np.asarray(self.accumulated_frames), g.shape[0], "right")) - 1
+        if j < 0:
+            return np.zeros(k, bool)
+        regions = interferer_regions(engine, self.interferers, float(self.suppress_s))
+        got = occupancy_scores(engine, g.mean(axis=0)[None], regions)[0]
+        return got > np.asarray(self.occupied_thresholds[j])
 
     def accumulated_threshold(self, n_frames: int, k: int) -> float | None:
         """Threshold of :func:`accumulated_score` for a window of ``n_frames`` valid frames
@@ -253,6 +288,8 @@ class Detector(NamedTuple):
             "accumulated_thresholds": [[float(v) for v in r] for r in self.accumulated_thresholds],
             "interferers": [[float(v) for v in r] for r in self.interferers],
             "interferer_scores": [float(v) for v in self.interferer_scores],
+            "occupied_rate": None if self.occupied_rate is None else float(self.occupied_rate),
+            "occupied_thresholds": [[float(v) for v in r] for r in self.occupied_thresholds],
         }
 
     @classmethod
@@ -278,6 +315,8 @@ class Detector(NamedTuple):
                 tuple(tuple(float(v) for v in r) for r in d.get("accumulated_thresholds", ())),
                 tuple(tuple(float(v) for v in r) for r in d.get("interferers", ())),
                 tuple(float(v) for v in d.get("interferer_scores", ())),
+                None if d.get("occupied_rate") is None else float(d["occupied_rate"]),
+                tuple(tuple(float(v) for v in r) for r in d.get("occupied_thresholds", ())),
             )
         except KeyError as e:
             raise ValueError(f"detector dict lacks {e.args[0]!r}") from None
@@ -304,6 +343,14 @@ class Detector(NamedTuple):
             raise ValueError(
                 "detector dict's interferers must be rows of one length, one score each, with"
                 f" suppress_s: {d!r}"
+            )
+        if det.occupied_thresholds and (
+            len(det.occupied_thresholds) != len(det.accumulated_frames)
+            or any(len(r) != len(det.interferers) for r in det.occupied_thresholds)
+        ):
+            raise ValueError(
+                "detector dict's occupied_thresholds must hold one row per accumulated_frames"
+                f" length, one value per interferer: {d!r}"
             )
         return det
 
@@ -641,6 +688,46 @@ def accumulated_nulls(
     return out
 
 
+def interferer_regions(engine: EvidenceEngine, points, width_s: float) -> list[np.ndarray]:
+    """Per interferer ``points (K, D)``: the grid indices whose pair TDOAs all lie within
+    ``width_s`` of its own (the directions its suppression removes whole), the nearest
+    grid point always among them."""
+    pts = np.asarray(points, np.float64).reshape(-1, engine.mics.shape[1])
+    tau_g = engine.pair_tdoas(engine.grid)  # (G, P)
+    out = []
+    for tau in engine.pair_tdoas(pts):
+        d = np.abs(tau_g - tau[None])
+        idx = np.flatnonzero(np.all(d <= width_s, axis=1))
+        near = int(np.argmin(np.max(d, axis=1)))
+        out.append(np.union1d(idx, [near]).astype(np.int64))
+    return out
+
+
+def occupancy_scores(engine: EvidenceEngine, mean_gccs, regions) -> np.ndarray:
+    """``(B, K)``: the peak over each interferer's region (:func:`interferer_regions`) of
+    the map of mean GCCs ``(B, P, W)`` (nothing suppressed), over the pair count: how much
+    coherence a window holds in a machine's direction."""
+    m = engine.maps(mean_gccs)
+    return np.stack([m[:, r].max(axis=1) for r in regions], axis=1) / engine.num_pairs
+
+
+def occupancy_nulls(
+    engine: EvidenceEngine, gccs, points, lengths, draws: int, width_s: float, rng, chunk=128
+) -> np.ndarray:
+    """Null samples ``(len(lengths), K, draws)`` of :func:`occupancy_scores` on random
+    windows of ``n`` distinct noise-only frames ``gccs (L, P, W)`` per length: the
+    machines alone in their directions."""
+    g = np.asarray(gccs, np.float32)
+    regions = interferer_regions(engine, points, width_s)
+    out = np.empty((len(lengths), len(regions), int(draws)))
+    for a, n in enumerate(lengths):
+        for i in range(0, int(draws), chunk):
+            b = min(chunk, int(draws) - i)
+            idx = np.argpartition(rng.random((b, g.shape[0])), int(n) - 1, axis=1)[:, : int(n)]
+            out[a, :, i : i + b] = occupancy_scores(engine, g[idx].mean(axis=1), regions).T
+    return out
+
+
 def learn_interferers(
     engine: EvidenceEngine,
     gccs,
@@ -975,6 +1062,7 @@ def calibrate_detector(
     loose = () if window_rate is None else tuple(quantile(x, float(window_rate)) for x in nulls)
     wrate = None if window_rate is None else float(window_rate)
     acc: tuple = (None, (), ())
+    occ: tuple = (None, ())
     if accumulated_rate is not None:
         use = tuple(v for v in lengths if v <= int(ok.sum()))
         samples = accumulated_nulls(
@@ -985,6 +1073,15 @@ def calibrate_detector(
             tuple(quantile(x, float(accumulated_rate)) for x in per_k) for per_k in samples
         )
         acc = (float(accumulated_rate), use, rows)
+        if known[0]:
+            occ_null = occupancy_nulls(
+                engine, gccs[ok], known[0], use, int(window_draws), float(width),
+                np.random.default_rng([int(seed), 61]),
+            )  # fmt: skip
+            occ = (
+                OCCUPIED_RATE,
+                tuple(tuple(quantile(x, OCCUPIED_RATE) for x in per_j) for per_j in occ_null),
+            )
         if sup is None:
             sup = float(width)
     if known[0] and sup is None:
@@ -992,14 +1089,14 @@ def calibrate_detector(
     if floor_s is None:
         threshold = quantile(scores[ok], p)
         return Detector(
-            threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc, *known
+            threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc, *known, *occ
         )
     w = max(1, round(float(floor_s) * engine.fs / engine.frame))
     rises = level_rise(levels, w)
     threshold, rise_db, q = union_thresholds(scores[ok], rises[ok], p)
     what += f" or level rise over a {w}-frame floor (each at {q:.3g})"
     return Detector(
-        threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc, *known
+        threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc, *known, *occ
     )
 
 
@@ -1037,4 +1134,5 @@ __all__ += ["DEFAULT_FLOOR_S", "DEFAULT_NEXT_SOURCES", "DEFAULT_WINDOW_RATE"]
 __all__ += ["accumulated_score", "accumulated_nulls", "random_masks"]
 __all__ += ["DEFAULT_WINDOW_FRAMES", "DEFAULT_WINDOW_DRAWS", "DEFAULT_ACCUMULATED_RATE"]
 __all__ += ["learn_interferers", "DEFAULT_INTERFERERS", "INTERFERER_FRAMES", "INTERFERER_RATE"]
-__all__ += ["INTERFERER_DRAWS", "INTERFERER_DIFFUSE_FRAMES"]
+__all__ += ["INTERFERER_DRAWS", "INTERFERER_DIFFUSE_FRAMES", "OCCUPIED_RATE"]
+__all__ += ["interferer_regions", "occupancy_scores", "occupancy_nulls"]

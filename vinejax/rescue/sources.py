@@ -222,7 +222,13 @@ def find_sources(
     if valid.size == 0:
         return []
     gccs = evidence.gccs[valid]
-    known = detector.interferer_mask(eng)  # the site's machinery, suppressed from the start
+    # the site's machinery, suppressed from the start, except where a window holds more
+    # than the machine in its direction (a victim there: Detector.occupied)
+    known = (
+        None
+        if not detector.interferers
+        else detector.interferer_mask(eng, keep=~detector.occupied(eng, gccs))
+    )
     mask = np.ones(gccs.shape[1:], np.float32) if known is None else known
     rng = np.random.default_rng(seed)
     out: list[SourceEstimate] = []
