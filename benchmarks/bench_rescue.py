@@ -624,6 +624,65 @@ def track_ratios(pos, estimates, idx, truth, arrival) -> dict:
     }
 
 
+def follow_tracker(ev, truth, arrival=None, lags=(), **kw) -> dict:
+    """One ``Tracker("far", **kw)`` over a scene's detected frames (their scores passed):
+    switches of the track matched to the source (:func:`matched_ids`) and of the
+    RTS-smoothed paths, the filter / smoother error ratios to the per-frame error on the
+    same frames; with ``arrival`` also against the arrival direction and, per lag of
+    ``lags``, the fixed-lag paths' ratios and switches."""
+    from vinejax.rescue import Tracker
+
+    t_mid = ev.times + ev.frame_s / 2
+    tracker = Tracker("far", dim=2, keep_history=True, **kw)
+    frames, filt = [], {}
+    for i in range(ev.times.size):
+        det = bool(ev.detected[i] and ev.valid[i])
+        z, sc = (ev.estimates[i][None], ev.scores[i : i + 1]) if det else (None, None)
+        tracks = tracker.update(float(t_mid[i]), z, None, sc)
+        if det:
+            frames.append((i, [tr.id for tr in tracks]))
+            filt.update({(tr.id, i): tr.position for tr in tracks})
+    paths = {k: tracker.smoothed(k) for k in {k for _, ids in frames for k in ids}}
+
+    def smooth(k, i):
+        return paths[k].positions[np.searchsorted(paths[k].times, t_mid[i])]
+
+    def n_switches(ids):
+        ids = [k for k in ids if k > 0]
+        return sum(1 for a, b in zip(ids, ids[1:], strict=False) if a != b)
+
+    ids = matched_ids(frames, lambda k, i: filt[k, i], truth)
+    on = [(i, k) for (i, _), k in zip(frames, ids, strict=True) if k > 0]
+    idx = np.array([i for i, _ in on], np.int64)
+    ref = truth if arrival is None else arrival
+    f = track_ratios([filt[k, i] for i, k in on], ev.estimates, idx, truth, ref)
+    sm = track_ratios([smooth(k, i) for i, k in on], ev.estimates, idx, truth, ref)
+    out = {
+        "switches": n_switches(ids),
+        "switches_smoothed_paths": n_switches(matched_ids(frames, smooth, truth)),
+        "frames_on_source": len(on),
+        "filter_ratio": f["ratio"],
+        "smoothed_ratio": sm["ratio"],
+    }
+    if arrival is None:
+        return out
+    out["filter_arrival_ratio"] = f["arrival_ratio"]
+    out["smoothed_arrival_ratio"] = sm["arrival_ratio"]
+    for lag in lags:
+        lp = {k: tracker.smoothed(k, lag=lag) for k in paths}
+
+        def lagged(k, i, lp=lp):
+            return lp[k].positions[np.searchsorted(lp[k].times, t_mid[i])]
+
+        r = track_ratios([lagged(k, i) for i, k in on], ev.estimates, idx, truth, arrival)
+        out[f"lag_{lag:g}s"] = {
+            "ratio": r["ratio"],
+            "arrival_ratio": r["arrival_ratio"],
+            "switches_paths": n_switches(matched_ids(frames, lagged, truth)),
+        }
+    return out
+
+
 def section_track(ctx: Context) -> dict:
     """A source at 1 m/s on a 2 m circle: track error vs per-frame error, switches.
 
@@ -814,6 +873,12 @@ def section_track(ctx: Context) -> dict:
             "verdict_switches_smoothed": _verdict(sw_smooth <= allowed),
             "readings": readings,
             "arrival_per_frame_error_same_frames_deg": arrival_frame,
+            # the same scene with Tracker(score_noise=the detector's threshold): frames
+            # detected with a weak map peak (by the level rise) weigh less
+            "score_noise": follow_tracker(
+                ev, truth, arrival, TRACK_LAGS_S, score_noise=ctx.detector["far"].threshold
+            )
+            | {"reference": float(ctx.detector["far"].threshold)},
         }
         out.append(row)
         print(
@@ -1202,6 +1267,38 @@ def _markdown(res: dict) -> str:
                     f" | {' | '.join(cells)} |"
                     f" {' / '.join(str(rd[k]['switches_paths']) for k in lag_keys)} |"
                     f" {' / '.join(verdicts)} |"
+                )
+            lines.append("")
+        rows_s = [r for r in tr["rows"] if r.get("score_noise")]
+        if rows_s:
+            ref = rows_s[0]["score_noise"]["reference"]
+            lk = [k for k in rows_s[0]["score_noise"] if k.startswith("lag_")]
+            lines += [
+                f"With `Tracker(score_noise={ref:.3f})` (the far-field detector's threshold):"
+                " a detection whose map peak score s is below it has the measurement sd 8 deg"
+                " x threshold / s. Ratios against the arrival direction (in brackets against"
+                " the scene's truth); switches of the matched track (filter), of the"
+                " fixed-lag and of the smoothed paths.",
+                "",
+                "| source | microphones | filter | "
+                + " | ".join(f"fixed lag {k[4:]}" for k in lk)
+                + " | smoothed | switches: filter / "
+                + " / ".join(k[4:] for k in lk)
+                + " / smoothed |",
+                "|---|---|---|" + "---|" * len(lk) + "---|---|",
+            ]
+            for r in rows_s:
+                ms = r.get("mic_sigma_m")
+                mic = "-" if ms is None else ("exact" if ms == 0 else f"{100 * ms:g} cm error")
+                g = r["score_noise"]
+                lines.append(
+                    f"| {r['kind']} | {mic} | {g['filter_arrival_ratio']:.3f}"
+                    f" ({g['filter_ratio']:.3f}) | "
+                    + " | ".join(f"{g[k]['arrival_ratio']:.3f} ({g[k]['ratio']:.3f})" for k in lk)
+                    + f" | {g['smoothed_arrival_ratio']:.3f} ({g['smoothed_ratio']:.3f}) |"
+                    f" {g['switches']} / "
+                    + " / ".join(str(g[k]["switches_paths"]) for k in lk)
+                    + f" / {g['switches_smoothed_paths']} |"
                 )
             lines.append("")
     for c in (res.get("cost") or {}).values():

@@ -66,12 +66,14 @@ SETTING_TEXT = {
     "5deg+merge": "5 deg, merging",
     "8deg": "8 deg, no merging",
     "defaults": "the defaults: 8 deg, merging",
+    "score_noise": "the defaults with score_noise = the detector's threshold",
 }
 SETTINGS = {
     "former": {"measurement_noise": math.radians(5.0), "merge_gate": False},
     "5deg+merge": {"measurement_noise": math.radians(5.0)},
     "8deg": {"merge_gate": False},
     "defaults": {},
+    "score_noise": {"score_noise": "threshold"},  # the far-field detector's, at run time
 }
 
 
@@ -88,57 +90,8 @@ def _switches(ids) -> int:
 
 
 def follow(ev, truth, arrival=None, lags=(), **kw) -> dict:
-    """One tracker setting over a scene's evidence: switches and error ratios (and, with
-    ``arrival`` (L, 2), the ratios against the direction the sound arrives from; with
-    ``lags``, the same for the fixed-lag paths ``Tracker.smoothed(id, lag=)``)."""
-    from vinejax.rescue import Tracker
-
-    t_mid = ev.times + ev.frame_s / 2
-    tracker = Tracker("far", dim=2, keep_history=True, **kw)
-    frames, filt = [], {}
-    for i in range(ev.times.size):
-        det = bool(ev.detected[i] and ev.valid[i])
-        tracks = tracker.update(float(t_mid[i]), ev.estimates[i][None] if det else None)
-        if det:
-            frames.append((i, [tr.id for tr in tracks]))
-            filt.update({(tr.id, i): tr.position for tr in tracks})
-    paths = {k: tracker.smoothed(k) for k in {k for _, ids in frames for k in ids}}
-
-    def smooth(k, i):
-        p = paths[k]
-        return p.positions[np.searchsorted(p.times, t_mid[i])]
-
-    ids = br.matched_ids(frames, lambda k, i: filt[k, i], truth)
-    on = [(i, k) for (i, _), k in zip(frames, ids, strict=True) if k > 0]
-    fe = np.mean([_angle(ev.estimates[i], truth[i]) for i, _ in on])
-    extra = {}
-    if arrival is not None:
-        idx = np.array([i for i, _ in on], np.int64)
-        extra["filter_arrival_ratio"] = br.track_ratios(
-            [filt[k, i] for i, k in on], ev.estimates, idx, truth, arrival
-        )["arrival_ratio"]
-        extra["smoothed_arrival_ratio"] = br.track_ratios(
-            [smooth(k, i) for i, k in on], ev.estimates, idx, truth, arrival
-        )["arrival_ratio"]
-        for lag in lags:
-            lp = {k: tracker.smoothed(k, lag=lag) for k in paths}
-
-            def lagged(k, i, lp=lp):
-                return lp[k].positions[np.searchsorted(lp[k].times, t_mid[i])]
-
-            r = br.track_ratios([lagged(k, i) for i, k in on], ev.estimates, idx, truth, arrival)
-            extra[f"lag_{lag:g}s"] = {
-                "ratio": r["ratio"],
-                "arrival_ratio": r["arrival_ratio"],
-                "switches_paths": _switches(br.matched_ids(frames, lagged, truth)),
-            }
-    return extra | {
-        "switches": _switches(ids),
-        "switches_smoothed_paths": _switches(br.matched_ids(frames, smooth, truth)),
-        "frames_on_source": len(on),
-        "filter_ratio": float(np.mean([_angle(filt[k, i], truth[i]) for i, k in on]) / fe),
-        "smoothed_ratio": float(np.mean([_angle(smooth(k, i), truth[i]) for i, k in on]) / fe),
-    }
+    """One tracker setting over a scene's evidence (``bench_rescue.follow_tracker``)."""
+    return br.follow_tracker(ev, truth, arrival, lags, **kw)
 
 
 def white_equivalent_deg(ev, truth) -> dict:
@@ -182,9 +135,11 @@ def main(argv: list[str] | None = None) -> int:
         row = {"seed": seed, "azimuth0_deg": az0, "mic_sigma_m": sigma, "held_out": held_out}
         row.update(white_equivalent_deg(ev, truth))
         arrival = br.arrival_directions(sc, ev.times + ev.frame_s / 2)
+        thr = ctx.detector["far"].threshold
         row["settings"] = {
-            name: follow(ev, truth, **kw) if name != "defaults" else
-            follow(ev, truth, arrival, br.TRACK_LAGS_S, **kw)
+            name: follow(ev, truth, **kw) if name not in ("defaults", "score_noise") else
+            follow(ev, truth, arrival, br.TRACK_LAGS_S,
+                   **{k: thr if v == "threshold" else v for k, v in kw.items()})
             for name, kw in SETTINGS.items()
         }  # fmt: skip
         row["seconds"] = time.perf_counter() - t
@@ -269,11 +224,18 @@ def markdown(res: dict) -> str:
         + ".",
         "",
     ]
-    dflt = [r["settings"].get("defaults", {}) for r in res["rows"]]
+    for setting in ("defaults", "score_noise"):
+        lines += _lag_table(res, setting)
+    return "\n".join(lines)
+
+
+def _lag_table(res: dict, setting: str) -> list[str]:
+    lines: list[str] = []
+    dflt = [r["settings"].get(setting, {}) for r in res["rows"]]
     lags = [k for k in (dflt[0] if dflt else {}) if k.startswith("lag_")]
     if lags and all("filter_arrival_ratio" in d for d in dflt):
         lines += [
-            "The defaults against the direction the sound arrives from (the source r / c ="
+            f"Setting {setting} against the direction the sound arrives from (the source r / c ="
             " 5.8 ms earlier: bench_rescue.arrival_directions), with the fixed-lag paths"
             " (`Tracker.smoothed(id, lag=L)`: a live display L s late): error ratios, in"
             " brackets against the scene's truth, and the switches of the fixed-lag paths.",
@@ -304,7 +266,7 @@ def markdown(res: dict) -> str:
             + ".",
             "",
         ]
-    return "\n".join(lines)
+    return lines
 
 
 if __name__ == "__main__":
