@@ -673,6 +673,7 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
       the exit status (0).
     """
     import sys
+    from concurrent.futures import ThreadPoolExecutor
 
     import numpy as np
 
@@ -681,10 +682,14 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
     from vinejax.rescue.engine import make_engine
     from vinejax.rescue.evidence import frame_evidence, integrate
 
-    signals = np.asarray(signals, dtype=np.float32)  # a WavStream is read once, here
     dim = mics.shape[1]
     level = DEFAULT_LEVEL if args.level is None else args.level
     p_fa = DEFAULT_FALSE_ALARM if args.false_alarm is None else args.false_alarm
+    # a WavStream is read once (float32), on a thread while the engine and detector are set
+    # up (the read and the conversion release the GIL)
+    pool = ThreadPoolExecutor(1)
+    reading = pool.submit(np.asarray, signals, np.float32)
+    pool.shutdown(wait=False)
     try:
         engine = make_engine(
             mics, grid, fs, field=args.field, band=band, frame=args.frame, cache=True
@@ -700,6 +705,7 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
                 " cached) ..."
             )
             detector = calibrate(engine, p_fa)
+        signals = reading.result()
         ev = frame_evidence(
             signals, mics, fs, grid=grid, frame=args.frame, hop=args.hop, detector=detector,
             gaps=gaps or None, engine=engine,
