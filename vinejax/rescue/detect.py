@@ -114,8 +114,11 @@ DEFAULT_WINDOW_FRAMES = (1, 2, 4, 8, 16, 32, 64)
 #: random noise windows drawn per calibrated length for the accumulated null
 DEFAULT_WINDOW_DRAWS = 2000
 #: most KNOWN INTERFERERS learned from a noise-only recording (calibrate_detector's
-#: interferers; learn_interferers): chosen by measurement, benchmarks/bench_rescue.py
-#: --sections two (see calibrate_detector)
+#: interferers; learn_interferers), chosen by measurement: on the benchmark's sites (one
+#: machine each, benchmarks/bench_rescue.py --sections two) the second candidate never
+#: passes the learning test, so 1 and 2 read the same there (white 13 dB, 10 sites: both
+#: learn exactly the one machine), while a site with two machines
+#: (tests/test_rescue_detect.py's planted recording) needs 2; 0 turns learning off
 DEFAULT_INTERFERERS = 2
 #: frames per window of the interferer learning test, its rate per candidate and draws
 INTERFERER_FRAMES = 64

@@ -25,9 +25,16 @@ own score and calibrated region (:func:`vinejax.rescue.evidence.estimate_window`
 Measured (``benchmarks/bench_rescue.py --sections two``): in the rooms, the stop rule's
 noise-only nulls are set by the noise's static directional sources (the calibration's
 free-field ducts, or the site's machinery in a recording), which accumulate like a
-source; a second talker's residue after the first is suppressed is often below them, so
-the further-source tests are conservative there (no spurious second source in the
-single-source scenes) and find both sources in only part of the windows.
+source; a second talker's residue after the first is suppressed is often below them.
+With a noise-only recording of the site the detector learns that machinery as KNOWN
+INTERFERERS (:attr:`~vinejax.rescue.detect.Detector.interferers`): they are suppressed in
+every window before the search (never reported; a victim within ~10 degrees of one is
+suppressed with it, unless the window holds more than the machine there:
+:meth:`~vinejax.rescue.detect.Detector.occupied`) and in the noise the further-source
+thresholds are calibrated on, which then fall to the diffuse field's level. At that
+level reflections and the rest of the first source's peak can pass too: the RELATIVE
+stop rule (``relative_stop``, :data:`DEFAULT_RELATIVE_STOP`) stops at a further source
+weaker than that share of the first's accumulated score.
 
 The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
 the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
@@ -72,7 +79,11 @@ __all__ = ["SourceEstimate", "find_sources", "default_suppression", "DEFAULT_REL
 #: the first's in 96 one-source windows is at most 0.348 (6 windows have a second; 99th
 #: percentile 0.32), so 0.35, the smallest 0.05 step above all of them; two-talker
 #: windows there keep their seconds (ratios ~0.6-0.8 at 13 dB; speech 13 dB both-found
-#: 67 % with the rule and without it)
+#: 67 % with the rule and without it). That run predates Detector.occupied; rerun after
+#: it (``--relative 0.35,0.5 --tag two_heldout_final``) one one-source window of 96 has a
+#: second (ratio 0.43, not stopped), and 0.35 changes no held-out figure (0.5 costs white
+#: 0 dB both-found 54 -> 42 %); the benchmark's reading without it is
+#: ``bench_rescue.py --sections two``'s "no relative stop" row
 DEFAULT_RELATIVE_STOP = 0.35
 
 
