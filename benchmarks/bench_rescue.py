@@ -1019,6 +1019,38 @@ def ctx_repeat(c: dict) -> int:
     return max(len(v) for v in c["runs"].values())
 
 
+def table_head(lead, lags, after, last) -> list[str]:
+    """A markdown table's header and rule: the columns ``lead``, ``lags`` (one per fixed
+    lag), ``after``, then one column of the names ``last`` joined by " / "."""
+    cols = [*lead, *lags, *after, " / ".join(last)]
+    return ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+
+
+def mic_label(sigma_m) -> str:
+    """A table's microphone column: ``exact``, ``N cm error`` or ``-`` (not recorded)."""
+    if sigma_m is None:
+        return "-"
+    return "exact" if sigma_m == 0 else f"{100 * sigma_m:g} cm error"
+
+
+def reading_cells(g: dict, lags, fmt: str = "{:.3f}", unit: str = "") -> str:
+    """Markdown cells of one tracker reading ``g``: the ratio against the arrival
+    direction (in brackets against the scene's truth) of the filter, each fixed lag in
+    ``lags`` and the smoother, then the switches (filter / each lag's paths / smoothed
+    paths)."""
+
+    def pair(a, b) -> str:
+        return f"{fmt.format(a)}{unit} ({fmt.format(b)}{unit})"
+
+    cells = [pair(g["filter_arrival_ratio"], g["filter_ratio"])]
+    cells += [pair(g[k]["arrival_ratio"], g[k]["ratio"]) for k in lags]
+    cells.append(pair(g["smoothed_arrival_ratio"], g["smoothed_ratio"]))
+    switches = [g["switches"], *(g[k]["switches_paths"] for k in lags)]
+    return (
+        " | ".join(cells) + " | " + " / ".join(map(str, [*switches, g["switches_smoothed_paths"]]))
+    )
+
+
 def _fmt(v, unit: str = " deg") -> str:
     return "-" if v is None else f"{v:.2f}{unit}"
 
@@ -1239,16 +1271,15 @@ def _markdown(res: dict) -> str:
                 " to L s after it (a live display L s late; `Tracker.lagged`). In brackets the"
                 " ratio against the scene's truth (the table above).",
                 "",
-                "| source | microphones | per-frame error | filter (ratio) | "
-                + " | ".join(f"fixed lag {k[4:]} (ratio)" for k in lag_keys)
-                + " | smoothed (ratio) | switches, fixed-lag paths | verdicts filter / "
-                + " / ".join(k[4:] for k in lag_keys)
-                + " / smoothed |",
-                "|---|---|---|---|" + "---|" * len(lag_keys) + "---|---|---|",
+                *table_head(
+                    ["source", "microphones", "per-frame error", "filter (ratio)"],
+                    [f"fixed lag {k[4:]} (ratio)" for k in lag_keys],
+                    ["smoothed (ratio)", "switches, fixed-lag paths"],
+                    ["verdicts filter", *(k[4:] for k in lag_keys), "smoothed"],
+                ),
             ]
             for r in rows_r:
-                ms = r.get("mic_sigma_m")
-                mic = "-" if ms is None else ("exact" if ms == 0 else f"{100 * ms:g} cm error")
+                mic = mic_label(r.get("mic_sigma_m"))
                 rd = r["readings"]
                 keys = ["filter", *lag_keys, "smoothed"]
                 cells = [
@@ -1280,26 +1311,16 @@ def _markdown(res: dict) -> str:
                 " the scene's truth); switches of the matched track (filter), of the"
                 " fixed-lag and of the smoothed paths.",
                 "",
-                "| source | microphones | filter | "
-                + " | ".join(f"fixed lag {k[4:]}" for k in lk)
-                + " | smoothed | switches: filter / "
-                + " / ".join(k[4:] for k in lk)
-                + " / smoothed |",
-                "|---|---|---|" + "---|" * len(lk) + "---|---|",
+                *table_head(
+                    ["source", "microphones", "filter"],
+                    [f"fixed lag {k[4:]}" for k in lk],
+                    ["smoothed"],
+                    ["switches: filter", *(k[4:] for k in lk), "smoothed"],
+                ),
             ]
             for r in rows_s:
-                ms = r.get("mic_sigma_m")
-                mic = "-" if ms is None else ("exact" if ms == 0 else f"{100 * ms:g} cm error")
-                g = r["score_noise"]
-                lines.append(
-                    f"| {r['kind']} | {mic} | {g['filter_arrival_ratio']:.3f}"
-                    f" ({g['filter_ratio']:.3f}) | "
-                    + " | ".join(f"{g[k]['arrival_ratio']:.3f} ({g[k]['ratio']:.3f})" for k in lk)
-                    + f" | {g['smoothed_arrival_ratio']:.3f} ({g['smoothed_ratio']:.3f}) |"
-                    f" {g['switches']} / "
-                    + " / ".join(str(g[k]["switches_paths"]) for k in lk)
-                    + f" / {g['switches_smoothed_paths']} |"
-                )
+                cells = reading_cells(r["score_noise"], lk)
+                lines.append(f"| {r['kind']} | {mic_label(r.get('mic_sigma_m'))} | {cells} |")
             lines.append("")
     for c in (res.get("cost") or {}).values():
         b = c["best_s"]

@@ -234,30 +234,18 @@ def _lag_table(res: dict, setting: str) -> list[str]:
     dflt = [r["settings"].get(setting, {}) for r in res["rows"]]
     lags = [k for k in (dflt[0] if dflt else {}) if k.startswith("lag_")]
     if lags and all("filter_arrival_ratio" in d for d in dflt):
+        head, cols = ["seed", "microphones", "filter"], [f"lag {k[4:]}" for k in lags]
         lines += [
             f"Setting {setting} against the direction the sound arrives from (the source r / c ="
             " 5.8 ms earlier: bench_rescue.arrival_directions), with the fixed-lag paths"
             " (`Tracker.smoothed(id, lag=L)`: a live display L s late): error ratios, in"
             " brackets against the scene's truth, and the switches of the fixed-lag paths.",
             "",
-            "| seed | microphones | filter | "
-            + " | ".join(f"lag {k[4:]}" for k in lags)
-            + " | smoother | switches: filter / "
-            + " / ".join(f"lag {k[4:]}" for k in lags)
-            + " / smoothed |",
-            "|---|---|---|" + "---|" * len(lags) + "---|---|",
+            *br.table_head(head, cols, ["smoother"], ["switches: filter", *cols, "smoothed"]),
         ]
         for r, d in zip(res["rows"], dflt, strict=True):
-            mic = "exact" if r["mic_sigma_m"] == 0 else f"{100 * r['mic_sigma_m']:g} cm error"
-            lines.append(
-                f"| {r['seed']} | {mic} | {d['filter_arrival_ratio']:.2f}x"
-                f" ({d['filter_ratio']:.2f}x) | "
-                + " | ".join(f"{d[k]['arrival_ratio']:.2f}x ({d[k]['ratio']:.2f}x)" for k in lags)
-                + f" | {d['smoothed_arrival_ratio']:.2f}x ({d['smoothed_ratio']:.2f}x) |"
-                f" {d['switches']} / "
-                + " / ".join(str(d[k]["switches_paths"]) for k in lags)
-                + f" / {d['switches_smoothed_paths']} |"
-            )
+            cells = br.reading_cells(d, lags, "{:.2f}", "x")
+            lines.append(f"| {r['seed']} | {br.mic_label(r['mic_sigma_m'])} | {cells} |")
         ok = {k: sum(d[k]["switches_paths"] <= 1 for d in dflt) for k in lags}
         lines += [
             "",
