@@ -28,6 +28,28 @@ MICS = np.asarray(geometry.preset("circle").positions(), np.float32)
 GRID = grids.azimuth_grid(2.0)
 
 
+def _talkers(**noise):
+    """Jitted ``sim(keys (W,), az1 (W,), az2 (W,), gain2) -> (W, F, M, N)``: windows of a
+    far-field talker at ``az1`` in diffuse + sensor noise (``noise``: more of
+    simulate_frames' noise options, e.g. a machine) plus ``gain2`` times a second talker
+    at ``az2``."""
+
+    def one(key, a1, a2, gain2):
+        u1 = jnp.stack([jnp.cos(a1), jnp.sin(a1)])
+        u2 = jnp.stack([jnp.cos(a2), jnp.sin(a2)])
+        x1 = simulate.simulate_frames(
+            key, MICS, u1, FS, F, N, snr_db=0.0, field="far", noise="diffuse",
+            sensor_noise_db=16.0, **noise,
+        )  # fmt: skip
+        x2 = simulate.simulate_frames(
+            jax.random.fold_in(key, 7), MICS, u2, FS, F, N, snr_db=80.0,
+            field="far", noise="white",
+        )  # fmt: skip
+        return x1 + gain2 * x2
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
+
+
 @pytest.fixture(scope="module")
 def setup():
     eng = make_engine(MICS, GRID, FS, frame=N, field="far")
@@ -38,21 +60,7 @@ def setup():
     az1 = rng.uniform(-math.pi, math.pi, W)
     az2 = az1 + math.radians(60.0)
     keys = jax.random.split(jax.random.PRNGKey(2), W)
-
-    def one(key, a1, a2, gain2):
-        u1 = jnp.stack([jnp.cos(a1), jnp.sin(a1)])
-        u2 = jnp.stack([jnp.cos(a2), jnp.sin(a2)])
-        x1 = simulate.simulate_frames(
-            key, MICS, u1, FS, F, N, snr_db=0.0, field="far",
-            noise="diffuse", sensor_noise_db=16.0,
-        )  # fmt: skip
-        x2 = simulate.simulate_frames(
-            jax.random.fold_in(key, 7), MICS, u2, FS, F, N, snr_db=80.0,
-            field="far", noise="white",
-        )  # fmt: skip
-        return x1 + gain2 * x2
-
-    sim = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
+    sim = _talkers()
     two = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 1.0))
     one_src = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 0.0))
     return eng, det, az1, az2, two, one_src
@@ -233,21 +241,7 @@ def machine_setup(setup):
     az1 = rng.uniform(-math.pi / 3, math.pi / 3, W)
     az2 = az1 + math.radians(60.0)
     keys = jax.random.split(jax.random.PRNGKey(43), W)
-
-    def one(key, a1, a2, gain2):
-        u1 = jnp.stack([jnp.cos(a1), jnp.sin(a1)])
-        u2 = jnp.stack([jnp.cos(a2), jnp.sin(a2)])
-        x1 = simulate.simulate_frames(
-            key, MICS, u1, FS, F, N, snr_db=0.0, field="far", noise="diffuse",
-            sensor_noise_db=16.0, **kw,
-        )  # fmt: skip
-        x2 = simulate.simulate_frames(
-            jax.random.fold_in(key, 7), MICS, u2, FS, F, N, snr_db=80.0,
-            field="far", noise="white",
-        )  # fmt: skip
-        return x1 + gain2 * x2
-
-    sim = jax.jit(jax.vmap(one, in_axes=(0, 0, 0, None)))
+    sim = _talkers(**kw)
     two = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 1.0))
     one_src = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 0.0))
     at = jnp.full(W, math.radians(MACHINE_AZ))  # one talker in the machine's direction
