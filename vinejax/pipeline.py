@@ -425,7 +425,8 @@ def aligned_zeros(shape, dtype=np.float32, align: int = INPUT_ALIGN) -> np.ndarr
 def thread_map(fn, n: int, *, workers: int | None = None, first_alone: bool = True) -> list:
     """``[fn(i) for i in range(n)]``, the calls on ``workers`` threads (default
     :func:`default_workers`), the results in order: for calls of compiled XLA programs,
-    which run on one core each and release the GIL. With ``first_alone`` the first call
+    which release the GIL (a call keeps its own fusions on few cores: several calls at
+    once fill the rest). With ``first_alone`` the first call
     runs before the others start (it loads or compiles the program once). The first
     error is raised once every thread has stopped."""
     out: list = [None] * int(n)

@@ -784,7 +784,7 @@ def _windows(ev, args, level: float, integrate) -> tuple[list, list[list[dict]]]
     windows = integrate(ev, window_s=args.integrate, level=level, skip_detected=sources)
     full = []
     found = []
-    # the windows on every core (each one's random draws are its own: the same numbers)
+    # the windows on threads (each one's random draws are its own: the same numbers)
     each = thread_map(lambda w: _window_sources(ev, windows[w], args, level), len(windows))
     for w, (win, items) in enumerate(zip(windows, each, strict=True)):
         if items is None:  # no source: the window's own estimate, not detected

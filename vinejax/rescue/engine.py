@@ -393,9 +393,10 @@ class EvidenceEngine:
         """:meth:`weighted_peaks` of several windows: ``weights (W, R, n)``, ``gccs (W, n,
         P, L)``, grid maxima ``indices (W,)``, ``dmics (W, R, M, D)`` -> ``(W, R, D)``, the
         numbers of one :meth:`weighted_peaks` per window (the same compiled call), the
-        calls on every core (:func:`vinejax.pipeline.thread_map`: one XLA:CPU call runs
-        on one core). One call of many windows (``vmap``) ran 2.7x slower on XLA:CPU
-        than as many calls of one (16 windows: 291 vs 108 ms)."""
+        calls on every core (:func:`vinejax.pipeline.thread_map`: 30 windows of the paper's
+        circle, 0.2 -> 0.16 s; one call already spreads its larger fusions over the
+        cores). One call of many windows (``vmap``) ran 2.7x slower on XLA:CPU than as
+        many calls of one (16 windows: 291 vs 108 ms)."""
         w = np.asarray(weights, np.float32)
         g = np.asarray(gccs, np.float32)
         d = np.asarray(dmics, np.float32)
