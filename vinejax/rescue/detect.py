@@ -235,12 +235,16 @@ class Detector(NamedTuple):
         if not k or self.occupied_rate is None or not self.occupied_thresholds:
             return np.zeros(k, bool)
         g = np.asarray(gccs, np.float32)
-        j = int(np.searchsorted(np.asarray(self.accumulated_frames), g.shape[0], "right")) - 1
+        j = self._length_index(g.shape[0])
         if j < 0:
             return np.zeros(k, bool)
         regions = interferer_regions(engine, self.interferers, float(self.suppress_s))
         got = occupancy_scores(engine, g.mean(axis=0)[None], regions)[0]
         return got > np.asarray(self.occupied_thresholds[j])
+
+    def _length_index(self, n_frames: int) -> int:
+        """Index of the longest calibrated accumulated length <= ``n_frames`` (-1: none)."""
+        return int(np.searchsorted(np.asarray(self.accumulated_frames), int(n_frames), "right")) - 1
 
     def accumulated_threshold(self, n_frames: int, k: int) -> float | None:
         """Threshold of :func:`accumulated_score` for a window of ``n_frames`` valid frames
@@ -250,7 +254,7 @@ class Detector(NamedTuple):
         accumulated test (or for a window shorter than the shortest length)."""
         if self.accumulated_rate is None or not self.accumulated_frames:
             return None
-        j = int(np.searchsorted(np.asarray(self.accumulated_frames), int(n_frames), "right")) - 1
+        j = self._length_index(n_frames)
         if j < 0:
             return None
         row = self.accumulated_thresholds[j]
@@ -606,17 +610,18 @@ def suppressed_scores(
     around ``k`` distinct random grid directions / points (``width_s`` half-width,
     :meth:`EvidenceEngine.suppression_mask`): the null of a further source's score."""
     g = np.asarray(gccs, np.float32)
-    n_grid = engine.grid.shape[0]
-    k = min(int(k), n_grid)
-    pick = np.stack([rng.choice(n_grid, size=k, replace=False) for _ in range(g.shape[0])])
-    # all frames' (L, k, P) TDOAs at once, their masks chunk by chunk
-    tau = engine.pair_tdoas(engine.grid[pick.reshape(-1)]).reshape(g.shape[0], k, -1)
     out = []
-    for i in range(0, g.shape[0], 256):  # maps in chunks (G values per frame)
-        mask = engine.suppression_masks(tau[i : i + 256], width_s)  # (n, P, W)
-        maps = engine.maps(g[i : i + 256] * mask)
+    for i in range(0, g.shape[0], 256):  # masks and maps in chunks (G values per frame)
+        chunk = g[i : i + 256]
+        maps = engine.maps(chunk * random_masks(engine, chunk.shape[0], k, width_s, rng))
         out.append(np.asarray(activity_score(maps, engine.num_pairs, statistic)))
     return np.concatenate(out)
+
+
+def random_windows(rng, count: int, n_all: int, n: int) -> np.ndarray:
+    """``(count, n)`` indices: ``count`` random windows of ``n`` distinct frames of
+    ``n_all`` (the draws of the accumulated nulls and of the interferer learning)."""
+    return np.argpartition(rng.random((int(count), int(n_all))), int(n) - 1, axis=1)[:, : int(n)]
 
 
 def random_masks(engine: EvidenceEngine, count: int, k: int, width_s: float, rng) -> np.ndarray:
@@ -683,8 +688,7 @@ def accumulated_nulls(
             raise ValueError(f"window length {n} needs 1..{n_all} calibration frames")
         for i in range(0, int(draws), chunk):
             b = min(chunk, int(draws) - i)
-            idx = np.argpartition(rng.random((b, n_all)), n - 1, axis=1)[:, :n]
-            mean = g[idx].mean(axis=1)  # (b, P, W)
+            mean = g[random_windows(rng, b, n_all, n)].mean(axis=1)  # (b, P, W)
             for k in range(int(k_max) + 1):
                 m = engine.maps(mean * random_masks(engine, b, k, width_s, rng))
                 out[a, k, i : i + b] = activity_score(m, engine.num_pairs, statistic)
@@ -726,7 +730,7 @@ def occupancy_nulls(
     for a, n in enumerate(lengths):
         for i in range(0, int(draws), chunk):
             b = min(chunk, int(draws) - i)
-            idx = np.argpartition(rng.random((b, g.shape[0])), int(n) - 1, axis=1)[:, : int(n)]
+            idx = random_windows(rng, b, g.shape[0], int(n))
             out[a, :, i : i + b] = occupancy_scores(engine, g[idx].mean(axis=1), regions).T
     return out
 
@@ -772,7 +776,7 @@ def learn_interferers(
         raise ValueError("learn_interferers needs at least one frame of each noise")
     null = accumulated_nulls(engine, gd, (n,), count - 1, int(draws), width_s, rng, statistic)
     limits = np.quantile(null[0], 1.0 - float(rate), axis=-1, method="higher")  # (count,)
-    idx = np.argpartition(rng.random((int(draws), g.shape[0])), n - 1, axis=1)[:, :n]
+    idx = random_windows(rng, int(draws), g.shape[0], n)
     means = np.stack([g[i].mean(axis=0) for i in idx])  # (draws, P, W)
     mean_all = g.mean(axis=0)
     mask = np.ones(g.shape[1:], np.float32)
@@ -1134,7 +1138,7 @@ def _check_lengths(window_frames) -> tuple[int, ...]:
 __all__ += ["noise_frames", "score_frames", "score_levels", "calibration_key"]
 __all__ += ["level_rise", "union_thresholds", "suppressed_scores", "window_test"]
 __all__ += ["DEFAULT_FLOOR_S", "DEFAULT_NEXT_SOURCES", "DEFAULT_WINDOW_RATE"]
-__all__ += ["accumulated_score", "accumulated_nulls", "random_masks"]
+__all__ += ["accumulated_score", "accumulated_nulls", "random_masks", "random_windows"]
 __all__ += ["DEFAULT_WINDOW_FRAMES", "DEFAULT_WINDOW_DRAWS", "DEFAULT_ACCUMULATED_RATE"]
 __all__ += ["learn_interferers", "DEFAULT_INTERFERERS", "INTERFERER_FRAMES", "INTERFERER_RATE"]
 __all__ += ["INTERFERER_DRAWS", "INTERFERER_DIFFUSE_FRAMES", "OCCUPIED_RATE"]
