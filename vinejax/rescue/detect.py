@@ -1065,7 +1065,8 @@ def calibrate_detector(
         return float(np.quantile(x, 1.0 - rate, method="higher"))
 
     nxt = tuple(quantile(x, p) for x in nulls[1:])
-    sup = float(width) if nxt else None
+    # the suppression width, kept when any threshold or the interferers were made with it
+    sup = float(width) if nxt or accumulated_rate is not None or known[0] else None
     loose = () if window_rate is None else tuple(quantile(x, float(window_rate)) for x in nulls)
     wrate = None if window_rate is None else float(window_rate)
     acc: tuple = (None, (), ())
@@ -1089,10 +1090,6 @@ def calibrate_detector(
                 OCCUPIED_RATE,
                 tuple(tuple(quantile(x, OCCUPIED_RATE) for x in per_j) for per_j in occ_null),
             )
-        if sup is None:
-            sup = float(width)
-    if known[0] and sup is None:
-        sup = float(width)
     if floor_s is None:
         threshold = quantile(scores[ok], p)
         return Detector(
