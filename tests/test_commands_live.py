@@ -6,6 +6,7 @@ the session with its summary (exit 130/143), never a traceback."""
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import signal
@@ -61,6 +62,10 @@ BAD_VALUES = [
     ("--gate", "inf"),
     ("--max-lag", "0"),
     ("--integrate", "0"),
+    ("--track-lag", "-0.1"),
+    ("--track-lag", "x"),
+    ("--track-lag", "nan"),
+    ("--track-lag", "inf"),
     ("--integrate", "-1"),
     ("--false-alarm", "0"),
     ("--false-alarm", "0.9"),
@@ -112,6 +117,15 @@ CROSS = [
 @pytest.mark.parametrize("argv,start", CROSS, ids=["hop>frame", "frame<delays", "port"])
 def test_inconsistent_arguments_refused_early(capsys, argv, start):
     _refused(capsys, argv + ["--text"], start)
+
+
+def test_track_lag_without_the_kalman_tracker_refused(capsys):
+    """--smoothing replaces the Kalman tracker, whose history the lagged reading needs."""
+    _refused(
+        capsys,
+        ["--emulate", "--text", "--smoothing", "0.5", "--track-lag", "0.1"],
+        "vinejax live: error: --track-lag 0.1 reads the Kalman tracker",
+    )
 
 
 def test_emulator_options_without_emulate_refused(capsys):
@@ -394,6 +408,7 @@ LIVE_OPTIONS = [
     "--max-lag",
     "--integrate",
     "--false-alarm",
+    "--track-lag",
 ]
 
 
@@ -494,8 +509,10 @@ def test_accumulator_sums_the_detected_maps_of_the_window():
 
 
 def test_live_text_shows_tracks_and_the_accumulated_estimate(capsys, monkeypatch, tmp_path):
-    """The emulator's static source: a confirmed track and the accumulated map's peak
-    near it. The detector's calibration (a simulation compiled per array, run by
+    """The emulator's static source: a confirmed track, the accumulated map's peak and
+    the --track-lag reading near it; the lagged reading is the state 0.1 s (at most one
+    frame more) before the frame, and absent while the track is younger than that. The
+    detector's calibration (a simulation compiled per array, run by
     tests/test_commands_rescue.py) is replaced by one passing every valid frame."""
     import re
 
@@ -511,7 +528,7 @@ def test_live_text_shows_tracks_and_the_accumulated_estimate(capsys, monkeypatch
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     rc = main(
         ["live", "--emulate", "--text", "--seconds", "2.5", "--loop-seconds", "0.5"]
-        + ["--noise", "white", "--integrate", "0.5"]
+        + ["--noise", "white", "--integrate", "0.5", "--track-lag", "0.1"]
     )
     out, err = capsys.readouterr()
     assert rc == 0, err
@@ -524,6 +541,16 @@ def test_live_text_shows_tracks_and_the_accumulated_estimate(capsys, monkeypatch
     acc = last.split("accumulated (")[1].split(")")[0]
     est = np.array([float(v) for v in acc.split(",")])
     assert np.linalg.norm(est - np.asarray(src[: est.size])) < 0.2, (last, src)
+    assert "lagged 0.1 s: none (no track" in lines[0], lines[0]  # no track yet
+    pat = re.compile(r"^t=\s*([\d.]+) s.*lagged 0\.1 s \(([^)]*)\) m at t=\s*([\d.]+) s")
+    shown = [m for m in map(pat.match, lines) if m]
+    assert len(shown) >= len(lines) // 2, out
+    frame_s = 2048 / 44100
+    for m in shown:
+        t, t_lag = float(m.group(1)), float(m.group(3))
+        assert t - 0.1 - frame_s - 1e-3 <= t_lag <= t - 0.1 + 1e-3, m.group(0)
+    lag_pos = np.array([float(v) for v in shown[-1].group(2).split(",")])
+    assert np.linalg.norm(lag_pos - np.asarray(src[: lag_pos.size])) < 0.2, (shown[-1], src)
 
 
 @pytest.mark.parametrize("field", ["near", "far"])
@@ -543,7 +570,8 @@ def test_view_draws_tracks_and_the_accumulated_map(monkeypatch, field):
 
     plt.close(plt.figure())  # pyplot settles on Agg before the canvas claims a GUI toolkit
     monkeypatch.setattr(FigureCanvasAgg, "required_interactive_framework", "tk", raising=False)
-    monkeypatch.setattr(live.time, "monotonic", lambda: 1e6)
+    clock = itertools.count(1e6)  # a second per call: the ~10 fps throttle never skips
+    monkeypatch.setattr(live.time, "monotonic", lambda: float(next(clock)))
     view = live.View(mics, grid, field)
     e = np.array([0.2, 0.4]) if field == "near" else np.array([0.6, 0.8])
     z = np.zeros((4, 4))
@@ -552,12 +580,21 @@ def test_view_draws_tracks_and_the_accumulated_map(monkeypatch, field):
     m[7] = 1.0
     acc = live.Accumulator(grid, 10, _Det(), 1.0)
     assert acc.push(0.0, m, True)[0]
+    lag = np.array([0.8, 0.6])  # the --track-lag reading
     est = StreamEstimate(0, 0.0, e, e, 3.0, True, False, 1e-3, 2e-3, m * 0, 1, (tr,))
-    view.update(est, "t=0", acc)
+    view.update(est._replace(lagged=lag, lagged_time_s=0.0), "t=0", acc)
     if field == "near":
         assert view.tk.get_xdata() == [e[0]] and list(view.ac.get_xdata()) == [grid[7, 0]]
         assert np.asarray(view.sc.get_array())[7] == 1.0  # the accumulated map is drawn
+        assert list(view.lg.get_xdata()) == [0.8] and list(view.lg.get_ydata()) == [0.6]
     else:
         az = np.degrees(np.arctan2(e[1], e[0]))
         assert view.tk.get_xdata() == [az] and view.va.get_visible()
+        assert view.lg.get_visible()
+        assert view.lg.get_xdata()[0] == pytest.approx(np.degrees(np.arctan2(0.6, 0.8)))
+    view.update(est._replace(time_s=1.0), "t=1", acc)  # no lagged reading: nothing drawn
+    if field == "near":
+        assert list(view.lg.get_xdata()) == []
+    else:
+        assert not view.lg.get_visible()
     view.close()

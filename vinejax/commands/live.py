@@ -7,6 +7,15 @@ live matplotlib window, or prints one line per frame with ``--text``. Without a
 display, or when matplotlib's backend cannot open a window (``MPLBACKEND=Agg``,
 an unreachable X server), it says so on stderr and falls back to text.
 
+Each estimate feeds the Kalman tracker (``vinejax.rescue.track.Tracker``): the
+``tracked`` reading is the primary track's filtered position, what a live stream can
+know at that frame. ``--track-lag SECONDS`` adds the fixed-lag reading beside it:
+the primary track's position SECONDS back, smoothed with the frames since
+(``Tracker.lagged``; ``lagged 0.1 s az ... at t=...`` in text mode, a blue marker in
+the window), closer to the source for that delay (on bench_rescue's 60 s white-noise
+orbit 0.58x the per-frame error at 0.1 s against the filter's 0.70x:
+``python benchmarks/bench_rescue.py --sections track``).
+
 Every argument, the microphone array (``vinejax.arraycheck``) and the port are
 checked before anything is simulated, compiled or opened.
 
@@ -38,7 +47,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vinejax.commands.argtypes import finite_float, float_range, positive_float, positive_int
+from vinejax.commands.argtypes import (
+    finite_float,
+    float_range,
+    nonnegative_float,
+    positive_float,
+    positive_int,
+)
 from vinejax.commands.emulate import add_emulator_arguments, add_geometry_arguments
 
 _EPILOG = (
@@ -119,6 +134,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="tracker: largest jump of the tracked estimate, m (near field) or rad (far field);"
         " farther estimates are outliers (default: no gate)",
+    )
+    p.add_argument(
+        "--track-lag",
+        type=nonnegative_float,
+        default=None,
+        metavar="SECONDS",
+        help="also show the primary track's fixed-lag reading: its position SECONDS back,"
+        " smoothed with the frames since (closer to the source than the live filter, that"
+        " late: e.g. 0.1); needs the Kalman tracker, so not with --smoothing (default: off,"
+        " the live filter only)",
     )
     p.add_argument(
         "--integrate",
@@ -389,6 +414,13 @@ def _fmt_tracks(tracks, field) -> str:
     return "tracks " + "; ".join(parts)
 
 
+def _fmt_lagged(est, lag: float, field) -> str:
+    """``lagged LAG s ESTIMATE at t=T s``: the primary track's fixed-lag reading."""
+    if est.lagged is None:
+        return f"lagged {lag:g} s: none (no track, or younger than {lag:g} s)"
+    return f"lagged {lag:g} s {_fmt_est(est.lagged, field)} at t={est.lagged_time_s:9.3f} s"
+
+
 def _fmt_est(e, field):
     if field == "far":
         return f"az {np.degrees(np.arctan2(e[1], e[0])) % 360:6.1f} deg"
@@ -464,6 +496,7 @@ class View:
             (self.tr,) = self.ax.plot([], [], "go", mfc="none", ms=14, label="tracked")
             (self.tk,) = self.ax.plot([], [], "g^", ms=9, label="tracks")
             (self.ac,) = self.ax.plot([], [], "wx", ms=14, mew=2.5, label="accumulated")
+            (self.lg,) = self.ax.plot([], [], "bD", mfc="none", ms=11, label="lagged")
         else:
             self.az = np.arctan2(grid[:, 1], grid[:, 0])
             order = np.argsort(self.az)
@@ -471,6 +504,7 @@ class View:
             (self.line,) = self.ax.plot(np.degrees(self.az[order]), np.zeros(len(grid)), "k-")
             self.vl = self.ax.axvline(0, color="c")
             self.va = self.ax.axvline(0, color="k", ls="--", visible=False)
+            self.lg = self.ax.axvline(0, color="b", ls=":", visible=False)  # --track-lag
             (self.tk,) = self.ax.plot([], [], "g^", ms=9, label="tracks")
             self.ax.set_xlabel("azimuth (deg)")
             self.ax.set_ylabel("SRP")
@@ -491,7 +525,9 @@ class View:
 
     def update(self, est, text, acc: Accumulator | None = None):
         """Draw a frame: its map (the accumulated one with ``acc`` once it holds a
-        frame), its estimate, the tracked estimate and every confirmed track."""
+        frame), its estimate, the tracked estimate, every confirmed track and the
+        primary track's fixed-lag reading (``est.lagged``, ``--track-lag``) when there
+        is one."""
         now = time.monotonic()
         if now - self.last < 0.1:  # ~10 fps; every frame is still localized
             return
@@ -509,6 +545,8 @@ class View:
             self.tr.set_data([est.smoothed[0]], [est.smoothed[1]])
             self.tk.set_data([p[0] for p in tracks], [p[1] for p in tracks])
             self.ac.set_data(*(([peak[0]], [peak[1]]) if peak is not None else ([], [])))
+            lag = est.lagged
+            self.lg.set_data(*(([lag[0]], [lag[1]]) if lag is not None else ([], [])))
         else:
             top = 0.0
             if m is not None:
@@ -522,6 +560,9 @@ class View:
             self.va.set_visible(peak is not None)
             if peak is not None:
                 self.va.set_xdata([np.degrees(np.arctan2(peak[1], peak[0]))] * 2)
+            self.lg.set_visible(est.lagged is not None)
+            if est.lagged is not None:
+                self.lg.set_xdata([np.degrees(np.arctan2(est.lagged[1], est.lagged[0]))] * 2)
         self.ax.set_title(text, fontsize=8)
         self.fig.canvas.draw_idle()
         self.plt.pause(0.001)
@@ -604,6 +645,12 @@ def _prepare(args: argparse.Namespace) -> _Session:
         raise CommandError(
             f"--hop must be in [1, --frame={frame}] (a hop longer than the frame leaves"
             f" samples out), got {hop}"
+        )
+    if args.track_lag is not None and args.smoothing > 0:
+        raise CommandError(
+            f"--track-lag {args.track_lag:g} reads the Kalman tracker, which --smoothing"
+            f" {args.smoothing:g} (the deprecated exponential smoother) replaces: drop"
+            " --smoothing, or drop --track-lag"
         )
     if args.false_alarm is not None and args.integrate is None:
         raise CommandError(
@@ -723,6 +770,7 @@ class _Session:
                 gate=args.gate,
                 return_map=self.view is not None or acc is not None,
                 detector=None if acc is None else acc.detector,  # its whole rule, per frame
+                track_lag=args.track_lag,
             )
         except ValueError as exc:
             raise CommandError(str(exc)) from None
@@ -762,6 +810,8 @@ class _Session:
                 f"tracked {_fmt_est(est.smoothed, args.field)}  P={est.power:5.2f}"
                 + ("" if est.valid else "  (invalid)")
             )
+            if stream.track_lag is not None:
+                line += "  " + _fmt_lagged(est, stream.track_lag, args.field)
             tracks = getattr(est, "tracks", ())
             line += f"  | {_fmt_tracks(tracks, args.field)}"
             if acc is not None:
