@@ -474,3 +474,53 @@ def test_noise_recording_calibrates_the_detector(scene, capsys, cache, tmp_path)
         ("rate.wav", "sampled at 32000 Hz"),
     ):
         _one_line_error([*base, "--noise", tmp_path / name], capsys, "--noise", needle)
+
+
+def test_prefetch_reads_the_recording_as_the_stream_does(scene, tmp_path):
+    """The recording read beside the import of JAX is the stream's float32 samples (cut to
+    a shorter head as a sidecar asks); a file it cannot read, a wrong channel count or too
+    few samples give None (the command then reads the file itself and says why)."""
+    from vinejax.commands.localize_rescue import Prefetch
+    from vinejax.wavio import open_wav
+
+    d, _ = scene
+    with open_wav(d / "calls.wav") as s:
+        ref = np.asarray(s, np.float32)
+    m, t = ref.shape
+    got = Prefetch(str(d / "calls.wav")).result(m, t)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(Prefetch(str(d / "calls.wav")).result(m, 100), ref[:, :100])
+    assert Prefetch(str(d / "calls.wav")).result(m + 1, t) is None
+    assert Prefetch(str(d / "calls.wav")).result(m, t + 1) is None
+    assert Prefetch(str(tmp_path / "missing.wav")).result(m, t) is None
+    assert Prefetch(str(tmp_path)).result(m, t) is None  # a folder
+    (tmp_path / "junk.wav").write_bytes(b"RIFF" + bytes(40))  # not a WAV it decodes
+    assert Prefetch(str(tmp_path / "junk.wav")).result(m, t) is None
+
+
+def test_prefetched_and_late_reads_give_the_same_rows(scene, capsys, cache, monkeypatch, tmp_path):
+    """The command's rows are the same whether the recording was read beside JAX's import
+    or after it (a Prefetch that read nothing)."""
+    from vinejax.commands import localize_rescue
+
+    d, _ = scene
+    argv = [d / "calls.wav", "--mics", d / "mics.json", *SMALL, "--integrate", 8 * N / FS]
+    argv += ["--sources", "2", "--listen", tmp_path / "a.wav"]
+    early, _ = _rows(argv, capsys)
+    calls = []
+    real = localize_rescue.Prefetch.result
+
+    def nothing(self, *shape):
+        calls.append(shape)
+        real(self, *shape)  # the thread is joined, its samples dropped
+        return None
+
+    monkeypatch.setattr(localize_rescue.Prefetch, "result", nothing)
+    argv[-1] = tmp_path / "b.wav"
+    late, _ = _rows(argv, capsys)
+    assert calls == [(4, 32 * N)]
+    assert early == late
+    from vinejax.wavio import read_wav
+
+    np.testing.assert_array_equal(read_wav(tmp_path / "a.wav")[0], read_wav(tmp_path / "b.wav")[0])

@@ -398,6 +398,8 @@ def _run(args: argparse.Namespace, opened: list) -> int:
 
     localize_rescue.check_early(args, [args.recording, args.mics, args.grid])
     wav_path, meta, side = _locate(args.recording)
+    # the rescue layer holds the whole recording: read it while JAX is imported
+    prefetched = localize_rescue.Prefetch(wav_path) if localize_rescue.wanted(args) else None
     mics = _load_mics(args, meta, side)
     fs, signals, missing = _read_wav(wav_path)
     if hasattr(signals, "close"):
@@ -498,7 +500,9 @@ def _run(args: argparse.Namespace, opened: list) -> int:
         warnings.warn(note, category, stacklevel=2)
     announce(plan, args, mics.shape[0], n_frames)
     if localize_rescue.wanted(args):  # issue 15: one evidence pass gives the frames too
-        return localize_rescue.run(args, signals, mics, fs, grid, band, gaps, print_frames)
+        return localize_rescue.run(
+            args, signals, mics, fs, grid, band, gaps, print_frames, prefetched
+        )
     try:
         res = pipeline.localize(
             signals,

@@ -247,6 +247,41 @@ def check_early(args: argparse.Namespace, inputs: list[str]) -> None:
             raise CommandError(f"--figure: {exc}") from None
 
 
+class Prefetch:
+    """The recording read as float32 ``(M, T)`` on a daemon thread, started before
+    ``vinejax localize`` imports JAX: the read and the conversion release the GIL, so they
+    run beside the import (~0.1 s of a 60 s file) instead of after it. A file that cannot
+    be read gives None: the command's own reading then reports why, in its order."""
+
+    def __init__(self, path: str) -> None:
+        import threading
+
+        self.path = path
+        self._data = None
+        self._thread = threading.Thread(target=self._read, name="vinejax-prefetch", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        import numpy as np
+
+        from vinejax.wavio import open_wav
+
+        try:
+            with open_wav(self.path) as stream:
+                self._data = np.asarray(stream, np.float32)
+        except Exception:  # noqa: BLE001 - any failure: the command reads the file itself
+            self._data = None
+
+    def result(self, channels: int, samples: int):
+        """The first ``samples`` of the ``channels`` channels read, or None (not read)."""
+        self._thread.join()
+        x = self._data
+        self._data = None
+        if x is None or x.ndim != 2 or x.shape[0] != channels or x.shape[1] < samples:
+            return None
+        return x if x.shape[1] == samples else x[:, :samples]
+
+
 def check_window(args: argparse.Namespace, fs: float, n_samples: int) -> None:
     """Refuse an ``--integrate`` window shorter than one ``--frame`` (no frame fits in it).
 
@@ -656,7 +691,17 @@ def _track_rows(history: dict, last: dict, alive: set, args, level: float) -> li
     return rows
 
 
-def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
+def run(
+    args,
+    signals,
+    mics,
+    fs: float,
+    grid,
+    band,
+    gaps,
+    print_frames,
+    prefetched: Prefetch | None = None,
+) -> int:
     """The rescue layer of ``vinejax localize``: one evidence pass over the frames, then
     windows, sources, tracks, the beamformer output and the figure, as asked.
 
@@ -668,6 +713,8 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
       grid: ``(G, D)`` candidates (built and checked); band: ``"auto"`` or (lo, hi) Hz.
       gaps: the sidecar's ``(wav_sample, missing_samples)`` pairs, or None.
       print_frames: ``print_frames(res, args, dim, scores, detected)`` (localize's rows).
+      prefetched: the recording's :class:`Prefetch`, started before JAX was imported (its
+        samples replace a reading of ``signals`` here; None: ``signals`` is read here).
 
     Returns:
       the exit status (0).
@@ -685,11 +732,14 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
     dim = mics.shape[1]
     level = DEFAULT_LEVEL if args.level is None else args.level
     p_fa = DEFAULT_FALSE_ALARM if args.false_alarm is None else args.false_alarm
-    # a WavStream is read once (float32), on a thread while the engine and detector are set
-    # up (the read and the conversion release the GIL)
-    pool = ThreadPoolExecutor(1)
-    reading = pool.submit(np.asarray, signals, np.float32)
-    pool.shutdown(wait=False)
+    # a WavStream is read once (float32): read beside the import of JAX (prefetched), or
+    # else on a thread while the engine and detector are set up (the read and the
+    # conversion release the GIL)
+    early = None if prefetched is None else prefetched.result(*signals.shape)
+    if early is None:
+        pool = ThreadPoolExecutor(1)
+        reading = pool.submit(np.asarray, signals, np.float32)
+        pool.shutdown(wait=False)
     try:
         engine = make_engine(
             mics, grid, fs, field=args.field, band=band, frame=args.frame, cache=True
@@ -705,7 +755,7 @@ def run(args, signals, mics, fs: float, grid, band, gaps, print_frames) -> int:
                 " cached) ..."
             )
             detector = calibrate(engine, p_fa)
-        signals = reading.result()
+        signals = reading.result() if early is None else early
         ev = frame_evidence(
             signals, mics, fs, grid=grid, frame=args.frame, hop=args.hop, detector=detector,
             gaps=gaps or None, engine=engine,
