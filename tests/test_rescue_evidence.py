@@ -82,7 +82,7 @@ def test_accumulated_map_is_the_lookup_of_the_summed_gcc(engine, scenes):
 def _integrate(engine, frames, **kw):
     x = frames.reshape(-1, MICS.shape[0], N)
     ev = E.evidence_from_frames(x, MICS, FS, grid=GRID, engine=engine)
-    wins = E.integrate(ev, window_s=F * N / FS, bootstrap=100, **kw)
+    wins = E.integrate(ev, window_s=F * N / FS, **kw)
     assert len(wins) == frames.shape[0] and all(w.n_frames == F for w in wins)
     return ev, wins
 

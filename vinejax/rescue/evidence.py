@@ -50,6 +50,7 @@ from vinejax.rescue.engine import BATCH, EvidenceEngine, make_engine
 from vinejax.srp.core import LocalizerConfig
 
 __all__ = [
+    "DEFAULT_BOOTSTRAP",
     "DEFAULT_MIC_SIGMA",
     "DEFAULT_INFLATION",
     "DEFAULT_MIC_MODEL",
@@ -67,6 +68,16 @@ __all__ = [
 
 #: assumed microphone position error per coordinate (m), as reproduce.Settings.mic_sigma
 DEFAULT_MIC_SIGMA = 0.015
+#: bootstrap resamplings of a window's region (:func:`integrate`, :func:`estimate_window`,
+#: :func:`vinejax.rescue.sources.find_sources`). 50, not 100: the region is the draws'
+#: covariance, whose relative standard error ~sqrt(2 / R) is 20 % of a variance at 50
+#: (14 % at 100), and the resamplings are most of the cost of ``vinejax localize
+#: --integrate / --sources`` (issue 15's 30 % budget). Measured with
+#: ``benchmarks/bench_evidence.py --only regions`` (the 240 windows that set
+#: :data:`DEFAULT_INFLATION`): near-field coverage of the nominal 90 % 89.6 % at 50 (-5 /
+#: 0 / 13 dB: 86 / 89 / 94 %) against 90.4 % at 100 (90 / 88 / 94 %); far field 90.4 % at
+#: both (its default mic model is linear)
+DEFAULT_BOOTSTRAP = 50
 #: scale of the region's covariance per field (1: the bootstrap + mic + grid model as it
 #: is), set by measurement (``benchmarks/bench_evidence.py --only regions``: 240 windows of
 #: 16 frames, 44.1 kHz, 5 cm / 1 degree grids, 1.5 cm mic error, diffuse + directional +
@@ -498,7 +509,7 @@ def estimate_window(
     *,
     level: float = 0.9,
     region: str = "auto",
-    bootstrap: int = 100,
+    bootstrap: int = DEFAULT_BOOTSTRAP,
     mic_sigma: float = DEFAULT_MIC_SIGMA,
     inflation: float | None = None,
     mic_model: str | None = None,
@@ -636,7 +647,7 @@ def integrate(
     hop_s: float | None = None,
     level: float = 0.9,
     region: str = "auto",
-    bootstrap: int = 100,
+    bootstrap: int = DEFAULT_BOOTSTRAP,
     mic_sigma: float = DEFAULT_MIC_SIGMA,
     inflation: float | None = None,
     mic_model: str | None = None,

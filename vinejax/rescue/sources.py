@@ -60,6 +60,7 @@ from vinejax.rescue.detect import (
     window_test,
 )
 from vinejax.rescue.evidence import (
+    DEFAULT_BOOTSTRAP,
     DEFAULT_MIC_SIGMA,
     FrameEvidence,
     Region,
@@ -148,7 +149,7 @@ def find_sources(
     detector: Detector | None = None,
     level: float = 0.9,
     region: str = "auto",
-    bootstrap: int = 100,
+    bootstrap: int = DEFAULT_BOOTSTRAP,
     mic_sigma: float = DEFAULT_MIC_SIGMA,
     inflation: float | None = None,
     mic_model: str | None = None,
