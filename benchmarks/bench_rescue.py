@@ -439,7 +439,7 @@ def section_two(ctx: Context) -> dict:
         learned.append({"kind": kind, "snr_db": snr, "seed": seed, "bearing_error_deg": err})
         e2 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_seed2, **kw)
         e3 = frame_evidence(sc.signals, ctx.mics, FS, detector=det_diffuse, **kw)
-        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3, e_rec0, e_rec)
+        evs = (e, e_rec, frames_only(e), frames_only(e_rec), e2, e3, e_rec0, e_rec, e_rec)
         return sc, e, dict(zip(readings, evs, strict=True))
 
     def windows_1s(e):  # (t0, t1) of each 1 s window of whole frames
@@ -541,11 +541,17 @@ READINGS = {
     "_diffuse": "_diffuse_only",
     "_rec0": "_recording_no_interferers",
     "_rec_abs": "_recording_no_relative_stop",
+    "_rec_nore": "_recording_no_reestimate",
 }
 #: find_sources options of a reading (the rest: its defaults, relative_stop included):
 #: the 'before' recording reading has neither known interferers nor the relative stop
-#: rule, the ablation keeps the interferers and drops the rule
-READING_FIND = {"_rec0": {"relative_stop": None}, "_rec_abs": {"relative_stop": None}}
+#: rule nor the re-estimation, the ablations keep the interferers and drop the rule / the
+#: re-estimation of found sources
+READING_FIND = {
+    "_rec0": {"relative_stop": None, "reestimate": False},
+    "_rec_abs": {"relative_stop": None},
+    "_rec_nore": {"reestimate": False},
+}
 #: their names in the tables
 READING_NAMES = {
     "": "simulated",
@@ -554,8 +560,11 @@ READING_NAMES = {
     "_recording_frames_only": "recording, per-frame tests alone (before)",
     "_seed2": "simulated, 2nd calibration seed",
     "_diffuse_only": "diagnostic: simulated diffuse noise only (no directional source)",
-    "_recording_no_interferers": "recording, no known interferers, no relative stop (before)",
+    "_recording_no_interferers": (
+        "recording, no known interferers, no relative stop, no re-estimation (before)"
+    ),
     "_recording_no_relative_stop": "recording, known interferers, no relative stop (ablation)",
+    "_recording_no_reestimate": "recording, the search's estimates, no re-estimation (ablation)",
 }
 
 
@@ -1162,7 +1171,11 @@ def _markdown(res: dict) -> str:
             " interferers': the same recording with interferers=0. find_sources' relative"
             " stop rule (a further source's accumulated score >= relative_stop = 0.35 of the"
             " first's, calibrated on held-out scenes: bench_two_heldout.py) applies to every"
-            " reading with an accumulated test except the two named 'no relative stop'.",
+            " reading with an accumulated test except the two named 'no relative stop'."
+            " Once two or more sources are found, each is estimated again with the others"
+            " suppressed, from the pairs that resolve it from them (find_sources'"
+            " reestimate, the default; the stop decisions are the search's): every reading"
+            " but the two named 'no re-estimation' / 'before'.",
             "",
             "| sources | SNR | windows | calibration | both within 5 deg | sources found"
             " 0/1/2/3/4 | verdict | one source: found within 5 deg | one source: spurious"

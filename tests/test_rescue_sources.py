@@ -323,3 +323,59 @@ def test_relative_stop_keeps_further_sources_near_the_first_ones_score(machine_s
             ev, win, k_max=4, bootstrap=0, relative_stop=min(ratio * 1.01, 0.999)
         )
         assert len(strict) == 1
+
+
+def test_reestimate_mask_is_the_others_suppressed_in_the_pairs_that_resolve_them(setup):
+    """reestimate_mask against a plain-numpy transcription: the other sources' lags within
+    the width zeroed, and whole pairs where another source's TDOA is within
+    REESTIMATE_SEPARATION widths of the source's own (at least REESTIMATE_MIN_PAIRS kept)."""
+    eng = setup[0]
+    width = 1.0 / eng.fmax
+    lag_t = eng.lags * eng.lag_seconds
+    for az in ((10.0, 70.0), (10.0, 70.0, 200.0), (0.0, 4.0)):
+        pts = np.stack([simulate.direction(math.radians(a)) for a in az])
+        tau = eng.pair_tdoas(pts)
+        for j in range(len(az)):
+            got = S.reestimate_mask(eng, pts, j, width)
+            sep = np.min(np.abs(np.delete(tau, j, axis=0) - tau[j]), axis=0)
+            keep = sep >= S.REESTIMATE_SEPARATION * width
+            if keep.sum() < S.REESTIMATE_MIN_PAIRS:
+                keep = np.isin(np.arange(sep.size), np.argsort(-sep)[: S.REESTIMATE_MIN_PAIRS])
+            want = np.ones_like(got)
+            for k in set(range(len(az))) - {j}:
+                want *= np.abs(lag_t[None] - tau[k][:, None]) > width
+            want *= keep[:, None]
+            np.testing.assert_array_equal(got, want)
+            assert int(np.any(got > 0, axis=1).sum()) >= S.REESTIMATE_MIN_PAIRS
+    one = S.reestimate_mask(eng, pts[:1], 0, width)
+    assert np.all(one == 1.0)
+    with pytest.raises(ValueError, match="j must index one of the 2 points"):
+        S.reestimate_mask(eng, pts, 2, width)
+
+
+def test_reestimate_removes_the_searchs_bias_between_two_sources(setup):
+    """Two free-field talkers 60 degrees apart (known answer): the search's estimates are
+    biased by the other source (the first's map holds the second's lobes, the second's
+    lobe is cut by the first's suppression in the pairs where their TDOAs are close);
+    re-estimated with the other suppressed in the pairs that resolve them, the mean
+    error falls (measured 0.18 -> 0.08 deg here). The stop decisions are the same, and a
+    one-source window keeps its estimate exactly."""
+    _, _, az1, az2, two, one_src = setup
+    ev = _evidence(setup, two)
+    err = {False: [], True: []}
+    for k, (a1, a2) in enumerate(zip(az1, az2, strict=True)):
+        win = (k * F * N / FS, (k + 1) * F * N / FS)
+        for re, e in err.items():
+            found = S.find_sources(ev, win, k_max=4, bootstrap=0, reestimate=re)
+            assert len(found) == 2
+            e.append(min(_az_err(s.estimate, a1) for s in found))
+            e.append(min(_az_err(s.estimate, a2) for s in found))
+    assert max(err[True]) <= 1.0, err[True]
+    assert np.mean(err[True]) < 0.7 * np.mean(err[False]), (err[False], err[True])
+    ev1 = _evidence(setup, one_src)
+    a = S.find_sources(ev1, (0.0, F * N / FS), bootstrap=0, reestimate=True)
+    b = S.find_sources(ev1, (0.0, F * N / FS), bootstrap=0, reestimate=False)
+    assert len(a) == len(b) == 1
+    np.testing.assert_array_equal(a[0].estimate, b[0].estimate)
+    with pytest.raises(ValueError, match="reestimate must be True or False"):
+        S.find_sources(ev1, (0.0, 1.0), reestimate="yes")

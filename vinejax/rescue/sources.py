@@ -70,6 +70,7 @@ from vinejax.rescue.evidence import (
 )
 
 __all__ = ["SourceEstimate", "find_sources", "default_suppression", "DEFAULT_RELATIVE_STOP"]
+__all__ += ["reestimate_mask", "REESTIMATE_SEPARATION", "REESTIMATE_MIN_PAIRS"]
 
 #: find_sources' relative stop rule: a further source's accumulated score must be at least
 #: this share of the first source's. Calibrated on held-out single-source scenes, none of
@@ -158,6 +159,7 @@ def find_sources(
     seed: int = 0,
     accumulate: str = "detected",
     relative_stop: float | None = DEFAULT_RELATIVE_STOP,
+    reestimate: bool = True,
 ) -> list[SourceEstimate]:
     """Up to ``k_max`` sources in a window, strongest first.
 
@@ -191,6 +193,18 @@ def find_sources(
         accumulated scores exist (a detector with an accumulated-window test, a window
         at least its shortest calibrated length), else no source is stopped by it.
         Default :data:`DEFAULT_RELATIVE_STOP` (measured, see there).
+      reestimate: once the search has found two or more sources, estimate each one again
+        (estimate and region, from the same frames) with every OTHER found source
+        suppressed and, of the pairs, only those in which no other source's TDOA lies
+        within :data:`REESTIMATE_SEPARATION` suppression widths of its own
+        (:func:`reestimate_mask`): the search's estimates are biased by the sources
+        found around them (the first's map still holds the others' lobes; a further
+        one's lobe is cut by the found ones' suppression in the pairs where their TDOAs
+        are close). A re-estimate that leaves the source's own suppression band (some
+        pair's TDOA more than ``suppress_s`` from the search's estimate's) is not taken.
+        The search and its stop decisions are unchanged (and so is every one-source
+        window). False: the search's estimates. Measured:
+        ``benchmarks/bench_two_speech.py`` (see :data:`REESTIMATE_SEPARATION`).
 
     Returns:
       list of :class:`SourceEstimate` (empty when not even the first peak is detected).
@@ -216,6 +230,8 @@ def find_sources(
             f"window_false_alarm ({window_false_alarm!r}) must be above the detector's"
             f" accumulated_rate ({acc_rate:g}): the per-frame window tests get the rest"
         )
+    if not isinstance(reestimate, bool | np.bool_):
+        raise ValueError(f"reestimate must be True or False, got {reestimate!r}")
     if accumulate not in ("valid", "detected"):
         raise ValueError(f"accumulate must be 'valid' or 'detected', got {accumulate!r}")
     if relative_stop is not None:
@@ -242,8 +258,13 @@ def find_sources(
         else detector.interferer_mask(eng, keep=~detector.occupied(eng, gccs))
     )
     mask = np.ones(gccs.shape[1:], np.float32) if known is None else known
+    region_kw = {
+        "level": level, "region": region, "bootstrap": bootstrap, "mic_sigma": mic_sigma,
+        "inflation": inflation, "mic_model": mic_model, "n_max": idx.size,
+    }  # fmt: skip
     rng = np.random.default_rng(seed)
     out: list[SourceEstimate] = []
+    carried: list[np.ndarray] = []  # per found source: the frames it was accumulated over
     for k in range(int(k_max)):
         if k == 0 and detector.statistic == eng.statistic and known is None:
             scores = evidence.scores[valid]  # the evidence pass scored these very maps
@@ -284,20 +305,55 @@ def find_sources(
             det = tests[0][0] if k == 0 else tests[-1][0]
             det = det if det.any() else np.ones(valid.size, bool)
         n_det = int(det.sum())
-        est, reg, _ = estimate_window(
-            eng,
-            (gccs * mask)[det],
-            level=level,
-            region=region,
-            bootstrap=bootstrap,
-            mic_sigma=mic_sigma,
-            inflation=inflation,
-            mic_model=mic_model,
-            rng=rng,
-            n_max=idx.size,
-        )
+        est, reg, _ = estimate_window(eng, (gccs * mask)[det], rng=rng, **region_kw)
         out.append(
             SourceEstimate(est, reg, float(np.mean(scores)), True, int(idx.size), n_det, acc)
         )
+        carried.append(det)
         mask = mask * eng.suppression_mask(est[None], width)
+    if reestimate and len(out) > 1:
+        base = np.ones(gccs.shape[1:], np.float32) if known is None else known
+        points = np.stack([s.estimate for s in out])
+        for j, (s, det) in enumerate(zip(out, carried, strict=True)):
+            m_j = base * reestimate_mask(eng, points, j, width)
+            est, reg, _ = estimate_window(eng, (gccs * m_j)[det], rng=rng, **region_kw)
+            tau = eng.pair_tdoas(np.stack([est, s.estimate]))
+            if np.all(np.abs(tau[0] - tau[1]) <= width):  # still within its own band
+                out[j] = s._replace(estimate=est, region=reg)
     return out
+
+
+#: :func:`reestimate_mask`'s pair rule: a source is re-estimated from the pairs in which
+#: every other found source's TDOA lies at least this many suppression half-widths
+#: (``suppress_s``) from its own. A suppression band reaches ``suppress_s`` = ``1 /
+#: f_max`` from the other's TDOA and the source's PHAT main lobe ``1 / (2 f_max)`` on
+#: either side of its own, so below 1.5 the band cuts the lobe; 2 keeps a margin for the
+#: first side lobe's slope. On the paper circle two sources 60 degrees apart have 2-3 of
+#: the 10 pairs below 2 (0.2-1.5 widths), the other 7-8 pairs keep 1.9-6.3
+REESTIMATE_SEPARATION = 2.0
+#: :func:`reestimate_mask` keeps at least this many pairs (the most separated ones)
+REESTIMATE_MIN_PAIRS = 3
+
+
+def reestimate_mask(engine, points, j: int, width_s: float) -> np.ndarray:
+    """``(P, W)`` float32 GCC mask of source ``j`` of found sources ``points (K, D)``:
+    every other source suppressed (``width_s`` half-width,
+    :meth:`~vinejax.rescue.engine.EvidenceEngine.suppression_mask`) and whole pairs
+    zeroed where another source's TDOA lies within ``REESTIMATE_SEPARATION * width_s`` of
+    source ``j``'s (at least :data:`REESTIMATE_MIN_PAIRS` pairs kept: the most separated).
+    The map of the masked GCC is then source ``j``'s alone in the pairs that resolve it
+    from the others (:func:`find_sources`' ``reestimate``)."""
+    pts = np.asarray(points, np.float64)
+    k = pts.shape[0]
+    if not 0 <= int(j) < k:
+        raise ValueError(f"j must index one of the {k} points, got {j!r}")
+    others = np.delete(pts, int(j), axis=0)
+    if others.shape[0] == 0:
+        return np.ones((engine.num_pairs, engine.lags.size), np.float32)
+    tau = engine.pair_tdoas(pts)  # (K, P)
+    sep = np.min(np.abs(np.delete(tau, int(j), axis=0) - tau[int(j)][None]), axis=0)  # (P,)
+    keep = sep >= REESTIMATE_SEPARATION * float(width_s)
+    if keep.sum() < REESTIMATE_MIN_PAIRS:
+        keep = np.zeros_like(keep)
+        keep[np.argsort(-sep, kind="stable")[:REESTIMATE_MIN_PAIRS]] = True
+    return engine.suppression_mask(others, float(width_s)) * keep[:, None].astype(np.float32)
