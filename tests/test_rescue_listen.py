@@ -86,15 +86,19 @@ def test_beam_delays_match_the_tdoa_model():
     np.testing.assert_allclose(far, -(MICS - MICS.mean(0)) @ U / 343.0, rtol=1e-2)
 
 
-def test_follows_a_moving_target(far_scene):
-    """The source jumps between four directions; aimed along its track, every segment gets
-    the full gain, aimed at the first direction only the first one does."""
+@pytest.mark.parametrize("taper,n_seg,margin", [(None, 2, 2048), (1959, 4, 1024)])
+def test_follows_a_moving_target(far_scene, taper, n_seg, margin):
+    """The source jumps between directions; aimed along its track, every segment gets the
+    full gain, aimed at the first direction only the first one does. The default taper
+    (512: blocks of 3918 samples at hop 3406, mostly flat) aims each sample with one block
+    up to ~1960 samples (44 ms) from a jump: two segments of 186 ms; the Hann window (taper
+    1959) crossfades two blocks: four segments of 93 ms."""
     import jax
 
     from vinejax.simulate import simulate_signals
 
-    seg = T // 4
-    dirs = direction(np.deg2rad([30.0, 100.0, 170.0, 240.0]))
+    seg = T // n_seg
+    dirs = direction(np.deg2rad([30.0, 100.0, 170.0, 240.0][:: 4 // n_seg]))
     key = jax.random.PRNGKey(3)
     parts = [  # segment i of a recording of direction i (the fixture's compiled shapes)
         np.asarray(simulate_signals(jax.random.fold_in(key, i), MICS, d, FS, T, field="far",
@@ -104,22 +108,23 @@ def test_follows_a_moving_target(far_scene):
     s = np.concatenate(parts, axis=1)
     n = far_scene[2][:, : s.shape[1]]
     # the track: each direction held over its segment (times at the segment edges)
-    edges = np.arange(5) * seg / FS
-    times = np.repeat(edges, 2)[1:-1] + np.tile([0.0, -1e-6], 4)
+    edges = np.arange(n_seg + 1) * seg / FS
+    times = np.repeat(edges, 2)[1:-1] + np.tile([0.0, -1e-6], n_seg)
     pos = np.repeat(dirs, 2, axis=0)
-    follow = delay_and_sum(s, MICS, FS, pos, times=times, field="far")
-    fixed = delay_and_sum(s, MICS, FS, dirs[0], field="far")
-    yn = delay_and_sum(n, MICS, FS, pos, times=times, field="far")
+    follow = delay_and_sum(s, MICS, FS, pos, times=times, field="far", taper=taper)
+    fixed = delay_and_sum(s, MICS, FS, dirs[0], field="far", taper=taper)
+    yn = delay_and_sum(n, MICS, FS, pos, times=times, field="far", taper=taper)
     full = 10 * np.log10(len(MICS))
-    for i in range(4):
-        core = slice(i * seg + 1024, (i + 1) * seg - 1024)  # away from the jumps
+    for i in range(n_seg):
+        core = slice(i * seg + margin, (i + 1) * seg - margin)  # away from the jumps
         inp = np.mean(s[0, core] ** 2) / np.mean(n[0, core] ** 2)
         g_follow = 10 * np.log10(np.mean(follow[core] ** 2) / np.mean(yn[core] ** 2) / inp)
         assert g_follow == pytest.approx(full, abs=0.5)
         if i:
             assert np.mean(fixed[core] ** 2) < 0.5 * np.mean(follow[core] ** 2)
     # the (times, positions) tuple form is the same call
-    np.testing.assert_array_equal(delay_and_sum(s, MICS, FS, (times, pos), field="far"), follow)
+    again = delay_and_sum(s, MICS, FS, (times, pos), field="far", taper=taper)
+    np.testing.assert_array_equal(again, follow)
 
 
 def test_target_at_interpolates_and_holds():
@@ -184,6 +189,12 @@ def test_bad_input(tmp_path):
         (dict(target=np.zeros(2), method="music"), "method"),
         (dict(target=np.zeros(2), field="mid"), "field"),
         (dict(target=np.zeros(2), method="mvdr", noise=np.zeros((4, 5000))), "noise"),
+        (dict(target=np.zeros(2), block=2048, taper=1025), "taper must be"),
+        (dict(target=np.zeros(2), taper=0), "taper must be"),
+        (dict(target=np.zeros(2), taper=12.5), "taper must be"),
+        (dict(target=np.zeros(2), taper="wide"), "taper must be"),
+        (dict(target=np.zeros(2), taper=True), "taper must be"),
+        (dict(target=np.zeros(2), method="mvdr", taper=512), "taper is block / 2"),
     ]
     for kw, match in cases:
         with pytest.raises(ValueError, match=match):
@@ -213,13 +224,15 @@ def test_bad_input(tmp_path):
         write_listen(tmp_path / "a.wav", y, 44100.5)
 
 
-def _das_blocks_reference(x, mics, fs, times, pos, field, block=None, c=343.0):
+def _das_blocks_reference(x, mics, fs, times, pos, field, block=None, taper=None, c=343.0):
     """A plain float64 transcription of the documented block delay-and-sum (one block and
-    one microphone at a time): Hann block at the middle of a zero buffer of ``nfft``
-    (a power of two holding the block and twice the largest delay plus 8 samples), its
-    spectrum times ``exp(j w tau_m)``, the mean over microphones back in time, overlap-
-    added at hop ``block / 2``; the target at each block's centre. ``block`` None: the
-    longest even block that the buffer of a 2048-sample block holds beside the padding."""
+    one microphone at a time): the block, windowed by cosine-squared edges of ``taper``
+    samples (None: 512, or half the block; half the block is the periodic Hann window),
+    at the middle of a zero buffer of ``nfft`` (a power of two holding the block and twice
+    the largest delay plus 8 samples), its spectrum times ``exp(j w tau_m)``, the mean
+    over microphones back in time, overlap-added at hop ``block - taper``; the target at
+    each block's centre. ``block`` None: the longest even block that the buffer of a
+    2048-sample block holds beside the padding."""
     import math
 
     m_count, n_t = x.shape
@@ -227,11 +240,14 @@ def _das_blocks_reference(x, mics, fs, times, pos, field, block=None, c=343.0):
     pad = int(math.ceil(span / c * fs)) + 8
     if block is None:
         block = ((1 << (2048 + 2 * pad - 1).bit_length()) - 2 * pad) // 2 * 2
-    hop = block // 2
+    taper = min(512, block // 2) if taper is None else taper
+    hop = block - taper
     nfft = 1 << (block + 2 * pad - 1).bit_length()
     off = (nfft - block) // 2
     w = np.fft.rfftfreq(nfft, 1.0 / fs) * 2 * np.pi
-    win = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)
+    i = np.arange(block)
+    win = np.where(i < taper, np.sin(np.pi * i / (2 * taper)) ** 2, 1.0)
+    win = np.where(i >= block - taper, np.cos(np.pi * (i - block + taper) / (2 * taper)) ** 2, win)
     xp = np.pad(np.asarray(x, np.float64), ((0, 0), (block, 2 * block)))
     out = np.zeros(xp.shape[1] + 2 * nfft)
     for k, s0 in enumerate(range(0, n_t + block, hop)):
@@ -246,25 +262,27 @@ def _das_blocks_reference(x, mics, fs, times, pos, field, block=None, c=343.0):
     return out[off + block : off + block + n_t]
 
 
-@pytest.mark.parametrize("block", [2048, None])
+@pytest.mark.parametrize("block,taper", [(2048, None), (None, None), (None, 1959)])
 @pytest.mark.parametrize("field", ["near", "far", "fixed"])
-def test_track_output_equals_the_block_by_block_reference(field, block):
+def test_track_output_equals_the_block_by_block_reference(field, block, taper):
     """A track (positions changing every block), or a fixed target ("fixed": a near-field
     point, the same delays in every block), over more blocks than one jitted call takes
     (and a padded last call): the output equals the float64 transcription to float32
     precision (measured 1.7e-7 of the signal's rms, 2.1e-6 at most on the 60 s benchmark
     recording; the float32 phases of the steering before gave 3e-6 and 1.7e-5). The
     default block (None) is the longest the same 4096-point buffer holds (3918 samples
-    for this 0.33 m circle at 44.1 kHz)."""
+    for this 0.33 m circle at 44.1 kHz); the default taper (None: 512 samples, hop 3406)
+    and half the block (1959: the Hann window at 50 % overlap, as before)."""
     import math
 
-    from vinejax.rescue.listen import KERNEL_BLOCKS, auto_block
+    from vinejax.rescue.listen import DEFAULT_TAPER, KERNEL_BLOCKS, auto_block
 
     rng = np.random.default_rng(5)
     span = np.max(np.linalg.norm(MICS[:, None] - MICS[None], axis=-1))
     pad = int(math.ceil(span / 343.0 * FS)) + 8
-    hop = (auto_block(pad) if block is None else block) // 2
-    assert block is not None or 2 * hop == 4096 - 2 * pad  # the 2048 block's buffer, full
+    size = auto_block(pad) if block is None else block
+    assert block is not None or size == 4096 - 2 * pad  # the 2048 block's buffer, full
+    hop = size - (min(DEFAULT_TAPER, size // 2) if taper is None else taper)
     n_t = (KERNEL_BLOCKS + 2) * hop + 300  # two calls, the second padded
     x = rng.standard_normal((len(MICS), n_t)).astype(np.float32)
     times = np.linspace(0.0, n_t / FS, 7)
@@ -276,8 +294,8 @@ def test_track_output_equals_the_block_by_block_reference(field, block):
     else:
         field, times, pos = "near", None, np.array([[0.9, -0.6]])
     target = pos if times is not None else pos[0]
-    y = delay_and_sum(x, MICS, FS, target, times=times, field=field, block=block)
-    ref = _das_blocks_reference(x, MICS, FS, times, pos, field, block=block)
+    y = delay_and_sum(x, MICS, FS, target, times=times, field=field, block=block, taper=taper)
+    ref = _das_blocks_reference(x, MICS, FS, times, pos, field, block=block, taper=taper)
     assert y.shape == (n_t,)
     rms = np.sqrt(np.mean(ref**2))
     assert np.sqrt(np.mean((y - ref) ** 2)) < 1e-6 * rms

@@ -1,15 +1,21 @@
 """Listening: a beamformer aimed at an estimate or a track, and its WAV output.
 
 :func:`delay_and_sum` aligns every microphone on a target and averages them, block-wise
-(Hann windows, 50 % overlap-add), so that a moving target (a track: times and positions)
-is followed block by block. Delays are fractional and applied in the frequency domain:
-each windowed block sits in the middle of a zero-padded FFT buffer long enough for the
-largest delay, so the shift is linear (no circular wrap) and the blocks add back exactly
-(periodic Hann at hop ``block / 2`` sums to one). A fixed target is the same block
+(overlap-add), so that a moving target (a track: times and positions) is followed block
+by block. Delays are fractional and applied in the frequency domain: each windowed block
+sits in the middle of a zero-padded FFT buffer long enough for the largest delay, so the
+shift is linear (no circular wrap) and the blocks add back exactly. The window is flat
+with cosine-squared edges of ``taper`` samples (:func:`taper_window`), at hop ``block -
+taper``: a rising edge and the falling edge it overlaps sum to one. ``taper = block / 2``
+is the periodic Hann window at 50 % overlap (what delay-and-sum used before, and MVDR
+still uses); the default :data:`DEFAULT_TAPER` (512 samples, 12 ms at 44.1 kHz) needs
+1.7x fewer transforms for the paper's circle (hop 3406 instead of 1959 samples) at the
+same accuracy: against the exact whole-channel fractional shift, white noise band-limited
+to 8 kHz is within 1.5e-9 of its rms (Hann 1.3e-10), full-band white noise (the buffer's
+periodic interpolation near Nyquist) 1.5 % (Hann 1.2 %). A fixed target is the same block
 loop with the same delays in every block (before, it was one fractional shift of each
 whole channel on a single FFT of the recording's length: five 2.6 M-point transforms for
-a minute, ~2x the block loop's time; the two differ by ~0.3 % of the output's rms, the
-block buffer's periodic interpolation against the whole channel's).
+a minute, ~2x the Hann block loop's time).
 
 Delays (seconds, relative to the microphones' centroid ``r``), target ``s``:
 
@@ -39,7 +45,15 @@ import numpy as np
 
 from vinejax.constants import SPEED_OF_SOUND
 
-__all__ = ["auto_block", "beam_delays", "delay_and_sum", "target_at", "write_listen"]
+__all__ = [
+    "DEFAULT_TAPER",
+    "auto_block",
+    "beam_delays",
+    "delay_and_sum",
+    "taper_window",
+    "target_at",
+    "write_listen",
+]
 
 _UNIT_TOL = 1e-3
 
@@ -52,6 +66,14 @@ def _positive_number(name: str, value, what: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be {what} > 0, got {value!r}")
     return v
+
+
+def _whole(value) -> bool:
+    """Whether ``value`` is a whole number (not a bool)."""
+    try:
+        return not isinstance(value, bool) and float(value) == int(value)
+    except (TypeError, ValueError, OverflowError):
+        return False
 
 
 def _check_target(target, times, dim: int, field: str):
@@ -133,6 +155,21 @@ def beam_delays(mics, target, field: str = "near", c: float = SPEED_OF_SOUND) ->
 
 #: the block whose FFT buffer :func:`auto_block` fills (the paper's frame length)
 BASE_BLOCK = 2048
+#: samples of each cosine-squared edge of delay-and-sum's blocks (:func:`taper_window`; at
+#: most half the block): the blocks overlap by this much (see the module docstring)
+DEFAULT_TAPER = 512
+
+
+def taper_window(block: int, taper: int) -> np.ndarray:
+    """``(block,)`` float64 window: ``sin^2(pi i / (2 taper))`` over its first ``taper``
+    samples, one in between, ``cos^2(pi i / (2 taper))`` over its last ``taper``; at hop
+    ``block - taper`` the overlapping edges sum to one. ``taper = block / 2``: the periodic
+    Hann window ``0.5 - 0.5 cos(2 pi i / block)``."""
+    i = np.arange(int(taper), dtype=np.float64)
+    win = np.ones(int(block))
+    win[: i.size] = np.sin(np.pi * i / (2 * taper)) ** 2
+    win[win.size - i.size :] = np.cos(np.pi * i / (2 * taper)) ** 2
+    return win
 
 
 def _delay_pad(mics: np.ndarray, fs: float, c: float) -> int:
@@ -153,7 +190,7 @@ def auto_block(pad_each: int) -> int:
     holds beside ``pad_each`` zero samples each side. The buffer, not the block, sets
     the cost of a transform, so this block needs about half the transforms of
     :data:`BASE_BLOCK` for the same output (a block longer than 2048 samples follows a
-    moving target at hop ``block / 2``: 45 ms for the paper's circle at 44.1 kHz)."""
+    moving target at hop ``block - taper``: 77 ms for the paper's circle at 44.1 kHz)."""
     n = _buffer_size(BASE_BLOCK, pad_each)
     return (n - 2 * int(pad_each)) // 2 * 2
 
@@ -168,6 +205,7 @@ def delay_and_sum(
     c: float = SPEED_OF_SOUND,
     times=None,
     block: int | None = None,
+    taper: int | None = None,
     method: str = "das",
     noise=None,
     loading: float = 1e-2,
@@ -186,12 +224,15 @@ def delay_and_sum(
         field: ``"near"`` or ``"far"``.
         c: speed of sound, m/s.
         times: ``(L,)`` seconds from the first sample, for a ``(L, D)`` target.
-        block: samples per block (even, >= 16; hop = block / 2); None (default): the
+        block: samples per block (even, >= 16; hop = block - taper); None (default): the
             longest even block that the FFT buffer of a 2048-sample block holds beside
-            twice the largest delay (:func:`auto_block`: 3982 samples for the paper's
+            twice the largest delay (:func:`auto_block`: 3918 samples for the paper's
             circle at 44.1 kHz in a 4096-point buffer), half the transforms of 2048;
             MVDR's default stays 2048 (its covariance needs the blocks: with the longer
             block its gain fell 0.4 dB in the tests' diffuse scene).
+        taper: samples of each block's cosine-squared edges, 1 .. block / 2 (hop = block -
+            taper; see the module docstring); None (default): :data:`DEFAULT_TAPER`, or
+            half the block if that is shorter. MVDR always uses ``block / 2`` (Hann).
         method: ``"das"`` (delay-and-sum) or ``"mvdr"`` (see the module docstring).
         noise: ``(M, Tn)`` noise-only samples for MVDR's covariance (default: the signals).
         loading: MVDR diagonal loading, a fraction of the mean noise power per bin.
@@ -226,7 +267,19 @@ def delay_and_sum(
     if block is None:  # MVDR keeps 2048: twice the snapshots for its covariance
         block = auto_block(pad_each) if method == "das" else BASE_BLOCK
     block = int(block)
-    hop = block // 2
+    if method == "mvdr":
+        if taper is not None and taper != block // 2:
+            raise ValueError(f"taper is block / 2 = {block // 2} for method='mvdr', got {taper!r}")
+        taper = block // 2
+    elif taper is None:
+        taper = min(DEFAULT_TAPER, block // 2)
+    elif not _whole(taper) or not 1 <= taper <= block // 2:
+        raise ValueError(
+            f"taper must be a whole number of samples in 1 .. block / 2 = {block // 2},"
+            f" got {taper!r}"
+        )
+    taper = int(taper)
+    hop = block - taper
     n_t = x.shape[1]
     if n_t == 0:
         return np.zeros(0)
@@ -237,7 +290,7 @@ def delay_and_sum(
     aim = target_at(centres, tt, pos, field)  # (nb, D)
     tau = beam_delays(mics, aim, field, c)  # (nb, M)
     if method == "das":  # a track or a fixed target (the same delays in every block)
-        return _das_blocks(x, tau, fs, block, nfft, bool(cache))
+        return _das_blocks(x, tau, fs, block, taper, nfft, bool(cache))
     off = (nfft - block) // 2
     freqs = np.fft.rfftfreq(nfft, 1.0 / fs)
     win = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)  # periodic Hann
@@ -321,16 +374,17 @@ _SPLIT = 64
 
 
 def _das_blocks(
-    x: np.ndarray, tau: np.ndarray, fs: float, block: int, nfft: int, cache: bool
+    x: np.ndarray, tau: np.ndarray, fs: float, block: int, taper: int, nfft: int, cache: bool
 ) -> np.ndarray:
     """Delay-and-sum of every block aimed at its own delays: ``(T,)`` float64.
 
     Block ``k`` (``x``'s samples ``k hop - block .. k hop``, zeros outside the signal) is
-    Hann windowed, Fourier transformed on ``nfft`` points, steered by ``exp(2j pi f
+    windowed (:func:`taper_window`), Fourier transformed on ``nfft`` points, steered by
+    ``exp(2j pi f
     cycles[k, m])`` per bin ``f`` (``cycles = tau fs / nfft - off / nfft``: the delay
     ``tau (K, M)`` s and the buffer offset ``off = (nfft - block) / 2``, in cycles per
     bin), averaged over the microphones, transformed back and overlap-added at hop
-    ``block / 2``: sample ``i`` of block ``k``'s buffer lands at ``k hop - off + i`` of
+    ``block - taper``: sample ``i`` of block ``k``'s buffer lands at ``k hop - off + i`` of
     the signal padded by ``block`` in front.
 
     In :data:`KERNEL_BLOCKS` blocks per call of :func:`_block_kernel` (XLA's FFT; the
@@ -343,10 +397,10 @@ def _das_blocks(
     (:func:`_unit_phasors`: ~1e-7 rad at every bin).
     """
     m_count, n_t = x.shape
-    hop = block // 2
+    hop = block - taper
     off = (nfft - block) // 2
     n_blocks = tau.shape[0]
-    kernel = _block_kernel(m_count, block, nfft, bool(cache))
+    kernel = _block_kernel(m_count, block, taper, nfft, bool(cache))
     size = KERNEL_BLOCKS
     n_calls = -(-n_blocks // size)
     n_piece = kernel.n_piece
@@ -359,7 +413,7 @@ def _das_blocks(
     cycles[:n_blocks] = tau * (fs / nfft) - off / nfft
     coarse = np.arange(kernel.n_coarse, dtype=np.float64) * kernel.split
     fine = np.arange(kernel.split, dtype=np.float64)
-    win = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(block) / block)).astype(np.float32)
+    win = taper_window(block, taper).astype(np.float32)
     local = threading.local()  # one input buffer per thread, aligned: XLA reads it in place
 
     def call(c: int) -> np.ndarray:
@@ -417,7 +471,7 @@ class _Kernel(NamedTuple):
 
 
 @functools.lru_cache(maxsize=8)
-def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _Kernel:
+def _block_kernel(m_count: int, block: int, taper: int, nfft: int, cache: bool = False) -> _Kernel:
     """Compiled delay-and-sum of :data:`KERNEL_BLOCKS` blocks (:func:`_das_blocks`).
 
     Input: one tuple ``(seg (M, (K + 1) hop), win (block,), ph_hi (K, M, A), ph_lo (K, M,
@@ -432,7 +486,7 @@ def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _
 
     from vinejax import localizer_cache
 
-    k_blocks, hop = KERNEL_BLOCKS, block // 2
+    k_blocks, hop = KERNEL_BLOCKS, block - taper
     split = min(_SPLIT, nfft // 2)  # nfft is a power of two: split divides nfft / 2
     n_coarse = nfft // 2 // split + 1
     n_piece = -(-nfft // hop)
@@ -440,7 +494,8 @@ def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _
     def run(args):
         seg, win, hi, lo = args
         pieces = seg.reshape(m_count, k_blocks + 1, hop)
-        blocks = jnp.concatenate([pieces[:, :-1], pieces[:, 1:]], axis=-1)  # (M, K, block)
+        # block k: piece k and the first ``taper`` samples of piece k + 1 (taper <= hop)
+        blocks = jnp.concatenate([pieces[:, :-1], pieces[:, 1:, :taper]], axis=-1)  # (M,K,B)
         z = jnp.fft.rfft(jnp.swapaxes(blocks, 0, 1) * win, n=nfft, axis=-1)  # (K, M, F)
         # bins 0 .. nfft / 2 - 1 are hi[a] lo[b] at f = _SPLIT a + b; the last bin (nfft / 2,
         # a multiple of _SPLIT) is hi[-1] (a slice of the full product costs ~3x more)
@@ -468,7 +523,7 @@ def _block_kernel(m_count: int, block: int, nfft: int, cache: bool = False) -> _
     tag = localizer_cache.module_tag(__file__)
     key = localizer_cache.localizer_key(
         np.zeros((m_count, 2), np.float32), np.zeros((1, 2), np.float32), 1.0,
-        f"rescue.listen block kernel nfft={nfft} split={split} listen {tag}",
+        f"rescue.listen block kernel nfft={nfft} split={split} taper={taper} listen {tag}",
         frame_len=block, batching="listen", batch_shape=(k_blocks, m_count, block),
     )  # fmt: skip
     fn, _ = localizer_cache.cached_compile(
