@@ -266,6 +266,14 @@ def find_sources(
     out: list[SourceEstimate] = []
     carried: list[np.ndarray] = []  # per found source: the frames it was accumulated over
     for k in range(int(k_max)):
+        acc_t = detector.accumulated_threshold(valid.size, k)
+        acc = None if acc_t is None else accumulated_score(eng, gccs, detector.statistic, mask)
+        first_acc = out[0].accumulated_score if out else None
+        if relative_stop is not None and k and acc is not None and first_acc is not None:
+            if acc < float(relative_stop) * first_acc:
+                # weaker than the first by more than the rule allows: no per-frame test
+                # can keep it, so its frames' maps are not computed
+                break
         if k == 0 and detector.statistic == eng.statistic and known is None:
             scores = evidence.scores[valid]  # the evidence pass scored these very maps
         else:
@@ -286,17 +294,11 @@ def find_sources(
         loose = detector.window_threshold(k)
         if loose is not None:  # many weak frames (window_test)
             tests.append((np.isfinite(scores) & (scores > loose), detector.window_rate))
-        acc_t = detector.accumulated_threshold(valid.size, k)
-        acc = None if acc_t is None else accumulated_score(eng, gccs, detector.statistic, mask)
         frame_alpha = float(window_false_alarm) - (0.0 if acc_t is None else acc_rate)
         passed = window_test(tests, idx.size, frame_alpha)
         acc_pass = acc is not None and acc > acc_t
         if not acc_pass and passed is None:
             break
-        first_acc = out[0].accumulated_score if out else None
-        if relative_stop is not None and k and acc is not None and first_acc is not None:
-            if acc < float(relative_stop) * first_acc:
-                break  # weaker than the first by more than the rule allows
         if not acc_pass:
             det = tests[passed][0]
         elif accumulate == "valid":
