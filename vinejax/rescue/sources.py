@@ -36,6 +36,22 @@ level reflections and the rest of the first source's peak can pass too: the RELA
 stop rule (``relative_stop``, :data:`DEFAULT_RELATIVE_STOP`) stops at a further source
 weaker than that share of the first's accumulated score.
 
+Once the search has found two or more sources, each is estimated again (``reestimate``,
+:func:`reestimate_mask`) with the others suppressed, from the pairs in which their TDOAs
+are far from its own: the search's estimates are biased by the sources around them.
+Measured (``benchmarks/bench_two_speech.py``: bench_rescue's speech scenes, site
+recording): both talkers are active in every 1 s window (at least 3 of its 21 frames each
+above the talker's clip median), so silence explains no miss; at 13 dB 11 of the 29
+missed talkers were found but more than 5 degrees off (5 after the re-estimate), the
+other misses lie within 25 degrees of the site's machine: its known-interferer
+suppression cuts their lobes, and :meth:`~vinejax.rescue.detect.Detector.occupied` fires
+in only 9 of 24 windows with a talker within 6 degrees of the machine: its null is
+noise-only windows, and PHAT shares each bin's coherence among the sources, so a talker
+elsewhere lowers the machine direction's statistic (one-talker windows: 0.04-0.10 against
+thresholds of 0.10-0.13 at 16 frames) and a talker at the machine with another talker
+present often stays below the threshold. A statistic that does not depend on the other
+sources' share (calibrated anew) is the next step there.
+
 The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
 the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
 next_threshold` (calibrated on the detector's noise with the GCC suppressed around
