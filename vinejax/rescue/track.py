@@ -56,22 +56,31 @@ sound left 5.8 ms later): on white noise with the exact array the filter's error
 (0.747x) the per-frame error, a 0.1 s lag 0.578x (0.649x), 0.5 s 0.269x (0.472x), the
 whole-track smoother 0.225x (0.453x); with 1.5 cm microphone error every reading stays
 above 0.89x (the microphone error's azimuth bias alone is 0.85x); on speech the filter is
-0.06x (exact array) and 0.14x (1.5 cm error). The filter's white-noise figure is set by
-its bandwidth (process noise over measurement noise), not by a lag (signed mean error
--0.001 deg), the birth transient (without the first 30 frames: 0.694x) or the 8 degree
-measurement noise being larger than the white frames' white-noise equivalent error (0.92
-deg: sd 0.44 deg, correlation time 4.3 frames): with measurement noise 4 / 2 / 1 deg
-(process noise kept) the filter is 0.86x / 0.94x / 0.94x, so a per-frame measurement
-noise from the map's peak would smooth these frames less, not more; a lower process noise
-(0.03: 0.56x) is what the walk-and-stand model of :data:`DEFAULT_PROCESS_NOISE` rules
-out. Over nine 60 s speech scenes (``python benchmarks/bench_track_seeds.py``) the live
-tracks switch at most once on 6/9, the 0.1 s fixed-lag paths on 6/9, the 0.5 s ones on
-8/9, the whole-track smoothed ones on 9/9. ``Tracker(score_noise=detector threshold)``
-weighs the frames detected with a weak map peak down (see :data:`DEFAULT_SCORE_POWER`):
-on bench_rescue's speech scenes the filter goes 0.061x -> 0.048x (exact array) and 0.144x
--> 0.129x (1.5 cm), the white rows are unchanged; over bench_track_seeds' nine scenes the
-live switches go 9 -> 3 (at most one on 6/9 -> 8/9; 9601 keeps 2), the filter's error
-ratio drops on every scene.
+0.06x (exact array) and 0.14x (1.5 cm error). Where the filter's white-noise figure comes
+from (``python benchmarks/bench_track_floor.py``): the white frames' errors are not white.
+0.26 deg of their 0.35 deg mean is a position bias that comes back at the same point of
+the orbit on every lap (lap-to-lap correlation of 4-degree bin means 0.72-0.79), made by
+the room's reflections (the same scene anechoic: 0.10 deg, and no longer correlated with
+it; without the directional noise source: unchanged). At 1 m/s it changes within about a
+second, which the filter cannot tell from motion: it keeps 86 % of the bias's rms (0.318
+-> 0.273 deg) while it removes 61 % of the rest's (0.334 -> 0.129 deg; white errors of the
+same sd would give 0.40x). Neither a lag (signed mean error -0.001 deg) nor the birth
+transient (without the first 30 frames: 0.694x) explains it. Each change alone: initial
+speed 0.5 / 2 rad/s 0.716x / 0.702x; a per-detection measurement noise from the frame's
+map (8 deg x (median peak curvature / the frame's) ** 0.5 / 1): 0.697x / 0.703x;
+``score_noise`` 0.704x; measurement noise 4 deg 0.863x (2 / 1 deg: 0.94x; a smaller noise
+smooths less). Only a narrower bandwidth helps: process noise 0.03 / 0.01 gives 0.56x /
+0.45x, a causal filter that passes a constant-rate orbit reaches 0.31x with 1.9 s of
+memory; but on a walker who walks 3 s and stands 2 s with this scene's own errors the
+filter is then 5.5x / 9.5x the per-frame error (the defaults 3.2x), which is what
+:data:`DEFAULT_PROCESS_NOISE` rules out. Over nine 60 s speech scenes (``python
+benchmarks/bench_track_seeds.py``) the live tracks switch at most once on 6/9, the 0.1 s
+fixed-lag paths on 6/9, the 0.5 s ones on 8/9, the whole-track smoothed ones on 9/9.
+``Tracker(score_noise=detector threshold)`` weighs the frames detected with a weak map
+peak down (see :data:`DEFAULT_SCORE_POWER`): on bench_rescue's speech scenes the filter
+goes 0.061x -> 0.048x (exact array) and 0.144x -> 0.129x (1.5 cm), the white rows are
+unchanged; over bench_track_seeds' nine scenes the live switches go 9 -> 3 (at most one on
+6/9 -> 8/9; 9601 keeps 2), the filter's error ratio drops on every scene.
 
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
