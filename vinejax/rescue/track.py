@@ -73,14 +73,16 @@ smooths less). Only a narrower bandwidth helps: process noise 0.03 / 0.01 gives 
 0.45x, a causal filter that passes a constant-rate orbit reaches 0.31x with 1.9 s of
 memory; but on a walker who walks 3 s and stands 2 s with this scene's own errors the
 filter is then 5.5x / 9.5x the per-frame error (the defaults 3.2x), which is what
-:data:`DEFAULT_PROCESS_NOISE` rules out. Over nine 60 s speech scenes (``python
-benchmarks/bench_track_seeds.py``) the live tracks switch at most once on 6/9, the 0.1 s
-fixed-lag paths on 6/9, the 0.5 s ones on 8/9, the whole-track smoothed ones on 9/9.
-``Tracker(score_noise=detector threshold)`` weighs the frames detected with a weak map
-peak down (see :data:`DEFAULT_SCORE_POWER`): on bench_rescue's speech scenes the filter
-goes 0.061x -> 0.048x (exact array) and 0.144x -> 0.129x (1.5 cm), the white rows are
-unchanged; over bench_track_seeds' nine scenes the live switches go 9 -> 3 (at most one on
-6/9 -> 8/9; 9601 keeps 2), the filter's error ratio drops on every scene.
+:data:`DEFAULT_PROCESS_NOISE` rules out. On another seed and start (9100, 120 deg) the
+filter is 0.748x with the same picture (position bias 0.27 of 0.36 deg; process noise
+0.03: 0.614x). Over nine 60 s speech scenes (``python benchmarks/bench_track_seeds.py``)
+the live tracks switch at most once on 6/9, the 0.1 s fixed-lag paths on 6/9, the 0.5 s
+ones on 8/9, the whole-track smoothed ones on 9/9. ``Tracker(score_noise=detector
+threshold)`` weighs the frames detected with a weak map peak down (see
+:data:`DEFAULT_SCORE_POWER`): on bench_rescue's speech scenes the filter goes 0.061x ->
+0.048x (exact array) and 0.144x -> 0.129x (1.5 cm), the white rows are unchanged; over
+bench_track_seeds' nine scenes the live switches go 9 -> 3 (at most one on 6/9 -> 8/9;
+9601 keeps 2), the filter's error ratio drops on every scene.
 
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
