@@ -82,7 +82,11 @@ threshold)`` weighs the frames detected with a weak map peak down (see
 :data:`DEFAULT_SCORE_POWER`): on bench_rescue's speech scenes the filter goes 0.061x ->
 0.048x (exact array) and 0.144x -> 0.129x (1.5 cm), the white rows are unchanged; over
 bench_track_seeds' nine scenes the live switches go 9 -> 3 (at most one on 6/9 -> 8/9;
-9601 keeps 2), the filter's error ratio drops on every scene.
+9601 keeps 2), the filter's error ratio drops on every scene. In the near field (``python
+benchmarks/bench_track_near.py --scenes 4``: the same speech on a 1 m circle at 1 m/s) it
+is not worse: 67 -> 62 switches over four scenes (exact array 3 -> 0; with 1.5 cm
+microphone error 13 -> 14, 23 -> 26, 28 -> 22), but there the tracks fail either way: half
+the detected frames more than 0.35 m from the source, 13-28 switches per minute.
 
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
