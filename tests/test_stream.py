@@ -272,3 +272,43 @@ def test_a_level_rise_detects_live_as_in_the_offline_pass(scene, stream):
     assert np.array_equal(ev["valid"], [o.valid for o in out]) and not ev["valid"].all()
     assert 8 <= got.sum() < len(got) - 10  # the two loud stretches, not the quiet ones
     assert not any(o.detected and not o.valid for o in out)
+
+
+def test_a_detector_weighs_weak_score_detections_down_in_the_tracker(scene):
+    """With a detector, the stream's own tracker gets ``score_noise`` = its threshold and
+    every fed frame's score: frames detected by the level's rise with a score below the
+    threshold count with the sd scaled by threshold / score, exactly as a
+    ``Tracker("near", score_noise=threshold)`` fed the same frames (and not as the plain
+    tracker); a given Tracker, and no detector, keep the default noise."""
+    from vinejax.rescue.detect import Detector
+    from vinejax.rescue.track import Tracker
+    from vinejax.stream import StreamingLocalizer
+
+    mics, x = scene
+    quiet = 0.02 * np.random.default_rng(5).standard_normal((len(mics), 8 * 2048))
+    sig = np.concatenate([quiet.astype(np.float32), x], axis=1)
+    det = Detector(1.0, 0.01, "peak", "test: the rise, scores below 1", 0, rise_db=6.0,
+                   floor_frames=40)  # fmt: skip
+    stream = StreamingLocalizer(mics, FS, hop=1024, detector=det)
+    assert stream.tracker.score_noise == 1.0
+    out = stream.push(sig, 0)
+    fed = [o for o in out if o.detected]
+    assert len(fed) >= 8 and all(0 < o.score < 1.0 for o in fed)  # the rise's detections
+    same, plain = Tracker("near", score_noise=1.0), Tracker("near")
+    for o in out:
+        z = o.estimate[None] if o.detected else None
+        sc = [o.score] if o.detected else None
+        same.update(o.time_s, z, None, sc)
+        plain.update(o.time_s, z, None, sc)
+    got, want, other = stream.tracker.tracks(), same.tracks(), plain.tracks()
+    assert got and len(got) == len(want)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-9)
+        assert a.score == b.score == fed[-1].score
+    assert not np.allclose(got[0].covariance, other[0].covariance, rtol=1e-3)
+    before = [t.hits for t in stream.tracker.tracks()]
+    stream._kalman(out[-1].time_s + 1024 / FS, out[-1].estimate, True, 0.0)  # score <= 0: coast
+    assert [t.hits for t in stream.tracker.tracks()] == before  # not fed, and no error
+    given = StreamingLocalizer(mics, FS, hop=1024, detector=det, tracker=Tracker("near"))
+    assert given.tracker.score_noise is None
+    assert StreamingLocalizer(mics, FS, hop=1024).tracker.score_noise is None

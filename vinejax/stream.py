@@ -8,7 +8,9 @@ estimate over time with a constant-velocity Kalman tracker
 field on the circle or sphere). Invalid frames (silent, non-finite), and with a
 calibrated ``detector`` the frames it rejects, never update a track: the tracks only
 coast through them (in far field for up to 3 s, longer than a talker's pauses: the
-tracker's defaults). The tracked estimate is the primary track's
+tracker's defaults); a frame the detector passes by the level's rise with a map peak score
+below its threshold counts with a larger measurement noise (``Tracker(score_noise=)``, the
+map says how sure the frame is). The tracked estimate is the primary track's
 (:meth:`~vinejax.rescue.track.Tracker.primary`). A discontinuity in the device sample
 index (lost packets) empties the ring so that no frame ever spans a gap.
 
@@ -97,8 +99,16 @@ class StreamingLocalizer:
         hop: samples between frame starts (default ``frame_len``).
         tracker: the Kalman tracker fed with every valid frame's estimate: True (default)
             builds ``vinejax.rescue.track.Tracker(field)`` with its documented defaults
-            (``gate`` below becomes its ``max_distance``); a ``Tracker`` is used as given
-            (its ``field`` must match); False or None: no tracking (``smoothed`` is the
+            (``gate`` below becomes its ``max_distance``), and with a ``detector`` given
+            here ``score_noise=detector.threshold``: a frame detected with a map peak
+            score ``s`` below the threshold (by the level's rise) counts with the
+            measurement sd scaled by ``threshold / s`` (``Tracker(score_noise=)``; over
+            nine 60 s moving speech scenes, far field, live switches 9 -> 3,
+            ``python benchmarks/bench_track_seeds.py``; near field not worse, 67 -> 62
+            over four, ``python benchmarks/bench_track_near.py --scenes 4``; frames
+            detected with a score <= 0 only let the tracks coast); a ``Tracker`` is used
+            as given (its ``field`` must match; ``tracker=Tracker(field)`` keeps every
+            detection's default noise); False or None: no tracking (``smoothed`` is the
             raw estimate).
         smoothing: DEPRECATED (kept for ``vinejax live --smoothing``): a weight in [0, 1)
             of the previous estimate; > 0 replaces the Kalman tracker by the former
@@ -187,10 +197,7 @@ class StreamingLocalizer:
             if smoothing > 0 or tracker in (False, None):
                 raise ValueError("track_lag needs the Kalman tracker (tracker=True or a Tracker)")
         self.track_lag = None if track_lag is None else float(track_lag)
-        self.tracker = (
-            self._make_tracker(tracker, field, gate, self.track_lag) if smoothing == 0 else None
-        )
-        self.return_map = return_map
+        score_noise = None
         if detector is not None:
             from vinejax.rescue.detect import Detector
 
@@ -199,6 +206,14 @@ class StreamingLocalizer:
                     "detector must be a vinejax.rescue.detect.Detector (calibrate_detector), "
                     f"got {type(detector).__name__}"
                 )
+            thr = float(detector.threshold)
+            score_noise = thr if np.isfinite(thr) and thr > 0 else None
+        self.tracker = (
+            self._make_tracker(tracker, field, gate, self.track_lag, score_noise)
+            if smoothing == 0
+            else None
+        )
+        self.return_map = return_map
         self.detector = detector
         self._online = None  # the detector's rule frame by frame (built at first use)
         self.undetected = 0
@@ -225,15 +240,18 @@ class StreamingLocalizer:
         self.outliers = 0
 
     @staticmethod
-    def _make_tracker(tracker, field: str, gate: float | None, lag: float | None = None):
+    def _make_tracker(
+        tracker, field: str, gate: float | None, lag: float | None = None, score_noise=None
+    ):
         from vinejax.rescue.track import Tracker
 
         if tracker is None or tracker is False:
             return None
         if tracker is True:
+            kw = {"max_distance": gate, "score_noise": score_noise}
             if lag is not None:  # the lag's updates, bounded: a live stream runs for hours
-                return Tracker(field, max_distance=gate, keep_history=True, history_s=lag + 1.0)
-            return Tracker(field, max_distance=gate)
+                kw |= {"keep_history": True, "history_s": lag + 1.0}
+            return Tracker(field, **kw)
         if not isinstance(tracker, Tracker):
             raise ValueError(
                 f"tracker must be True, False/None or a vinejax.rescue.track.Tracker, "
@@ -340,7 +358,7 @@ class StreamingLocalizer:
             if not detected:
                 self.undetected += 1
         if self.tracker is not None:  # an invalid / undetected frame only lets tracks coast
-            smoothed, outlier, track_id, tracks = self._kalman(start / self.fs, e, detected)
+            smoothed, outlier, track_id, tracks = self._kalman(start / self.fs, e, detected, score)
             lagged, lagged_t = self._lagged()
         else:
             lagged, lagged_t = None, float("nan")
@@ -391,11 +409,13 @@ class StreamingLocalizer:
             return None, float("nan")
         return path.positions[0], float(path.times[0])
 
-    def _kalman(self, t: float, e: np.ndarray, use: bool):
+    def _kalman(self, t: float, e: np.ndarray, use: bool, score: float = float("nan")):
         tr = self.tracker
         if tr.t is not None and t < tr.t:  # the device index restarted: start afresh
             tr.reset()
-        tracks = tuple(tr.update(t, e[None] if use else None))
+        if use and tr.score_noise is not None and not score > 0:
+            use = False  # no map peak at all: the score's noise limit (infinite sd) is no update
+        tracks = tuple(tr.update(t, e[None] if use else None, None, [score] if use else None))
         track_id = int(tr.last_ids[0]) if use else -1
         outlier = use and track_id < 0 and bool(tracks)
         if outlier:

@@ -14,7 +14,9 @@ the primary track's position SECONDS back, smoothed with the frames since
 (``Tracker.lagged``; ``lagged 0.1 s az ... at t=...`` in text mode, a blue marker in
 the window), closer to the source for that delay (on bench_rescue's 60 s white-noise
 orbit 0.58x the per-frame error at 0.1 s against the filter's 0.70x:
-``python benchmarks/bench_rescue.py --sections track``).
+``python benchmarks/bench_rescue.py --sections track``). With ``--integrate`` the
+stream has the calibrated detector, and the tracker weighs frames detected with a weak
+map peak down (``Tracker(score_noise=)``: see ``vinejax.stream``).
 
 Every argument, the microphone array (``vinejax.arraycheck``) and the port are
 checked before anything is simulated, compiled or opened.
