@@ -250,7 +250,7 @@ def delay_and_sum(
     m_count, dim = mics.shape
     if x.ndim != 2 or x.shape[0] != m_count:
         raise ValueError(f"signals must be ({m_count}, T) for the {m_count} mics, got {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if x.size and not (math.isfinite(np.min(x)) and math.isfinite(np.max(x))):  # NaN spreads
         raise ValueError("signals must be finite (no NaN/inf samples)")
     fs = _positive_number("fs", fs, "a sample rate (Hz)")
     c = _positive_number("c", c, "a speed of sound (m/s)")
@@ -361,6 +361,9 @@ def delay_and_sum(
             rows[idx + j] += yt[:, j]
     return rows.reshape(-1)[off + block : off + block + n_t]
 
+
+#: samples per piece of :func:`write_listen`'s quantization (float64: 512 kB, in cache)
+_QUANT_STEP = 1 << 16
 
 #: blocks per FFT call of :func:`delay_and_sum`'s MVDR path
 _CHUNK = 64
@@ -549,7 +552,8 @@ def write_listen(path: str | os.PathLike, signal, fs: float, *, normalize: bool 
     y = np.asarray(signal, dtype=np.float64)
     if y.ndim != 1:
         raise ValueError(f"signal must be (T,) mono samples, got shape {y.shape}")
-    peak = float(np.max(np.abs(y))) if y.size else 0.0  # NaN or inf if any sample is
+    # the largest |sample| from the extremes (no |y| copy); NaN or inf if any sample is
+    peak = max(float(np.max(y)), -float(np.min(y))) if y.size else 0.0
     if not math.isfinite(peak):
         raise ValueError("signal must be finite (no NaN/inf samples)")
     try:
@@ -566,17 +570,23 @@ def write_listen(path: str | os.PathLike, signal, fs: float, *, normalize: bool 
         raise ValueError(f"listen path {p} cannot be written (permission denied)")
     gain = 0.9 / peak if normalize and peak > 0 else 1.0
     # full scale +-1 <-> +-32768 as vinejax.wavio.wav_to_float reads it (+1 clips to 32767);
-    # in place on one copy (a minute at 44.1 kHz: one pass fewer per step)
-    t = y * gain
-    t *= 32768.0
-    np.round(t, out=t)
-    q = np.clip(t, -32768, 32767, out=t).astype("<i2")
+    # in cache-sized pieces, in place (a minute at 44.1 kHz: ~10 ms, not ~35 ms for whole-
+    # length temporaries), each step the same float64 operation as on the whole signal
+    data = bytearray(2 * y.size)
+    q = np.frombuffer(data, "<i2")
+    t = np.empty(min(_QUANT_STEP, y.size))
+    for i in range(0, y.size, _QUANT_STEP):
+        piece = t[: min(_QUANT_STEP, y.size - i)]
+        np.multiply(y[i : i + piece.size], gain, out=piece)
+        piece *= 32768.0
+        np.round(piece, out=piece)
+        q[i : i + piece.size] = np.clip(piece, -32768, 32767, out=piece)
     try:
         with wave.open(str(p), "wb") as w:
             w.setnchannels(1)
             w.setsampwidth(2)
             w.setframerate(int(fs))
-            w.writeframes(q.tobytes())
+            w.writeframes(data)
     except OSError as exc:
         raise ValueError(f"listen path {p} cannot be written: {exc.strerror or exc}") from None
     return gain
