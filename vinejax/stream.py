@@ -104,8 +104,8 @@ class StreamingLocalizer:
             score ``s`` below the threshold (by the level's rise) counts with the
             measurement sd scaled by ``threshold / s`` (``Tracker(score_noise=)``; over
             nine 60 s moving speech scenes, far field, live switches 9 -> 3,
-            ``python benchmarks/bench_track_seeds.py``; near field not worse, 67 -> 62
-            over four, ``python benchmarks/bench_track_near.py --scenes 4``; frames
+            ``python benchmarks/bench_track_seeds.py``; near field not worse, 161 -> 151
+            over nine, ``python benchmarks/bench_track_near.py``; frames
             detected with a score <= 0 only let the tracks coast); a ``Tracker`` is used
             as given (its ``field`` must match; ``tracker=Tracker(field)`` keeps every
             detection's default noise); False or None: no tracking (``smoothed`` is the

@@ -83,10 +83,11 @@ threshold)`` weighs the frames detected with a weak map peak down (see
 0.048x (exact array) and 0.144x -> 0.129x (1.5 cm), the white rows are unchanged; over
 bench_track_seeds' nine scenes the live switches go 9 -> 3 (at most one on 6/9 -> 8/9;
 9601 keeps 2), the filter's error ratio drops on every scene. In the near field (``python
-benchmarks/bench_track_near.py --scenes 4``: the same speech on a 1 m circle at 1 m/s) it
-is not worse: 67 -> 62 switches over four scenes (exact array 3 -> 0; with 1.5 cm
-microphone error 13 -> 14, 23 -> 26, 28 -> 22), but there the tracks fail either way: half
-the detected frames more than 0.35 m from the source, 13-28 switches per minute.
+benchmarks/bench_track_near.py``: the same nine scenes' speech on a 1 m circle at 1 m/s)
+it is not worse: 161 -> 151 switches (exact array 3 -> 0; with 1.5 cm microphone error
+fewer on 4 of 8 scenes, more on 3, 158 -> 151 over them), but there the tracks fail either
+way: with 1.5 cm error at a third to a half of the detected frames no track is within 0.35
+m of the source, 13-30 switches per minute.
 
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
