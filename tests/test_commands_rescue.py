@@ -524,3 +524,43 @@ def test_prefetched_and_late_reads_give_the_same_rows(scene, capsys, cache, monk
     from vinejax.wavio import read_wav
 
     np.testing.assert_array_equal(read_wav(tmp_path / "a.wav")[0], read_wav(tmp_path / "b.wav")[0])
+
+
+def test_frame_tracks_weigh_weak_scores_as_live_does(scene, capsys, cache, monkeypatch):
+    """``--track`` over frames builds its tracker with ``score_noise`` = the detector's
+    threshold (as ``vinejax live``'s StreamingLocalizer), over ``--integrate`` windows
+    without it; a frame detected with a map score <= 0 only lets the tracks coast."""
+    import argparse
+
+    from vinejax import grids
+    from vinejax.commands import localize_rescue as lr
+    from vinejax.rescue import track
+    from vinejax.rescue.engine import make_engine
+
+    made = []
+
+    class Spy(track.Tracker):
+        def __init__(self, *args, **kw):
+            made.append(kw.get("score_noise"))
+            super().__init__(*args, **kw)
+
+    monkeypatch.setattr(track, "Tracker", Spy)
+    d, _ = scene
+    argv = [d / "walk.wav", "--mics", d / "mics.json", *SMALL, "--track"]
+    _rows(argv, capsys)
+    _rows([*argv, "--integrate", 8 * N / FS], capsys)
+    grid = grids.near_grid_2d(1.6, 0.04, _circle().mean(axis=0))
+    engine = make_engine(_circle(), grid, FS, field="near", band="auto", frame=N)
+    assert made == [lr.cached_detector(engine, 0.01).threshold, None]
+
+    class Ev:  # three detected frames, the second with a map score below zero
+        times = np.array([0.0, 0.1, 0.2])
+        detected = valid = np.ones(3, bool)
+        estimates = np.zeros((3, 2))
+        scores = np.array([0.4, -0.1, 0.3])
+
+    args = argparse.Namespace(integrate=None)
+    fed = [z is not None for _, _, z, _, _ in lr.track_inputs(Ev, [], [], Ev.times, args, True)]
+    assert fed == [True, False, True]
+    plain = lr.track_inputs(Ev, [], [], Ev.times, args)
+    assert [z is not None for _, _, z, _, _ in plain] == [True, True, True]

@@ -782,9 +782,19 @@ def run(
     if args.track:
         from vinejax.rescue.track import Tracker
 
+        # frames (no --integrate): a frame detected with a map peak score below the
+        # detector's threshold (by the level's rise) counts with a larger measurement noise,
+        # as `vinejax live` tracks (StreamingLocalizer; measured there); windows carry their
+        # own regions (near field) or a mean score that is not the frames' statistic
+        score_noise = None
+        if args.integrate is None:
+            thr = float(detector.threshold)
+            score_noise = thr if math.isfinite(thr) and thr > 0 else None
         try:
-            tracker = Tracker(args.field, dim=dim, keep_history=bool(args.smooth))
-            steps = _track_inputs(ev, windows, found, wav_t, args)
+            tracker = Tracker(
+                args.field, dim=dim, keep_history=bool(args.smooth), score_noise=score_noise
+            )
+            steps = track_inputs(ev, windows, found, wav_t, args, score_noise is not None)
             for t, t_wav, z, cov, sc in steps:
                 for tr in tracker.update(t, z, cov, sc):
                     if tr.last_seen != t:  # coasting: the path holds corrected states only
@@ -861,16 +871,18 @@ def _window_sources(ev, win, args, level: float) -> list[dict] | None:
     return [_item(s.estimate, s.region, s.score, s.detected, s.n_detected) for s in found]
 
 
-def _track_inputs(ev, windows, found, wav_t, args):
+def track_inputs(ev, windows, found, wav_t, args, scored: bool = False):
     """``(t, wav time, detections (K, D) or None, covariances or None, scores)`` per step:
-    every frame (detected ones carry their estimate; invalid ones never do), or every
-    window with ``--integrate`` (its detected sources, with their regions' covariances
-    in the near field)."""
+    every frame (detected ones carry their estimate; invalid ones never do; with
+    ``scored``, for a tracker with ``score_noise``, nor do frames detected with a map
+    score <= 0: the tracks coast through them, as in ``vinejax live``), or every window
+    with ``--integrate`` (its detected sources, with their regions' covariances in the
+    near field)."""
     import numpy as np
 
     if args.integrate is None:
         for i in range(ev.times.size):
-            if ev.detected[i] and ev.valid[i]:
+            if ev.detected[i] and ev.valid[i] and not (scored and not ev.scores[i] > 0):
                 yield ev.times[i], wav_t[i], ev.estimates[i][None], None, ev.scores[i : i + 1]
             else:
                 yield ev.times[i], wav_t[i], None, None, None
