@@ -633,16 +633,16 @@ def track_ratios(pos, estimates, idx, truth, arrival) -> dict:
     }
 
 
-def follow_tracker(ev, truth, arrival=None, lags=(), **kw) -> dict:
-    """One ``Tracker("far", **kw)`` over a scene's detected frames (their scores passed):
-    switches of the track matched to the source (:func:`matched_ids`) and of the
-    RTS-smoothed paths, the filter / smoother error ratios to the per-frame error on the
-    same frames; with ``arrival`` also against the arrival direction and, per lag of
-    ``lags``, the fixed-lag paths' ratios and switches."""
+def tracked_frames(ev, field: str, **kw):
+    """One ``Tracker(field, dim=2, keep_history=True, **kw)`` over a scene's detected
+    frames (their scores passed), at the frames' centres: ``(tracker, frames, filt,
+    paths, smooth, t_mid)`` with ``frames`` ``[(frame index, [track ids updated])]``,
+    ``filt[(id, i)]`` the filtered position, ``paths`` each track's RTS-smoothed path and
+    ``smooth(id, i)`` its position at frame ``i``."""
     from vinejax.rescue import Tracker
 
     t_mid = ev.times + ev.frame_s / 2
-    tracker = Tracker("far", dim=2, keep_history=True, **kw)
+    tracker = Tracker(field, dim=2, keep_history=True, **kw)
     frames, filt = [], {}
     for i in range(ev.times.size):
         det = bool(ev.detected[i] and ev.valid[i])
@@ -655,6 +655,17 @@ def follow_tracker(ev, truth, arrival=None, lags=(), **kw) -> dict:
 
     def smooth(k, i):
         return paths[k].positions[np.searchsorted(paths[k].times, t_mid[i])]
+
+    return tracker, frames, filt, paths, smooth, t_mid
+
+
+def follow_tracker(ev, truth, arrival=None, lags=(), **kw) -> dict:
+    """One ``Tracker("far", **kw)`` over a scene's detected frames (their scores passed):
+    switches of the track matched to the source (:func:`matched_ids`) and of the
+    RTS-smoothed paths, the filter / smoother error ratios to the per-frame error on the
+    same frames; with ``arrival`` also against the arrival direction and, per lag of
+    ``lags``, the fixed-lag paths' ratios and switches."""
+    tracker, frames, filt, paths, smooth, t_mid = tracked_frames(ev, "far", **kw)
 
     def n_switches(ids):
         ids = [k for k in ids if k > 0]
@@ -1426,6 +1437,13 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / f"{stem}.md").write_text(_markdown(res))
     print(_markdown(res))
     return 0
+
+
+def write_results(folder, stem: str, res: dict, markdown) -> None:
+    """``folder/stem.json`` (``res``) and ``folder/stem.md`` (``markdown(res)``)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{stem}.json").write_text(json.dumps(res, indent=1, default=json_default))
+    (folder / f"{stem}.md").write_text(markdown(res))
 
 
 def json_default(o):

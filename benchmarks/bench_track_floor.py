@@ -39,7 +39,6 @@ Writes ``benchmarks/results/track_floor.json`` and ``.md``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -397,9 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         | {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg())},  # fmt: skip
         "total_s": time.perf_counter() - t0,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.tag}.json").write_text(json.dumps(res, indent=1, default=br.json_default))
-    (args.out / f"{args.tag}.md").write_text(markdown(res))
+    br.write_results(args.out, args.tag, res, markdown)
     print(markdown(res))
     return 0
 

@@ -32,7 +32,6 @@ Writes ``benchmarks/results/track_near.json`` and ``.md`` (after every scene).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -80,22 +79,7 @@ def matched_ids(frames, position, truth, gate_m: float) -> list[int]:
 def follow_near(ev, truth, gate_m: float, **kw) -> dict:
     """One ``Tracker("near", **kw)`` over the detected frames (scores passed); the
     association at ``gate_m`` and, as ``wide``, at twice it."""
-    from vinejax.rescue import Tracker
-
-    t_mid = ev.times + ev.frame_s / 2
-    tracker = Tracker("near", dim=2, keep_history=True, **kw)
-    frames, filt = [], {}
-    for i in range(ev.times.size):
-        det = bool(ev.detected[i] and ev.valid[i])
-        z, sc = (ev.estimates[i][None], ev.scores[i : i + 1]) if det else (None, None)
-        tracks = tracker.update(float(t_mid[i]), z, None, sc)
-        if det:
-            frames.append((i, [tr.id for tr in tracks]))
-            filt.update({(tr.id, i): tr.position for tr in tracks})
-    paths = {k: tracker.smoothed(k) for k in {k for _, ids in frames for k in ids}}
-
-    def smooth(k, i):
-        return paths[k].positions[np.searchsorted(paths[k].times, t_mid[i])]
+    _, frames, filt, _, smooth, _ = br.tracked_frames(ev, "near", **kw)
 
     wide_ids = matched_ids(frames, lambda k, i: filt[k, i], truth, 2 * gate_m)
     ids = matched_ids(frames, lambda k, i: filt[k, i], truth, gate_m)
@@ -176,9 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             "loadavg_end": list(os.getloadavg()),
         }
         res["total_s"] = time.perf_counter() - t0
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=br.json_default))
-        (args.out / f"{stem}.md").write_text(markdown(res))
+        br.write_results(args.out, stem, res, markdown)
     print(markdown(res))
     return 0
 

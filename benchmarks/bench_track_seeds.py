@@ -34,7 +34,6 @@ Writes ``benchmarks/results/track_seeds.json`` and ``.md``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -162,10 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         | {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg())},  # fmt: skip
         "total_s": time.perf_counter() - t0,
     }
-    args.out.mkdir(parents=True, exist_ok=True)
     stem = "track_seeds_quick" if args.quick else "track_seeds"
-    (args.out / f"{stem}.json").write_text(json.dumps(res, indent=1, default=br.json_default))
-    (args.out / f"{stem}.md").write_text(markdown(res))
+    br.write_results(args.out, stem, res, markdown)
     print(markdown(res))
     return 0
 
