@@ -1439,6 +1439,16 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def run_line(res: dict) -> str:
+    """A report's run sentence: command, cores, load before -> after, HEAD, minutes."""
+    m = res["machine"]
+    return (
+        f"Command: `{res['command']}`. {m['cpu_count']} cores, load"
+        f" {m['loadavg_start'][0]:.1f} -> {m['loadavg_end'][0]:.1f}, HEAD {m['git_head']},"
+        f" {res['total_s'] / 60:.1f} min."
+    )
+
+
 def write_results(folder, stem: str, res: dict, markdown) -> None:
     """``folder/stem.json`` (``res``) and ``folder/stem.md`` (``markdown(res)``)."""
     folder.mkdir(parents=True, exist_ok=True)

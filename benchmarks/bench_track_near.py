@@ -166,14 +166,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def markdown(res: dict) -> str:
-    m = res["machine"]
     names = list(res["settings"])
     lines = [
         "# Near-field tracks of moving speech scenes: score_noise",
         "",
-        f"Command: `{res['command']}`. {m['cpu_count']} cores, load"
-        f" {m['loadavg_start'][0]:.1f} -> {m['loadavg_end'][0]:.1f}, HEAD {m['git_head']},"
-        f" {res['total_s'] / 60:.1f} min. Speech 13 dB, 1 m/s on a {res['radius_m']:g} m"
+        br.run_line(res) + " Speech 13 dB,"
+        f" 1 m/s on a {res['radius_m']:g} m"
         f" circle, {res['seconds_per_scene']:g} s, RT60 0.3, bench_rescue's impairments,"
         " near-field grid and detector (score_noise reference"
         f" {res['score_noise_reference']:.3f}). Requirement (issue 15, stated for the far"

@@ -168,14 +168,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def markdown(res: dict) -> str:
-    m = res["machine"]
     names = list(res["settings"])
     lines = [
         "# Tracks on moving speech scenes: seeds and start angles",
         "",
-        f"Command: `{res['command']}`. {m['cpu_count']} cores, load"
-        f" {m['loadavg_start'][0]:.1f} -> {m['loadavg_end'][0]:.1f}, HEAD {m['git_head']},"
-        f" {res['total_s'] / 60:.1f} min. Speech 13 dB, 1 m/s on a 2 m circle,"
+        br.run_line(res) + " Speech 13 dB,"
+        f" 1 m/s on a 2 m circle,"
         f" {res['seconds_per_scene']:g} s, RT60 0.3, bench_rescue's impairments and detector."
         " Requirement: <= 1 switch in 60 s, track error <= 0.7x the per-frame error.",
         "",
