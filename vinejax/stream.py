@@ -206,8 +206,9 @@ class StreamingLocalizer:
                     "detector must be a vinejax.rescue.detect.Detector (calibrate_detector), "
                     f"got {type(detector).__name__}"
                 )
-            thr = float(detector.threshold)
-            score_noise = thr if np.isfinite(thr) and thr > 0 else None
+            from vinejax.rescue.track import score_reference
+
+            score_noise = score_reference(detector.threshold)
         self.tracker = (
             self._make_tracker(tracker, field, gate, self.track_lag, score_noise)
             if smoothing == 0

@@ -780,16 +780,13 @@ def run(
     last: dict[int, object] = {}
     alive: set[int] = set()
     if args.track:
-        from vinejax.rescue.track import Tracker
+        from vinejax.rescue.track import Tracker, score_reference
 
         # frames (no --integrate): a frame detected with a map peak score below the
         # detector's threshold (by the level's rise) counts with a larger measurement noise,
         # as `vinejax live` tracks (StreamingLocalizer; measured there); windows carry their
         # own regions (near field) or a mean score that is not the frames' statistic
-        score_noise = None
-        if args.integrate is None:
-            thr = float(detector.threshold)
-            score_noise = thr if math.isfinite(thr) and thr > 0 else None
+        score_noise = score_reference(detector.threshold) if args.integrate is None else None
         try:
             tracker = Tracker(
                 args.field, dim=dim, keep_history=bool(args.smooth), score_noise=score_noise

@@ -103,7 +103,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Track", "TrackPath", "Tracker", "assign", "chi2_quantile", "wrap_angle"]
+__all__ = ["Track", "TrackPath", "Tracker", "assign", "chi2_quantile", "score_reference"]
+__all__ += ["wrap_angle"]
 
 #: default process-noise spectral density (white acceleration): near m^2/s^3, far rad^2/s^3.
 #: Far: a walker at 1 m/s, 2 m away, whose angular rate may change by ~0.3 rad/s per
@@ -173,6 +174,14 @@ DEFAULT_MERGE_GATE = {"near": 0.95, "far": 0.95}
 #: proportion to the shortfall), not the best of the sweep; the white-noise scenes' frames
 #: score above the threshold and are unchanged.
 DEFAULT_SCORE_POWER = 1.0
+
+
+def score_reference(threshold) -> float | None:
+    """``Tracker(score_noise=)`` for a detector's ``threshold``: the threshold itself when
+    it is finite and > 0, else None (every detection the default measurement noise)."""
+    thr = float(threshold)
+    return thr if math.isfinite(thr) and thr > 0 else None
+
 
 _UNIT_TOL = 1e-3
 
