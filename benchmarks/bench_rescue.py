@@ -579,14 +579,17 @@ def _both_within(ests, truth, tol_deg: float) -> bool:
 # ----------------------------------------------------------------------------- tracks
 
 
-def matched_ids(frames, position, truth, gate_deg: float = 20.0) -> list[int]:
+def matched_ids(frames, position, truth, gate_deg: float = 20.0, distance=None) -> list[int]:
     """CLEAR-MOT association of the source with a track at each detected frame: the
     previous frame's match is kept while within ``gate_deg`` of the truth, else the
     nearest track within it, else -1. ``frames``: ``(frame index, track ids)`` pairs;
-    ``position(track id, frame index)`` a track's unit vector there."""
+    ``position(track id, frame index)`` a track's unit vector there. ``distance(position,
+    truth)``: default the angle in degrees (e.g. the distance in metres near field, with
+    ``gate_deg`` then in metres)."""
+    distance = _angle if distance is None else distance
     out, prev = [], None
     for i, ids in frames:
-        e = [float(_angle(position(k, i), truth[i])) for k in ids]
+        e = [float(distance(position(k, i), truth[i])) for k in ids]
         j = next((q for q, k in enumerate(ids) if k == prev and e[q] <= gate_deg),
                  int(np.argmin(e)) if ids else -1)  # fmt: skip
         if j < 0 or e[j] > gate_deg:

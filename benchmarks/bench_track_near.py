@@ -63,17 +63,11 @@ def arrival_positions(sc, t) -> np.ndarray:
 def matched_ids(frames, position, truth, gate_m: float) -> list[int]:
     """bench_rescue's CLEAR-MOT association in metres: the previous frame's match is kept
     while within ``gate_m`` of the truth, else the nearest track within it, else -1."""
-    out, prev = [], None
-    for i, ids in frames:
-        e = [float(np.linalg.norm(position(k, i) - truth[i])) for k in ids]
-        j = next((q for q, k in enumerate(ids) if k == prev and e[q] <= gate_m),
-                 int(np.argmin(e)) if ids else -1)  # fmt: skip
-        if j < 0 or e[j] > gate_m:
-            out.append(-1)
-            continue
-        prev = ids[j]
-        out.append(prev)
-    return out
+    return br.matched_ids(frames, position, truth, gate_m, distance=_metres)
+
+
+def _metres(a, b) -> float:
+    return float(np.linalg.norm(a - b))
 
 
 def follow_near(ev, truth, gate_m: float, **kw) -> dict:
