@@ -893,3 +893,137 @@ def test_bad_times_and_positions_in_far_field():
     with pytest.raises(ValueError, match="finite"):
         tr.update(1.1, [[np.nan, 1.0]])
     assert tr.tracks(include_tentative=True)[0].hits == 1  # the bad calls changed nothing
+
+
+# ----------------------------------------------------------------------------
+# the fast path (one detection per update) against the general path
+# ----------------------------------------------------------------------------
+
+
+def _frame_stream(field, multi, seed, n=500, dim=2):
+    """``(times, detections, scores)`` as a frame stream gives them: one detection per
+    frame or none (pauses), and with ``multi`` a second source crossing the first, 15 %
+    clutter and every 25th frame with both sources' detections at once (the general path).
+    Far field: unit vectors at 2-degree noise; near field: positions (m, ``dim`` axes) at
+    5 cm. Scores 0.05-0.4 around the threshold 0.21 used with score_noise."""
+    rng = np.random.default_rng(seed)
+    times = np.arange(n) * (N / FS)
+    talk = _speech_gaps(times, rng, pauses=(0.1, 1.5))
+    if field == "far":
+        a = 3.0 + 0.5 * times  # crosses +-180 degrees
+        b = 3.5 - 0.4 * times
+
+        def point(x):
+            ang = x + rng.normal(0, np.radians(2.0))
+            return np.array([np.cos(ang), np.sin(ang)])
+
+        def clutter():
+            ang = rng.uniform(-np.pi, np.pi)
+            return np.array([np.cos(ang), np.sin(ang)])
+    else:
+        w = np.zeros((times.size, dim))
+        w[:, 0], w[:, 1] = np.cos(0.5 * times), np.sin(0.5 * times)
+        a = 1.5 * w
+        b = a[::-1].copy()
+
+        def point(x):
+            return x + rng.normal(0, 0.05, dim)
+
+        def clutter():
+            return rng.uniform(-2, 2, dim)
+
+    dets, scores = [], []
+    for k in range(times.size):
+        z = []
+        if talk[k]:
+            z.append(point(a[k]))
+        if multi:
+            if k % 25 == 0:
+                z.append(point(b[k]))
+            elif not talk[k]:
+                z.append(point(b[k]) if rng.random() < 0.8 else clutter())
+            if rng.random() < 0.15:
+                z = [clutter()]
+        dets.append(np.array(z) if z else None)
+        scores.append(rng.uniform(0.05, 0.4, len(z)) if z else None)
+    return times, dets, scores
+
+
+def _track_numbers(tracks):
+    """The discrete fields and the float vector of a list of tracks."""
+    keys = [(x.id, x.hits, x.active, x.last_seen, x.score) for x in tracks]
+    floats = [np.concatenate([np.ravel(v) for v in (x.position, x.velocity, x.covariance,
+                              x.position_covariance, [x.age])]) for x in tracks]  # fmt: skip
+    return keys, floats
+
+
+@pytest.mark.parametrize(
+    "field,multi,kw",
+    [
+        ("far", False, {"no_scores": True}),
+        ("far", False, {"score_noise": 0.21}),
+        ("far", True, {"score_noise": 0.21}),
+        ("far", True, {"assignment": "nearest", "max_distance": 0.5}),
+        ("near", False, {"score_noise": 0.21}),
+        ("near", True, {"no_scores": True}),
+        ("near", True, {"dim": 3, "score_noise": 0.21, "max_distance": 1.0}),
+    ],
+)
+def test_fast_path_gives_the_general_paths_tracks(field, multi, kw, monkeypatch):
+    """Tracker(fast_path=True), the default: an update with one detection skips the cost
+    matrix and the assignment solver (and runs the circle's filter in scalars); its
+    tracks, ids, histories, smoothed and fixed-lag paths equal the general path's
+    (fast_path=False) to 1e-12, on one-track and multi-track streams (crossing sources,
+    clutter, pauses, some frames with two detections), near and far, with score_noise,
+    the greedy assignment, a hard gate, float32 and no scores."""
+    kw = dict(kw)
+    dim = kw.pop("dim", 2)
+    times, dets, scores = _frame_stream(field, multi, seed=21 + multi, dim=dim)
+    if kw.pop("no_scores", False):
+        scores = [None] * len(dets)
+    calls = []
+    one = Tracker._assign_one
+    monkeypatch.setattr(Tracker, "_assign_one", lambda s, *a: calls.append(1) or one(s, *a))
+    fast = Tracker(field, keep_history=True, **kw)
+    slow = Tracker(field, keep_history=True, fast_path=False, **kw)
+    seen = set()  # ids of the confirmed tracks, alive or dead
+    diff = 0.0
+    for k, t in enumerate(times):
+        z = dets[k] if k % 7 else (None if dets[k] is None else dets[k].astype(np.float32))
+        a, b = fast.update(t, z, None, scores[k]), slow.update(t, z, None, scores[k])
+        np.testing.assert_array_equal(fast.last_ids, slow.last_ids)
+        (ka, fa), (kb, fb) = (
+            _track_numbers(x.tracks(include_tentative=True)) for x in (fast, slow)
+        )
+        assert len(a) == len(b) and str(ka) == str(kb)  # (str: NaN scores compare equal)
+        diff = max([diff] + [np.abs(u - v).max() for u, v in zip(fa, fb, strict=True)])
+        seen.update(x.id for x in a)
+        pa, pb = fast.primary(), slow.primary()
+        assert (pa is None) == (pb is None) and (pa is None or pa.id == pb.id)
+    assert diff <= 1e-12, diff
+    n_one = sum(d is not None and len(d) == 1 for d in dets)
+    assert len(calls) == n_one > 0.4 * len(times)  # the fast path took every such update
+    assert len(seen) >= (3 if multi else 1)
+    for i in sorted(seen):
+        ha, hb = fast.history(i), slow.history(i)
+        np.testing.assert_array_equal(ha[0], hb[0])
+        assert np.abs(ha[1] - hb[1]).max() <= 1e-12
+        for lag in (None, 0.1) if i <= 2 else (None,):  # fixed lag: the first two tracks
+            sa, sb = fast.smoothed(i, lag=lag), slow.smoothed(i, lag=lag)
+            np.testing.assert_array_equal(sa.times, sb.times)
+            assert max(np.abs(u - v).max() for u, v in zip(sa, sb, strict=True)) <= 1e-12
+
+
+def test_fast_path_bad_input():
+    with pytest.raises(ValueError, match="fast_path must be True or False"):
+        Tracker("far", fast_path="yes")
+    tr = Tracker("far", dim=2, score_noise=0.2)  # the fast checks refuse what _check does
+    with pytest.raises(ValueError, match="unit direction vectors"):
+        tr.update(0.0, np.array([[2.0, 0.0]]))
+    with pytest.raises(ValueError, match="finite"):
+        tr.update(0.0, np.array([[np.nan, 1.0]]))
+    with pytest.raises(ValueError, match="scores must be"):
+        tr.update(0.0, np.array([[1.0, 0.0]]), None, [0.3, 0.2])
+    with pytest.raises(ValueError, match="scores must be > 0 with score_noise"):
+        tr.update(0.0, np.array([[1.0, 0.0]]), None, [-0.1])
+    assert tr.tracks(include_tentative=True) == [] and tr.t is None

@@ -548,6 +548,15 @@ class Tracker:
             ``history_s`` seconds (s; default None: all): enough for a live
             :meth:`lagged` reading of a lag up to ``history_s`` at a bounded memory;
             :meth:`history` and :meth:`smoothed` then cover those seconds only.
+        fast_path: an update with at most one detection and no covariances given (what
+            a frame stream feeds: ``vinejax live``, ``vinejax localize --track``) skips
+            the cost matrix and the assignment solver (the detection goes to the cheapest
+            gated track, confirmed ones first: what :func:`assign` picks for one column),
+            and on the circle runs the filter in scalar arithmetic (closed-form 1 x 1
+            innovation inverse, the constant-velocity prediction written out). The same
+            tracks, histories and smoothed paths to rounding (tests/test_rescue_track.py:
+            ~1e-16 over multi- and one-track sequences, near and far); ``False``: every
+            update takes the general path (for such checks). Default True.
     """
 
     def __init__(
@@ -572,6 +581,7 @@ class Tracker:
         history_s: float | None = None,
         score_noise: float | None = None,
         score_power: float | None = None,
+        fast_path: bool = True,
     ) -> None:
         if field not in ("near", "far"):
             raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -657,6 +667,10 @@ class Tracker:
         self.score_power = _positive(
             "score_power", DEFAULT_SCORE_POWER if score_power is None else score_power, "1"
         )
+        if not isinstance(fast_path, (bool, np.bool_)):
+            raise ValueError(f"fast_path must be True or False, got {fast_path!r}")
+        #: whether one-detection updates take the fast path (see the class docstring)
+        self.fast_path = bool(fast_path)
 
     # -- geometry of the state space ------------------------------------------------
     @property
@@ -673,6 +687,10 @@ class Tracker:
 
     # -- input checks -----------------------------------------------------------------
     def _check(self, detections, covariances, scores):
+        if self.fast_path and covariances is None:
+            one = self._check_one(detections, scores)
+            if one is not None:
+                return one
         if detections is None:
             z = np.zeros((0, self.dim or 2))
         else:
@@ -721,6 +739,48 @@ class Tracker:
         if k and self.dim is None:  # only once the input passed every check
             self.dim = int(z.shape[1])
         return z, cov, sc
+
+    def _check_one(self, detections, scores):
+        """:meth:`_check` of a frame stream's input in scalar arithmetic (the same
+        arrays): no detection and no scores, or one float ``(1, D)`` row of the known
+        ``D`` with at most one score. None for anything else (the general checks then run,
+        with their errors)."""
+        if detections is None:
+            if scores is not None:
+                return None
+            return np.zeros((0, self.dim or 2)), None, np.full(0, np.nan)
+        if not (
+            isinstance(detections, np.ndarray)
+            and detections.dtype.kind == "f"
+            and detections.shape == (1, self.dim)
+        ):
+            return None
+        row = detections[0].tolist()
+        if not all(math.isfinite(v) for v in row):
+            return None
+        if self.field == "far":  # np.linalg.norm's sum, in its order
+            n2 = row[0] * row[0] + row[1] * row[1]
+            n = math.sqrt(n2 + row[2] * row[2] if len(row) == 3 else n2)
+            if abs(n - 1.0) > _UNIT_TOL:
+                return None
+            row = [v / n for v in row]
+        if scores is None:
+            sc = np.full(1, np.nan)
+        else:
+            sc = np.asarray(scores, dtype=np.float64).reshape(-1)
+            if sc.shape != (1,):
+                return None
+        return np.array([row], dtype=np.float64), None, sc
+
+    def _score_var(self, score: float) -> float:
+        """The measurement variance of one detection with ``score_noise`` (what
+        :meth:`_score_covariances` puts on the diagonal), in scalar arithmetic."""
+        if not math.isfinite(score):
+            return self.measurement_noise * self.measurement_noise
+        if score <= 0:
+            self._score_covariances(np.array([score]), 2)  # raises its error
+        sd = self.measurement_noise * max(self.score_noise / score, 1.0) ** self.score_power
+        return sd * sd
 
     def _score_covariances(self, sc: np.ndarray, d: int) -> np.ndarray:
         """(K, D, D) isotropic detection covariances from the scores (``score_noise``)."""
@@ -775,6 +835,15 @@ class Tracker:
                 self._fq.clear()
             fq = self._fq[key] = _cv_matrices(dt, key[1], self.process_noise)
         f, q = fq
+        if self.fast_path and key[1] == 1 and self.field == "far":  # the circle, written out
+            (p00, p01), (p10, p11) = st.p.tolist()
+            qa, qb, qc = q[0, 0], q[0, 1], q[1, 1]
+            m00, m01 = p00 + dt * p10, p01 + dt * p11  # F P, then (F P) F^T + Q
+            st.p = np.array([[m00 + m01 * dt + qa, m01 + qb], [p10 + p11 * dt + qb, p11 + qc]])
+            x0, x1 = st.x.tolist()
+            st.x = np.array([wrap_angle(x0 + dt * x1), x1])
+            st.t = t
+            return
         st.p = f @ st.p @ f.T + q
         if self.space == "cartesian":
             st.x = f @ st.x
@@ -896,6 +965,24 @@ class Tracker:
 
     def _view(self, st: _State, t: float) -> Track:
         space = self.space
+        if space == "circle" and self.fast_path:  # the numbers below, in scalar arithmetic
+            a, w = st.x.tolist()
+            sn, cs = math.sin(a), math.cos(a)
+            p00 = st.p[0, 0]
+            cross = p00 * -(sn * cs)  # tan = (-sin a, cos a): tan tan^T, times P[0, 0]
+            return Track(
+                st.id,
+                np.array([cs, sn]),
+                np.array([w * -sn, w * cs]),
+                st.p.copy(),
+                t - st.born,
+                st.hits,
+                st.last_seen,
+                st.id > 0,
+                st.score,
+                np.array([[p00 * (sn * sn), cross], [cross, p00 * (cs * cs)]]),
+                None,
+            )
         if space == "cartesian":
             d = self.dim
             pos, vel, pcov, basis = st.x[:d].copy(), st.x[d:].copy(), st.p[:d, :d].copy(), None
@@ -972,8 +1059,19 @@ class Tracker:
         if self.t is not None and t < self.t:
             raise ValueError(f"t must not go back in time: {t} s after {self.t} s")
         z, cov, sc = self._check(detections, covariances, scores)
+        # one detection, no covariances given: the fast path (see fast_path)
+        one = (
+            self.fast_path
+            and covariances is None
+            and z.shape[0] == 1
+            and self.space in ("circle", "cartesian")
+        )
+        var = None  # with score_noise on the fast path: the detection's variance
         if self.score_noise is not None and cov is None and z.shape[0]:
-            cov = self._score_covariances(sc, z.shape[1])
+            if one:
+                var = self._score_var(float(sc[0]))
+            else:
+                cov = self._score_covariances(sc, z.shape[1])
         self.t = t
         for st in self._states:
             self._predict(st, t)
@@ -994,39 +1092,10 @@ class Tracker:
             if self._gate_d2 is None:
                 self._gate_d2 = chi2_quantile(self.gate, self._mdim())
                 self._r_default = self.measurement_noise**2 * np.eye(self._mdim())
-            free = np.ones(k, dtype=bool)
-            in_confirmed_gate = np.zeros(k, dtype=bool)
-            for confirmed in (True, False):
-                group = [s for s in self._states if (s.id > 0) == confirmed]
-                if not group or not free.any():
-                    continue
-                cost, cache = self._costs(group, z, cov, free)
-                if confirmed:
-                    in_confirmed_gate |= np.isfinite(cost).any(axis=0)
-                for i, j in assign(cost, self.assignment):
-                    st = group[i]
-                    y, s_inv = cache[i, j]
-                    md = s_inv.shape[0]  # H = [I 0]: P H^T = P[:, :md], H P = P[:md]
-                    k_gain = st.p[:, :md] @ s_inv
-                    p_new = st.p - k_gain @ st.p[:md]
-                    self._correct(st, k_gain @ y, p_new)
-                    st.hits += 1
-                    st.last_seen = t
-                    st.rate = st.rate * math.exp((st.rate_t - t) / self.primary_s) + 1.0
-                    st.rate_t = t
-                    st.score = float(sc[j])
-                    if st.id < 0 and st.hits >= self.birth_n:
-                        st.id = self._next_id
-                        self._next_id += 1
-                    ids[j] = st.id
-                    free[j] = False
-            for j in np.nonzero(free & ~in_confirmed_gate)[0]:
-                st = self._new_state(t, z[j], None if cov is None else cov[j], float(sc[j]))
-                if self.birth_n <= 1:
-                    st.id = self._next_id
-                    self._next_id += 1
-                    ids[j] = st.id
-                self._states.append(st)
+            if one:
+                self._assign_one(t, z[0], var, float(sc[0]), ids)
+            else:
+                self._assign_all(t, z, cov, sc, ids)
         if self.merge_gate is not None and k:
             self._merge(ids)
         self.last_ids = ids
@@ -1042,6 +1111,130 @@ class Tracker:
                     k = next(i for i, h in enumerate(st.hist) if h.t >= t - self.history_s)
                     del st.hist[:k]
         return sorted(self.tracks(), key=lambda tr: tr.id)
+
+    def _assign_all(self, t: float, z: np.ndarray, cov, sc: np.ndarray, ids: np.ndarray) -> None:
+        """The general update of the detections ``z`` ``(K, D)``: the gated costs of every
+        track, the assignment (confirmed tracks first), the Kalman corrections and the
+        births; ``ids`` ``(K,)`` receives the confirmed ids."""
+        k = z.shape[0]
+        free = np.ones(k, dtype=bool)
+        in_confirmed_gate = np.zeros(k, dtype=bool)
+        for confirmed in (True, False):
+            group = [s for s in self._states if (s.id > 0) == confirmed]
+            if not group or not free.any():
+                continue
+            cost, cache = self._costs(group, z, cov, free)
+            if confirmed:
+                in_confirmed_gate |= np.isfinite(cost).any(axis=0)
+            for i, j in assign(cost, self.assignment):
+                st = group[i]
+                y, s_inv = cache[i, j]
+                md = s_inv.shape[0]  # H = [I 0]: P H^T = P[:, :md], H P = P[:md]
+                k_gain = st.p[:, :md] @ s_inv
+                p_new = st.p - k_gain @ st.p[:md]
+                self._correct(st, k_gain @ y, p_new)
+                self._hit(st, t, float(sc[j]))
+                ids[j] = st.id
+                free[j] = False
+        for j in np.nonzero(free & ~in_confirmed_gate)[0]:
+            self._birth(t, z[j], None if cov is None else cov[j], float(sc[j]), ids, j)
+
+    def _hit(self, st: _State, t: float, score: float) -> None:
+        """A detection at ``t`` went to ``st``: its counts, rate, score; confirmation."""
+        st.hits += 1
+        st.last_seen = t
+        st.rate = st.rate * math.exp((st.rate_t - t) / self.primary_s) + 1.0
+        st.rate_t = t
+        st.score = score
+        if st.id < 0 and st.hits >= self.birth_n:
+            st.id = self._next_id
+            self._next_id += 1
+
+    def _birth(self, t: float, z: np.ndarray, cov, score: float, ids: np.ndarray, j: int):
+        """A tentative track (confirmed at once when ``birth_n`` is 1) from detection ``j``."""
+        st = self._new_state(t, z, cov, score)
+        if self.birth_n <= 1:
+            st.id = self._next_id
+            self._next_id += 1
+            ids[j] = st.id
+        self._states.append(st)
+
+    def _assign_one(self, t: float, z: np.ndarray, var: float | None, score: float, ids):
+        """The fast path's update of one detection ``z`` ``(D,)`` (circle or near field,
+        no covariance given; ``var``: its variance from ``score_noise``, None for
+        ``measurement_noise``): the same as :meth:`_assign_all` for one column. The
+        cheapest gated confirmed track takes it (the first of equal costs, as
+        :func:`assign` picks in one column), else the cheapest gated tentative one; a
+        detection no track takes and outside every confirmed gate starts a track."""
+        circle = self.space == "circle"
+        if circle:  # the measurement variance (1 x 1) and the detection's azimuth
+            z0, z1 = z.tolist()
+            if var is None:
+                r = self.measurement_noise**2
+            else:  # t^T (var I) t of _meas_cov, t = (-z1, z0), in its order
+                r = max(((-z1) * var) * (-z1) + (z0 * var) * z0, 1e-12)
+            az = math.atan2(z1, z0)
+        else:
+            r = self._r_default if var is None else var * np.eye(self.dim)
+            az = None
+        best = None  # (cost, state, innovation, S^-1)
+        for confirmed in (True, False):
+            for st in self._states:
+                if (st.id > 0) == confirmed:
+                    c = self._cost_one(st, z, az, r)
+                    if c is not None and (best is None or c[0] < best[0]):
+                        best = (c[0], st, c[1], c[2])
+            if best is not None:
+                break
+        if best is None:  # no track took it, and it is outside every confirmed gate
+            self._birth(t, z, None if var is None else var * np.eye(self.dim), score, ids, 0)
+            return
+        _, st, y, s_inv = best
+        if circle:  # K = P[:, 0] / S, P - K P[0], symmetrized; x + K y
+            (p00, p01), (p10, p11) = st.p.tolist()
+            k0, k1 = p00 * s_inv, p10 * s_inv
+            a, b, c, d = p00 - k0 * p00, p01 - k0 * p01, p10 - k1 * p00, p11 - k1 * p01
+            st.p = np.array([[0.5 * (a + a), 0.5 * (b + c)], [0.5 * (c + b), 0.5 * (d + d)]])
+            x0, x1 = st.x.tolist()
+            st.x = np.array([wrap_angle(x0 + k0 * y), x1 + k1 * y])
+        else:
+            md = s_inv.shape[0]
+            k_gain = st.p[:, :md] @ s_inv
+            self._correct(st, k_gain @ y, st.p - k_gain @ st.p[:md])
+        self._hit(st, t, score)
+        ids[0] = st.id
+
+    def _cost_one(self, st: _State, z: np.ndarray, az: float | None, r):
+        """``(cost, innovation, S^-1)`` of detection ``z`` for track ``st`` as
+        :meth:`_costs` computes them (``az``: the detection's azimuth on the circle, where
+        it is all scalars; ``r``: the measurement variance, or covariance in near field),
+        or None outside the gate."""
+        if az is not None:
+            p00 = float(st.p[0, 0])
+            y = wrap_angle(az - float(st.x[0]))
+            if self.max_distance is not None and math.sqrt(y * y) > self.max_distance:
+                return None
+            s = p00 + r
+            s_inv, g_inv, g_logdet = 1.0 / s, None, None
+            if self.gate_sigma is not None:
+                cap2 = self.gate_sigma**2
+                if p00 > cap2:
+                    g = p00 * (cap2 / p00) + r
+                    g_inv, g_logdet = 1.0 / g, math.log(g)
+            if g_inv is None:
+                g_inv, g_logdet = s_inv, math.log(s)
+            d2 = y * g_inv * y
+            return (d2 + g_logdet, y, s_inv) if d2 <= self._gate_d2 else None
+        md = self.dim
+        s_base = st.p[:md, :md]
+        s_gate = self._capped(st, s_base)
+        y = z - st.x[:md]
+        if self.max_distance is not None and np.linalg.norm(y) > self.max_distance:
+            return None
+        s_inv, logdet = _inv_logdet(s_base + r)
+        g_inv, g_logdet = (s_inv, logdet) if s_gate is s_base else _inv_logdet(s_gate + r)
+        d2 = float(y @ g_inv @ y)
+        return (d2 + g_logdet, y, s_inv) if d2 <= self._gate_d2 else None
 
     def primary(self) -> Track | None:
         """The confirmed track with the highest recent detection rate, or None.
