@@ -10,7 +10,7 @@ import itertools
 import numpy as np
 import pytest
 
-from vinejax.rescue.track import Tracker, assign, chi2_quantile, wrap_angle
+from vinejax.rescue.track import ADAPTIVE_FAR, Tracker, assign, chi2_quantile, wrap_angle
 
 FS = 44100
 N = 2048
@@ -967,6 +967,18 @@ def _track_numbers(tracks):
         ("near", False, {"score_noise": 0.21}),
         ("near", True, {"no_scores": True}),
         ("near", True, {"dim": 3, "score_noise": 0.21, "max_distance": 1.0}),
+        ("far", True, {"score_noise": 0.21, **ADAPTIVE_FAR}),
+        (
+            "near",
+            True,
+            {
+                "score_noise": 0.21,
+                "clean_noise": 0.02,
+                "gate_noise": 0.15,
+                "process_noise": 0.01,
+                "manoeuvre_noise": 1.0,
+            },
+        ),  # fmt: skip
     ],
 )
 def test_fast_path_gives_the_general_paths_tracks(field, multi, kw, monkeypatch):
@@ -1027,3 +1039,78 @@ def test_fast_path_bad_input():
     with pytest.raises(ValueError, match="scores must be > 0 with score_noise"):
         tr.update(0.0, np.array([[1.0, 0.0]]), None, [-0.1])
     assert tr.tracks(include_tentative=True) == [] and tr.t is None
+
+
+def _biased_walker(kind, seed, seconds=20.0):
+    """A source at 0.5 rad/s (``"orbit"``) or one that walks 3 s and stands 2 s
+    (``"walk"``), seen through white-noise-like frames: a position bias (reflections: the
+    same error at the same azimuth, 0.3 deg scale) plus white errors of 0.33 deg (the
+    white frames of bench_track_floor), scores above the 0.21 threshold."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(seconds / (N / FS))) * (N / FS)
+    a = 0.5 * t if kind == "orbit" else np.cumsum(np.where(t % 5.0 < 3.0, 0.5, 0.0)) * N / FS
+    bias = np.radians(0.3) * (np.sin(7 * a + 1.0) + 0.6 * np.sin(19 * a))
+    m = a + bias + rng.normal(0, np.radians(0.33), t.size)
+    return t, a, np.stack([np.cos(m), np.sin(m)], 1), rng.uniform(0.25, 0.4, t.size)
+
+
+def _primary_ratio(kw, kind, seed=1):
+    """(mean primary-track error / mean per-frame error after 30 frames, primary switches)."""
+    t, a, z, sc = _biased_walker(kind, seed)
+    tr = Tracker("far", score_noise=0.21, **kw)
+    fe, pe, ids = [], [], []
+    for k in range(t.size):
+        tr.update(t[k], z[k : k + 1], None, sc[k : k + 1])
+        p = tr.primary()
+        if k >= 30 and p is not None:
+            ids.append(p.id)
+            fe.append(abs(wrap_angle(float(np.arctan2(p.position[1], p.position[0]) - a[k]))))
+            pe.append(abs(wrap_angle(float(np.arctan2(z[k, 1], z[k, 0]) - a[k]))))
+    return float(np.mean(fe) / np.mean(pe)), int(np.sum(np.diff(ids) != 0))
+
+
+def test_adaptive_far_averages_a_steady_orbit_and_follows_a_walker_who_stops():
+    """ADAPTIVE_FAR (clean frames 0.5 deg, gate floor 8 deg, process noise 1e-4 switching
+    to 1 on large innovations) on frames as precise as white noise's: the steady orbit
+    below the defaults' 0.7x (the defaults keep most of a position bias: ~0.7x, as
+    bench_rescue's white row), and a walker who stops followed at ~1x where the defaults'
+    8-degree noise lags ~3x behind. Each piece is needed: without the manoeuvre noise the
+    walker lags (> 3x the option's error), without the gate floor its detections leave the
+    sub-degree gate (track switches), without the clean-frame noise it lags worse still."""
+    default_orbit, _ = _primary_ratio({}, "orbit")
+    default_walk, _ = _primary_ratio({}, "walk")
+    orbit, orbit_sw = _primary_ratio(ADAPTIVE_FAR, "orbit")
+    walk, walk_sw = _primary_ratio(ADAPTIVE_FAR, "walk")
+    assert default_orbit > 0.68 and default_walk > 2.5, (default_orbit, default_walk)
+    assert orbit < 0.65 and orbit_sw == 0, (orbit, orbit_sw)
+    assert walk < 1.3 and walk < 0.45 * default_walk and walk_sw == 0, (walk, walk_sw)
+    without = {k: {kk: v for kk, v in ADAPTIVE_FAR.items() if kk != k} for k in ADAPTIVE_FAR}
+    assert _primary_ratio(without["manoeuvre_noise"], "walk")[0] > 3 * walk
+    assert _primary_ratio(without["gate_noise"], "walk")[1] >= 3
+    assert _primary_ratio(without["clean_noise"], "walk")[0] > 5 * walk
+
+
+def test_adaptive_options_bad_input():
+    for kw, msg in (
+        (dict(clean_noise=0.01), "clean_noise needs score_noise"),
+        (dict(score_noise=0.2, clean_noise=-1.0), "clean_noise must be"),
+        (dict(gate_noise=0.0), "gate_noise must be"),
+        (dict(manoeuvre_noise="x"), "manoeuvre_noise must be"),
+        (dict(manoeuvre_noise=1.0, manoeuvre_nis=np.inf), "manoeuvre_nis must be"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            Tracker("far", **kw)
+    # clean_noise: at or above the reference the clean sd, below it the score's; NaN: default
+    tr = Tracker("far", score_noise=0.2, clean_noise=0.01)
+    a = Tracker("far", score_noise=0.2, clean_noise=0.01, fast_path=False)
+    for k, s in enumerate([0.3, 0.2, 0.1, np.nan]):
+        z = np.array([[np.cos(0.1 * k), np.sin(0.1 * k)]])
+        tr.update(0.05 * k, z, None, [s])
+        a.update(0.05 * k, z, None, [s])
+        np.testing.assert_allclose(tr.tracks(True)[0].covariance, a.tracks(True)[0].covariance)
+    first = Tracker("far", score_noise=0.2, clean_noise=0.01)
+    first.update(0.0, np.array([[1.0, 0.0]]), None, [0.3])
+    assert first.tracks(True)[0].covariance[0, 0] == pytest.approx(0.01**2)
+    weak = Tracker("far", score_noise=0.2, clean_noise=0.01)
+    weak.update(0.0, np.array([[1.0, 0.0]]), None, [0.1])
+    assert weak.tracks(True)[0].covariance[0, 0] == pytest.approx((np.radians(8.0) * 2) ** 2)

@@ -104,7 +104,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = ["Track", "TrackPath", "Tracker", "assign", "chi2_quantile", "score_reference"]
-__all__ += ["wrap_angle"]
+__all__ += ["wrap_angle", "ADAPTIVE_FAR"]
 
 #: default process-noise spectral density (white acceleration): near m^2/s^3, far rad^2/s^3.
 #: Far: a walker at 1 m/s, 2 m away, whose angular rate may change by ~0.3 rad/s per
@@ -174,6 +174,29 @@ DEFAULT_MERGE_GATE = {"near": 0.95, "far": 0.95}
 #: proportion to the shortfall), not the best of the sweep; the white-noise scenes' frames
 #: score above the threshold and are unchanged.
 DEFAULT_SCORE_POWER = 1.0
+#: the far-field settings of the clean-frame / manoeuvre model (with ``score_noise`` = the
+#: detector's threshold): ``Tracker("far", score_noise=thr, **ADAPTIVE_FAR)``. A detection
+#: scoring at or above the threshold is a clean frame: sd 0.5 deg (clean_noise; on the
+#: white-noise frames of bench_track_floor's scenes the per-frame sd is 0.44 deg, on
+#: bench_rescue's speech scene, exact array, frames above the threshold have a median error
+#: of 0.48 deg); the association gate keeps the 8-degree white-noise equivalent as its
+#: floor (gate_noise: a manoeuvring source and a microphone bias stay inside it); a
+#: nearly-constant-velocity model (process_noise 1e-4 rad^2/s^3) that switches to 1
+#: rad^2/s^3 (manoeuvre_noise) while the track's innovations are too large for it (their
+#: fading normalized square above DEFAULT_MANOEUVRE_NIS). See the module docstring.
+ADAPTIVE_FAR = {
+    "clean_noise": math.radians(0.5),
+    "gate_noise": math.radians(8.0),
+    "process_noise": 1e-4,
+    "manoeuvre_noise": 1.0,
+}
+#: default Tracker(manoeuvre_nis=): the fading average of a track's normalized innovation
+#: squared (per measurement axis; 1 when the model and its noises are right) above which
+#: its prediction uses manoeuvre_noise
+DEFAULT_MANOEUVRE_NIS = 2.0
+#: the weight of the previous average in that fading average (each correction adds
+#: 1 - MANOEUVRE_MEMORY of its own: a memory of about five updates)
+MANOEUVRE_MEMORY = 0.8
 
 
 def score_reference(threshold) -> float | None:
@@ -429,7 +452,7 @@ class _State:
 
     __slots__ = (
         "x", "p", "t", "u", "e1", "e2", "born", "last_seen", "hits", "id", "score", "hist",
-        "rate", "rate_t", "pred",
+        "rate", "rate_t", "pred", "nis",
     )  # fmt: skip
 
     def __init__(self, x, p, t, score, u=None, e1=None, e2=None):
@@ -442,6 +465,7 @@ class _State:
         self.hist: list | None = None  # [_Step, ...] with keep_history
         self.pred = None  # (x, p, frame) predicted to the last update time (keep_history)
         self.rate, self.rate_t = 1.0, t  # detections, decayed with time constant primary_s
+        self.nis = 1.0  # fading average of the normalized innovation squared (manoeuvre_noise)
 
 
 class Track(NamedTuple):
@@ -548,6 +572,30 @@ class Tracker:
             ``history_s`` seconds (s; default None: all): enough for a live
             :meth:`lagged` reading of a lag up to ``history_s`` at a bounded memory;
             :meth:`history` and :meth:`smoothed` then cover those seconds only.
+        clean_noise: with ``score_noise``: the measurement standard deviation of a
+            detection whose score is at or above ``score_noise`` (a clean frame; m near,
+            rad far; default None: ``measurement_noise``). Below it the detection keeps
+            ``measurement_noise * (score_noise / s) ** score_power``. The default's 8
+            degrees is the white-noise equivalent of a speech frame's correlated errors;
+            a white-noise frame above the threshold errs by 0.44 deg (sd), 18x less, so its
+            filter weighs it as if it were a speech frame (see :data:`ADAPTIVE_FAR`).
+        gate_noise: a floor on the measurement standard deviation inside the association
+            gate and cost (m near, rad far; default None: the detection's own): with a
+            small ``clean_noise`` the gate would shrink to a degree and a source that turns
+            or stops, or a microphone bias, would leave it. The Kalman update always uses
+            the detection's own noise.
+        manoeuvre_noise: optional second process noise (q, as ``process_noise``): a track
+            whose fading average of its corrections' normalized innovation squared (per
+            measurement axis, memory :data:`MANOEUVRE_MEMORY`) is above ``manoeuvre_nis``
+            is predicted with it instead of ``process_noise`` (a manoeuvre: the model's
+            innovations are larger than its noises allow). Default None: one process noise.
+            With a small ``process_noise`` this is the two-level noise adjustment of a
+            nearly-constant-velocity filter (Bar-Shalom, Li and Kirubarajan, Estimation with
+            Applications to Tracking and Navigation, 11.2): it averages over seconds while
+            the source moves steadily and follows it when it turns or stops. The smoother
+            uses the prediction covariances the filter used.
+        manoeuvre_nis: the threshold of ``manoeuvre_noise`` (default 2:
+            :data:`DEFAULT_MANOEUVRE_NIS`; 1 is the average of a right model).
         fast_path: an update with at most one detection and no covariances given (what
             a frame stream feeds: ``vinejax live``, ``vinejax localize --track``) skips
             the cost matrix and the assignment solver (the detection goes to the cheapest
@@ -582,6 +630,10 @@ class Tracker:
         score_noise: float | None = None,
         score_power: float | None = None,
         fast_path: bool = True,
+        clean_noise: float | None = None,
+        gate_noise: float | None = None,
+        manoeuvre_noise: float | None = None,
+        manoeuvre_nis: float | None = None,
     ) -> None:
         if field not in ("near", "far"):
             raise ValueError(f"field must be 'near' or 'far', got {field!r}")
@@ -666,6 +718,24 @@ class Tracker:
         )
         self.score_power = _positive(
             "score_power", DEFAULT_SCORE_POWER if score_power is None else score_power, "1"
+        )
+        self.clean_noise = (
+            None if clean_noise is None else _positive("clean_noise", clean_noise, unit)
+        )
+        if self.clean_noise is not None and self.score_noise is None:
+            raise ValueError(
+                "clean_noise needs score_noise (the score at or above which a detection is clean)"
+            )
+        self.gate_noise = None if gate_noise is None else _positive("gate_noise", gate_noise, unit)
+        self.manoeuvre_noise = (
+            None
+            if manoeuvre_noise is None
+            else _positive("manoeuvre_noise", manoeuvre_noise, f"{unit}^2/s^3")
+        )
+        self.manoeuvre_nis = _positive(
+            "manoeuvre_nis",
+            DEFAULT_MANOEUVRE_NIS if manoeuvre_nis is None else manoeuvre_nis,
+            "normalized innovation squared per measurement axis",
         )
         if not isinstance(fast_path, (bool, np.bool_)):
             raise ValueError(f"fast_path must be True or False, got {fast_path!r}")
@@ -779,7 +849,10 @@ class Tracker:
             return self.measurement_noise * self.measurement_noise
         if score <= 0:
             self._score_covariances(np.array([score]), 2)  # raises its error
-        sd = self.measurement_noise * max(self.score_noise / score, 1.0) ** self.score_power
+        ratio = self.score_noise / score
+        if self.clean_noise is not None and ratio <= 1.0:
+            return self.clean_noise * self.clean_noise
+        sd = self.measurement_noise * max(ratio, 1.0) ** self.score_power
         return sd * sd
 
     def _score_covariances(self, sc: np.ndarray, d: int) -> np.ndarray:
@@ -791,6 +864,8 @@ class Tracker:
             )
         ratio = np.where(np.isfinite(sc), self.score_noise / np.where(sc > 0, sc, 1.0), 1.0)
         sd = self.measurement_noise * np.maximum(ratio, 1.0) ** self.score_power
+        if self.clean_noise is not None:  # at or above the reference: a clean frame
+            sd = np.where(np.isfinite(sc) & (ratio <= 1.0), self.clean_noise, sd)
         return (sd * sd)[:, None, None] * np.eye(d)
 
     # -- per-space filter pieces ---------------------------------------------------------
@@ -828,12 +903,15 @@ class Tracker:
         dt = t - st.t
         if dt <= 0:
             return
-        key = (dt, self._mdim())
+        q_eff = self.process_noise  # manoeuvre_noise while the track's innovations say so
+        if self.manoeuvre_noise is not None and st.nis > self.manoeuvre_nis:
+            q_eff = self.manoeuvre_noise
+        key = (dt, self._mdim(), q_eff)
         fq = self._fq.get(key)
         if fq is None:
             if len(self._fq) > 64:
                 self._fq.clear()
-            fq = self._fq[key] = _cv_matrices(dt, key[1], self.process_noise)
+            fq = self._fq[key] = _cv_matrices(dt, key[1], q_eff)
         f, q = fq
         if self.fast_path and key[1] == 1 and self.field == "far":  # the circle, written out
             (p00, p01), (p10, p11) = st.p.tolist()
@@ -1129,6 +1207,7 @@ class Tracker:
             for i, j in assign(cost, self.assignment):
                 st = group[i]
                 y, s_inv = cache[i, j]
+                self._nis(st, y, s_inv)
                 md = s_inv.shape[0]  # H = [I 0]: P H^T = P[:, :md], H P = P[:md]
                 k_gain = st.p[:, :md] @ s_inv
                 p_new = st.p - k_gain @ st.p[:md]
@@ -1190,6 +1269,7 @@ class Tracker:
             self._birth(t, z, None if var is None else var * np.eye(self.dim), score, ids, 0)
             return
         _, st, y, s_inv = best
+        self._nis(st, y, s_inv)
         if circle:  # K = P[:, 0] / S, P - K P[0], symmetrized; x + K y
             (p00, p01), (p10, p11) = st.p.tolist()
             k0, k1 = p00 * s_inv, p10 * s_inv
@@ -1215,14 +1295,19 @@ class Tracker:
             if self.max_distance is not None and math.sqrt(y * y) > self.max_distance:
                 return None
             s = p00 + r
-            s_inv, g_inv, g_logdet = 1.0 / s, None, None
+            s_inv = 1.0 / s
+            s_gate, rg = p00, r  # as _capped and _gate_r
             if self.gate_sigma is not None:
                 cap2 = self.gate_sigma**2
                 if p00 > cap2:
-                    g = p00 * (cap2 / p00) + r
-                    g_inv, g_logdet = 1.0 / g, math.log(g)
-            if g_inv is None:
+                    s_gate = p00 * (cap2 / p00)
+            if self.gate_noise is not None:
+                rg = max(r, self.gate_noise * self.gate_noise)
+            if s_gate == p00 and rg == r:
                 g_inv, g_logdet = s_inv, math.log(s)
+            else:
+                g = s_gate + rg
+                g_inv, g_logdet = 1.0 / g, math.log(g)
             d2 = y * g_inv * y
             return (d2 + g_logdet, y, s_inv) if d2 <= self._gate_d2 else None
         md = self.dim
@@ -1232,7 +1317,10 @@ class Tracker:
         if self.max_distance is not None and np.linalg.norm(y) > self.max_distance:
             return None
         s_inv, logdet = _inv_logdet(s_base + r)
-        g_inv, g_logdet = (s_inv, logdet) if s_gate is s_base else _inv_logdet(s_gate + r)
+        rg = self._gate_r(r)
+        g_inv, g_logdet = (
+            (s_inv, logdet) if s_gate is s_base and rg is r else _inv_logdet(s_gate + rg)
+        )
         d2 = float(y @ g_inv @ y)
         return (d2 + g_logdet, y, s_inv) if d2 <= self._gate_d2 else None
 
@@ -1436,7 +1524,12 @@ class Tracker:
             shared = None  # without per-detection covariances S is the same for all
             if cov is None:
                 shared = _inv_logdet(s_base + self._r_default)
-                shared_gate = shared if s_gate is s_base else _inv_logdet(s_gate + self._r_default)
+                rg = self._gate_r(self._r_default)
+                shared_gate = (
+                    shared
+                    if s_gate is s_base and rg is self._r_default
+                    else _inv_logdet(s_gate + rg)
+                )
             for j in np.nonzero(free)[0]:
                 y = self._innovation(st, z[j])
                 if self.max_distance is not None and np.linalg.norm(y) > self.max_distance:
@@ -1444,8 +1537,11 @@ class Tracker:
                 if shared is None:
                     r = self._meas_cov(st, z[j], cov[j])
                     s_inv, logdet = _inv_logdet(s_base + r)
+                    rg = self._gate_r(r)
                     g_inv, g_logdet = (
-                        (s_inv, logdet) if s_gate is s_base else _inv_logdet(s_gate + r)
+                        (s_inv, logdet)
+                        if s_gate is s_base and rg is r
+                        else _inv_logdet(s_gate + rg)
                     )
                 else:
                     (s_inv, logdet), (g_inv, g_logdet) = shared, shared_gate
@@ -1454,3 +1550,26 @@ class Tracker:
                     cost[i, j] = d2 + g_logdet
                     cache[i, j] = (y, s_inv)  # the update uses the full innovation covariance
         return cost, cache
+
+    def _gate_r(self, r: np.ndarray) -> np.ndarray:
+        """The measurement covariance inside the association gate: ``r`` itself, or with
+        ``gate_noise`` raised so that its smallest variance is at least ``gate_noise**2``
+        (the same object when it already is)."""
+        if self.gate_noise is None:
+            return r
+        g2 = self.gate_noise * self.gate_noise
+        if r.shape[0] == 1:
+            return r if r[0, 0] >= g2 else np.array([[g2]])
+        low = float(np.linalg.eigvalsh(r)[0])
+        return r if low >= g2 else r + (g2 - low) * np.eye(r.shape[0])
+
+    def _nis(self, st: _State, y, s_inv) -> None:
+        """``manoeuvre_noise``: fold a correction's normalized innovation squared (per
+        measurement axis) into the track's fading average."""
+        if self.manoeuvre_noise is None:
+            return
+        if isinstance(s_inv, float):  # the circle's fast path: (y s^-1) y, as below
+            v = (y * s_inv) * y
+        else:
+            v = float(y @ s_inv @ y) / s_inv.shape[0]
+        st.nis = MANOEUVRE_MEMORY * st.nis + (1.0 - MANOEUVRE_MEMORY) * v
