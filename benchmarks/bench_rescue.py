@@ -731,6 +731,7 @@ def section_track(ctx: Context) -> dict:
     reading): same source, room, noise and seed.
     """
     from vinejax.rescue import Tracker, scenes
+    from vinejax.rescue.track import ADAPTIVE_FAR
 
     def mic_bias_deg(true_mics, az):
         """Azimuth (deg) the nominal array fits to the true array's noise-free TDOAs,
@@ -861,6 +862,7 @@ def section_track(ctx: Context) -> dict:
         p_ratio = p_te / p_fe if p_te is not None and p_fe else None
         p_switches = sum(1 for a, b in zip(prim_ids, prim_ids[1:], strict=False) if a != b)
         allowed = max(1, math.floor(ctx.args.track_seconds / 60.0))
+        threshold = ctx.detector["far"].threshold
         row = {
             "primary_track_error_deg": p_te,
             "primary_per_frame_error_same_frames_deg": p_fe,
@@ -898,10 +900,14 @@ def section_track(ctx: Context) -> dict:
             "arrival_per_frame_error_same_frames_deg": arrival_frame,
             # the same scene with Tracker(score_noise=the detector's threshold): frames
             # detected with a weak map peak (by the level rise) weigh less
-            "score_noise": follow_tracker(
-                ev, truth, arrival, TRACK_LAGS_S, score_noise=ctx.detector["far"].threshold
-            )
-            | {"reference": float(ctx.detector["far"].threshold)},
+            "score_noise": follow_tracker(ev, truth, arrival, TRACK_LAGS_S, score_noise=threshold)
+            | {"reference": float(threshold)},
+            # and with rescue.track.ADAPTIVE_FAR beside it: clean frames (score at or above
+            # the threshold) 0.5 deg, the gate's floor 8 deg, process noise 1e-4 switching
+            # to 1 while the innovations are too large (a named option, off by default)
+            "adaptive": follow_tracker(
+                ev, truth, arrival, TRACK_LAGS_S, **ADAPTIVE_FAR, score_noise=threshold
+            ),
         }
         out.append(row)
         print(
@@ -1347,6 +1353,27 @@ def _markdown(res: dict) -> str:
             ]
             for r in rows_s:
                 cells = reading_cells(r["score_noise"], lk)
+                lines.append(f"| {r['kind']} | {mic_label(r.get('mic_sigma_m'))} | {cells} |")
+            lines.append("")
+        rows_a = [r for r in tr["rows"] if r.get("adaptive")]
+        if rows_a:
+            lk = [k for k in rows_a[0]["adaptive"] if k.startswith("lag_")]
+            lines += [
+                "With `Tracker(score_noise=threshold, **rescue.track.ADAPTIVE_FAR)` (a named"
+                " option, off by default): a detection scoring at or above the threshold has"
+                " the sd 0.5 deg (below it 8 deg x threshold / s), the association gate keeps"
+                " 8 deg as its floor, the process noise is 1e-4 rad^2/s^3 and 1 while the"
+                " track's fading normalized innovation squared is above 2. Same readings.",
+                "",
+                *table_head(
+                    ["source", "microphones", "filter"],
+                    [f"fixed lag {k[4:]}" for k in lk],
+                    ["smoothed"],
+                    ["switches: filter", *(k[4:] for k in lk), "smoothed"],
+                ),
+            ]
+            for r in rows_a:
+                cells = reading_cells(r["adaptive"], lk)
                 lines.append(f"| {r['kind']} | {mic_label(r.get('mic_sigma_m'))} | {cells} |")
             lines.append("")
     for c in (res.get("cost") or {}).values():
