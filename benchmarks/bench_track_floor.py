@@ -193,6 +193,25 @@ def tracker_ratio(d, cov_fn=None, skip: int = 0, **kw) -> float:
     return float(np.mean(fe) / np.mean(pe))
 
 
+def walker_tracker(z, truth, scores, thr, **kw) -> tuple[float, int]:
+    """The real ``Tracker("far", score_noise=thr, **kw)`` on measured azimuths ``z`` (rad,
+    one frame each, with their map ``scores``): the primary track's mean |error| against
+    ``truth`` over the frames' after the first 30, and its id changes."""
+    from vinejax.rescue import Tracker
+
+    tracker = Tracker("far", dim=2, score_noise=thr, **kw)
+    fe, pe, ids = [], [], []
+    for k in range(z.size):
+        u = np.array([[math.cos(z[k]), math.sin(z[k])]])
+        tracker.update(k * DT, u, None, scores[k : k + 1])
+        p = tracker.primary()
+        if k >= 30 and p is not None:
+            ids.append(p.id)
+            fe.append(abs(_wrap(_az(p.position) - truth[k])))
+            pe.append(abs(_wrap(z[k] - truth[k])))
+    return float(np.mean(fe) / np.mean(pe)), int(np.sum(np.diff(ids) != 0))
+
+
 def walk_and_stand(n: int, walk: float = 3.0, stand: float = 2.0, rate: float = 0.5):
     """Azimuths (rad) of a walker at ``rate`` rad/s for ``walk`` s, still for ``stand`` s."""
     t = np.arange(n) * DT
@@ -325,6 +344,23 @@ def analyse(d) -> dict:
         name: {"orbit": ratio(fun, orbit, zo), "walk_and_stand": ratio(fun, traj, z)}
         for name, fun in filters.items()
     }
+    if thr is not None:  # the real tracker: score_noise, and ADAPTIVE_FAR with each piece off
+        from vinejax.rescue.track import ADAPTIVE_FAR
+
+        sc = d["scores"][use][ok].astype(np.float64)
+        settings = {
+            "score_noise (the defaults with the threshold)": {},
+            "ADAPTIVE_FAR": ADAPTIVE_FAR,
+        }
+        for k in ADAPTIVE_FAR:
+            settings[f"ADAPTIVE_FAR without {k}"] = {
+                q: v for q, v in ADAPTIVE_FAR.items() if q != k
+            }
+        out["tracker_settings"] = {}
+        for name, kw in settings.items():
+            o = tracker_ratio(d, score_noise=thr, **kw)
+            w, sw = walker_tracker(z, traj, sc, thr, **kw)
+            out["tracker_settings"][name] = {"orbit": o, "walk_and_stand": w, "walk_switches": sw}
     return out
 
 
@@ -467,6 +503,20 @@ def markdown(res: dict) -> str:
         for name, v in r["walk_and_stand"].items():
             lines.append(f"| {name} | {v['orbit']:.3f}x | {v['walk_and_stand']:.3f}x |")
         lines.append("")
+        if r.get("tracker_settings"):
+            lines += [
+                'The real `Tracker("far", score_noise=threshold, ...)` (primary track; the'
+                " walker with the scene's scores in order, errors after the first 30 frames):",
+                "",
+                "| tracker | orbit (this scene) | walk 3 s / stand 2 s | walker switches |",
+                "|---|---|---|---|",
+            ]
+            for name, v in r["tracker_settings"].items():
+                lines.append(
+                    f"| {name} | {v['orbit']:.3f}x | {v['walk_and_stand']:.3f}x |"
+                    f" {v['walk_switches']} |"
+                )
+            lines.append("")
     return "\n".join(lines) + "\n"
 
 
