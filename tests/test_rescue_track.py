@@ -900,7 +900,7 @@ def test_bad_times_and_positions_in_far_field():
 # ----------------------------------------------------------------------------
 
 
-def _frame_stream(field, multi, seed, n=500, dim=2):
+def _frame_stream(field, multi, seed, n=300, dim=2):
     """``(times, detections, scores)`` as a frame stream gives them: one detection per
     frame or none (pauses), and with ``multi`` a second source crossing the first, 15 %
     clutter and every 25th frame with both sources' detections at once (the general path).

@@ -108,8 +108,10 @@ class StreamingLocalizer:
             over nine, ``python benchmarks/bench_track_near.py``; frames
             detected with a score <= 0 only let the tracks coast); a ``Tracker`` is used
             as given (its ``field`` must match; ``tracker=Tracker(field)`` keeps every
-            detection's default noise); False or None: no tracking (``smoothed`` is the
-            raw estimate).
+            detection's default noise; ``Tracker("far", score_noise=detector.threshold,
+            **vinejax.rescue.track.ADAPTIVE_FAR)`` is the named clean-frame / manoeuvre
+            model, see there); False or None: no tracking (``smoothed`` is the raw
+            estimate).
         smoothing: DEPRECATED (kept for ``vinejax live --smoothing``): a weight in [0, 1)
             of the previous estimate; > 0 replaces the Kalman tracker by the former
             exponential smoother (with ``gate`` / ``max_outliers`` below). The tracker
