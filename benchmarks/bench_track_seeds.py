@@ -48,6 +48,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import bench_rescue as br  # noqa: E402 - the association and helpers of the benchmark
 
+from vinejax.rescue.track import ADAPTIVE_FAR  # noqa: E402
+
 #: (seed, start azimuth deg, microphone error m, held out)
 SCENES = (
     (9001, 30.0, 0.015, False),  # bench_rescue's speech scene
@@ -66,6 +68,8 @@ SETTING_TEXT = {
     "8deg": "8 deg, no merging",
     "defaults": "the defaults: 8 deg, merging",
     "score_noise": "the defaults with score_noise = the detector's threshold",
+    "adaptive": "score_noise with rescue.track.ADAPTIVE_FAR (clean frames 0.5 deg, gate floor"
+    " 8 deg, process noise 1e-4 switching to 1 on large innovations)",
 }
 SETTINGS = {
     "former": {"measurement_noise": math.radians(5.0), "merge_gate": False},
@@ -73,6 +77,7 @@ SETTINGS = {
     "8deg": {"merge_gate": False},
     "defaults": {},
     "score_noise": {"score_noise": "threshold"},  # the far-field detector's, at run time
+    "adaptive": {"score_noise": "threshold", **ADAPTIVE_FAR},
 }
 
 
@@ -136,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         arrival = br.arrival_directions(sc, ev.times + ev.frame_s / 2)
         thr = ctx.detector["far"].threshold
         row["settings"] = {
-            name: follow(ev, truth, **kw) if name not in ("defaults", "score_noise") else
+            name: follow(ev, truth, **kw) if name not in ("defaults", "score_noise", "adaptive")
+            else
             follow(ev, truth, arrival, br.TRACK_LAGS_S,
                    **{k: thr if v == "threshold" else v for k, v in kw.items()})
             for name, kw in SETTINGS.items()
@@ -219,7 +225,7 @@ def markdown(res: dict) -> str:
         + ".",
         "",
     ]
-    for setting in ("defaults", "score_noise"):
+    for setting in ("defaults", "score_noise", "adaptive"):
         lines += _lag_table(res, setting)
     return "\n".join(lines)
 

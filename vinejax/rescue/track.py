@@ -87,7 +87,45 @@ benchmarks/bench_track_near.py``: the same nine scenes' speech on a 1 m circle a
 it is not worse: 161 -> 151 switches (exact array 3 -> 0; with 1.5 cm microphone error
 fewer on 4 of 8 scenes, more on 3, 158 -> 151 over them), but there the tracks fail either
 way: with 1.5 cm error at a third to a half of the detected frames no track is within 0.35
-m of the source, 13-30 switches per minute.
+m of the source, 13-30 switches per minute. Why (``python
+benchmarks/bench_track_near_diag.py``, two such scenes and the exact one): with 1.5 cm
+error the per-frame range is unresolved, 39-40 cm mean absolute error without a bias,
+against a 1.5-2.3 deg median azimuth error; 96 % of the frames off the 0.35 m gate are off
+in range. The tracks hand over as often when matched by azimuth (12 and 25 switches), and
+no one change of the defaults helps on both scenes without breaking the exact one
+(measurement noise 0.3 m: 15 / 12 switches, exact 0 -> 14; a covariance of 0.4 m along
+the range and 3.5 cm across: 15 / 19, exact 0 -> 19; process noise 0.3 or gate 0.95:
+more).
+
+The clean-frame / manoeuvre model (:data:`ADAPTIVE_FAR`, a named option, off by default):
+the 8-degree default is 18x the spread of a white-noise frame (0.44 deg sd), so its
+innovations can never show a manoeuvre and the only way below 0.7x is a narrower bandwidth
+that a walker who stops cannot follow. ``Tracker("far", score_noise=threshold,
+**ADAPTIVE_FAR)`` gives a detection scoring at or above the threshold its own precision
+(``clean_noise`` 0.5 deg), keeps 8 deg as the floor of the association gate
+(``gate_noise``), and runs a nearly-constant-velocity model (process noise 1e-4) that
+switches to 1 rad^2/s^3 while the track's fading normalized innovation squared is above 2
+(``manoeuvre_noise``). On bench_rescue's scenes (``python benchmarks/bench_rescue.py
+--sections track --tag rescue_t6``) the white exact row's filter reads 0.599x (against the
+scene's truth 0.672x; the defaults 0.704x / 0.747x), and on bench_track_floor's walker who
+walks 3 s and stands 2 s with that scene's errors (``python benchmarks/bench_track_floor.py
+--scenes 9000:30,9100:120 --no-attribution``) the real tracker is 0.970x / 0.979x the
+per-frame error on the two scenes' errors, where the defaults lag 3.15x / 3.10x (each piece
+alone off: without clean_noise 18.9x, without gate_noise 7.5x and 26-28 switches, without
+the low process noise the orbit 0.92x, without manoeuvre_noise 6.0x). It is not the
+default because speech frames that score just above the threshold are not all clean: a
+reflection there gets 0.5 deg and pulls the track off (the birth transient of bench_rescue's
+speech scene, a 12.8 deg reflection at 46.5 s); the speech rows switch 1 and 2 times
+(defaults 0 and 0), and over bench_track_seeds' nine scenes (``python
+benchmarks/bench_track_seeds.py``) the live tracks switch 14 times (at most once on 6/9)
+against score_noise's 3 (8/9).
+
+Speed: an update with at most one detection and no covariances (what ``vinejax live`` and
+``vinejax localize --track`` give it) takes the fast path (``fast_path``): the same
+numbers, without the assignment solver, the circle's filter in scalars. On the 1291
+updates of ``localize --track`` over bench_rescue_cost's 60 s recording (``python
+benchmarks/bench_track_cost.py --baseline a061db8``, load 6 on 2 cores) the CPU per update
+is 237 -> 57 us far field, 177 -> 86 us near field (where 568 updates only coast).
 
 :meth:`Tracker.primary` names the track with the highest recent detection rate (each
 detection weighs ``exp(-age / primary_s)``): the one to report when one answer is wanted.
@@ -1405,7 +1443,8 @@ class Tracker:
         tracker and reports this state for the primary track with every frame).
         Cost on bench_rescue's white orbit (circle, one frame per 46 ms, load ~5 on 2
         cores): 0.40 ms of CPU per call for a 0.1 s lag, 0.99 ms for 0.5 s, beside the
-        update's 0.32 ms.
+        update's 0.32 ms then (before the fast path, which takes an update to about a
+        quarter: ``python benchmarks/bench_track_cost.py``).
 
         Returns:
             :class:`TrackPath` of one state (``times[0]`` = ``t_k``), or of none when the
