@@ -1,4 +1,4 @@
-"""Per-update CPU cost of ``Tracker.update`` on what ``vinejax localize --track`` feeds it (issue 15).
+"""CPU per ``Tracker.update`` call on what ``vinejax localize --track`` feeds it (issue 15).
 
 The cost budget (``bench_rescue_cost.py``: all rescue options together add at most 30 % to
 ``vinejax localize`` on a 60 s file) counts the tracker's Python: one ``update`` per frame,
