@@ -16,7 +16,12 @@ noise-only recording of its own site (another noise realisation), with and witho
 known interferers (``calibrate_detector(interferers=)``). Per reading: both talkers within
 5 deg, the spurious-second share of the one-talker scenes, and for every one-talker window
 the ratio of the second found source's accumulated score to the first's (the statistic of
-``find_sources(relative_stop=)``), whose high quantiles set that rule's constant.
+``find_sources(relative_stop=)``), whose high quantiles set that rule's constant. The
+search runs with the relative stop off and each ``--relative`` value is applied after it
+(the search stops at the first further source below it): the ``None`` row is the search
+without the rule (before the sixth session it ran with the default rule, so its ``None``
+rows equalled the 0.35 ones). ``--one-only``: the one-talker scenes alone (the rule's
+calibration); ``--calibrate``: more :func:`~vinejax.rescue.calibrate_detector` options.
 
 Writes ``benchmarks/results/rescue/two_heldout.json`` and ``.md``.
 """
@@ -56,6 +61,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--interferers", default="0,2", help="comma list of interferers= values")
     ap.add_argument("--relative", default="0.2,0.3,0.4", help="relative_stop values to apply")
     ap.add_argument("--tag", default="two_heldout")
+    ap.add_argument("--calibrate", default="{}", help="more calibrate_detector options (JSON)")
+    ap.add_argument(
+        "--one-only",
+        action="store_true",
+        help="only the one-talker scenes (the relative stop's calibration: its ratios)",
+    )
     args = ap.parse_args(argv)
     from vinejax import grids
     from vinejax.rescue import calibrate_detector, find_sources, frame_evidence, scenes
@@ -87,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
                     mics0.shape
                 )
                 src = np.array([scenes.ring_point(2.0, a), scenes.ring_point(2.0, a + 60.0)])
-                for s_, srcs, tag in ((seed, src, "two"), (seed + 50_000, src[:1], "one")):
+                scenes_of = ((seed, src, "two"), (seed + 50_000, src[:1], "one"))
+                for s_, srcs, tag in scenes_of[1:] if args.one_only else scenes_of:
                     sc = scenes.static_scene(
                         srcs, kinds=kind, seconds=6.0, snr_db=snr, seed=s_, mics=mics, **sk
                     )
@@ -99,14 +111,19 @@ def main(argv: list[str] | None = None) -> int:
                     ev = None
                     for n_int in ints:
                         det = calibrate_detector(
-                            mics0, B.FS, grid=grid, engine=eng, noise=noise, interferers=n_int
-                        )
+                            mics0, B.FS, grid=grid, engine=eng, noise=noise, interferers=n_int,
+                            **json.loads(args.calibrate),
+                        )  # fmt: skip
                         if ev is None:
                             ev = frame_evidence(sc.signals, mics0, B.FS, detector=det, **kw)
                         e = ev._replace(detector=det)  # same per-frame detection
                         for _, _, idx in window_indices(e, 1.0):
                             win = (e.times[idx[0]], e.times[idx[-1]] + e.frame_s)
-                            f = find_sources(e, win, k_max=4, seed=s_, bootstrap=0)
+                            # the relative stop off: each value is applied below (the
+                            # search stops at the first further source below it)
+                            f = find_sources(
+                                e, win, k_max=4, seed=s_, bootstrap=0, relative_stop=None
+                            )
                             acc = [x.accumulated_score for x in f]
                             for rel in rels:
                                 g = f

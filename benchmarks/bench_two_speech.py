@@ -80,11 +80,14 @@ class _Ctx:
 
 def site(
     ctx: _Ctx, kind: str, snr: float, i: int, n_src: int, cache: Path, seconds: float,
-    heldout: bool = False,
+    heldout: bool = False, recalibrate: dict | None = None,
 ):  # fmt: skip
     """The benchmark's scene ``i`` (two talkers, or the pair's first alone) and its site
     detector, from the cache or built; ``heldout``: ``bench_two_heldout.py``'s scene
-    instead (seeds 9000+, its rooms)."""
+    instead (seeds 9000+, its rooms). ``recalibrate`` (calibrate_detector options): the
+    detector calibrated again by the current code on the site's noise-only recording (kept
+    in the cache too), not the cached one (a change to the calibration is measured on the
+    same scenes); None: the cached detector."""
     from vinejax.rescue import Detector, calibrate_detector, scenes
 
     base = 9000 if heldout else 5000
@@ -96,31 +99,45 @@ def site(
     if n_src == 1:
         src, seed = src[:1], seed + 50_000
     f = cache / f"{kind}_{snr:g}_{seed}.npz"
-    if f.exists():
-        z = np.load(f, allow_pickle=False)
-        det = Detector.from_dict(json.loads(str(z["detector"])))
-        return {k: z[k] for k in z.files if k != "detector"} | {"detector": det, "seed": seed}
+    f_noise = cache / f"noise_{kind}_{snr:g}_{seed}.npy"
+    sk = ctx.scene_kw()
     if heldout:
         from bench_two_heldout import ROOMS
 
         dims, rt60 = ROOMS[i % len(ROOMS)]
-        sk = ctx.scene_kw() | {"rt60": rt60, "room_dim": dims}
-        sk.pop("frame")
-        sk.pop("fs")
-        sk.update(fs=B.FS, frame=B.FRAME)
-        sc = scenes.static_scene(
-            src, kinds=kind, seconds=seconds, snr_db=snr, seed=seed, mics=mics, **sk
+        sk = sk | {"rt60": rt60, "room_dim": dims}
+
+    def noise_recording():
+        if f_noise.exists():
+            return np.load(f_noise)
+        if heldout:
+            noise = scenes.static_scene(
+                src, kinds=kind, seconds=B.NOISE_RECORDING_S, snr_db=snr, seed=seed, mics=mics,
+                keep_components=True, noise_seed=seed + 500_000, **sk,
+            ).components["noise"]  # fmt: skip
+        else:
+            noise = B._noise_recording(ctx, src, seed, kind, snr, mics, "same")
+        np.save(f_noise, np.asarray(noise, np.float32))
+        return noise
+
+    def calibrated():
+        return calibrate_detector(
+            ctx.mics, B.FS, grid=ctx.grid, engine=ctx.engine, noise=noise_recording(),
+            **(recalibrate or {}),
         )  # fmt: skip
-        noise = scenes.static_scene(
-            src, kinds=kind, seconds=B.NOISE_RECORDING_S, snr_db=snr, seed=seed, mics=mics,
-            keep_components=True, noise_seed=seed + 500_000, **sk,
-        ).components["noise"]  # fmt: skip
-    else:
-        sc = scenes.static_scene(
-            src, kinds=kind, seconds=seconds, snr_db=snr, seed=seed, mics=mics, **ctx.scene_kw()
-        )  # fmt: skip
-        noise = B._noise_recording(ctx, src, seed, kind, snr, mics, "same")
-    det = calibrate_detector(ctx.mics, B.FS, grid=ctx.grid, engine=ctx.engine, noise=noise)
+
+    if f.exists():
+        z = np.load(f, allow_pickle=False)
+        det = (
+            calibrated()
+            if recalibrate is not None
+            else Detector.from_dict(json.loads(str(z["detector"])))
+        )
+        return {k: z[k] for k in z.files if k != "detector"} | {"detector": det, "seed": seed}
+    sc = scenes.static_scene(
+        src, kinds=kind, seconds=seconds, snr_db=snr, seed=seed, mics=mics, **sk
+    )  # fmt: skip
+    det = calibrated()
     out = {
         "signals": sc.signals,
         "frame_snr_db": sc.frame_snr_db,
@@ -157,7 +174,10 @@ def outcomes(found, truth, machine, active) -> list[str]:
     return out
 
 
-def run(ctx, kind, snr, n_scenes, cache, seconds, min_active, find_kw, heldout=False) -> dict:
+def run(
+    ctx, kind, snr, n_scenes, cache, seconds, min_active, find_kw, heldout=False,
+    recalibrate=None,
+) -> dict:  # fmt: skip
     from vinejax.rescue import Detector, find_sources, frame_evidence
     from vinejax.rescue.evidence import window_indices
 
@@ -166,7 +186,7 @@ def run(ctx, kind, snr, n_scenes, cache, seconds, min_active, find_kw, heldout=F
     rows = []
     spur = {"windows": 0, "spurious": 0}
     for i in range(n_scenes):
-        s = site(ctx, kind, snr, i, 2, cache, seconds, heldout)
+        s = site(ctx, kind, snr, i, 2, cache, seconds, heldout, recalibrate)
         ev = frame_evidence(s["signals"], ctx.mics, B.FS, detector=s["detector"], **kw)
         e = s["frame_snr_db"]
         act = e > np.median(e, axis=1, keepdims=True)  # (2, L) the requirement's activity
@@ -200,7 +220,7 @@ def run(ctx, kind, snr, n_scenes, cache, seconds, min_active, find_kw, heldout=F
                     "machine_deg": B._angle(s["truth"], s["machine"][:1]).tolist(),
                 }
             )
-        s1 = site(ctx, kind, snr, i, 1, cache, seconds, heldout)
+        s1 = site(ctx, kind, snr, i, 1, cache, seconds, heldout, recalibrate)
         ev1 = frame_evidence(s1["signals"], ctx.mics, B.FS, detector=s1["detector"], **kw)
         for _, _, idx in window_indices(ev1, 1.0):
             win = (ev1.times[idx[0]], ev1.times[idx[-1]] + ev1.frame_s)
@@ -257,6 +277,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--heldout", action="store_true", help="bench_two_heldout.py's scenes (seeds 9000+)"
     )
+    ap.add_argument(
+        "--recalibrate",
+        default=None,
+        help="calibrate every site's detector again with the current code (not the cached"
+        " one), with these calibrate_detector options (JSON, e.g. '{}')",
+    )
     args = ap.parse_args(argv)
     args.cache.mkdir(parents=True, exist_ok=True)
     load0 = os.getloadavg()
@@ -266,8 +292,9 @@ def main(argv: list[str] | None = None) -> int:
     out, summ = {}, []
     for kind in args.kinds.split(","):
         for snr in (float(v) for v in args.snrs.split(",")):
+            recal = None if args.recalibrate is None else json.loads(args.recalibrate)
             res = run(ctx, kind, snr, args.scenes, args.cache, args.seconds, args.min_active,
-                      find_kw, args.heldout)  # fmt: skip
+                      find_kw, args.heldout, recal)  # fmt: skip
             out[f"{kind}_{snr:g}"] = res
             summ.append(summary(kind, snr, res))
             print(json.dumps(summ[-1]), flush=True)

@@ -285,6 +285,72 @@ def test_accumulated_score_is_the_peak_of_the_mean_map(engine):
     )
 
 
+def test_pair_normalized_map_matches_a_plain_numpy_transcription(engine):
+    """accumulated_map's pair normalization against plain numpy: the map of the masked
+    mean GCC divided, direction by direction, by the map of the mask (the pairs it leaves,
+    at least min_pairs), times P; a given coverage replaces the mask's; an unmasked
+    window is the plain map; and the nulls with a base mask, replayed by hand (its
+    coverage normalizes every draw)."""
+    rng = np.random.default_rng(18)
+    p = engine.num_pairs
+    g = rng.standard_normal((5, p, engine.lags.size)).astype(np.float32) * 0.1
+    width = 1.0 / engine.fmax
+    base = engine.suppression_mask(GRID[[7, 400]], width)  # two "machines"
+    mask = base * engine.suppression_mask(GRID[[150]], width)
+    mean = g.astype(np.float64).mean(0)
+    cover = _plain_map(engine, mask.astype(np.float64))
+    assert cover.min() < 3.0 < 5.5 < cover.max()  # directions cut to below each floor
+    for mp in (1.0, 3.0, 5.5):
+        want = _plain_map(engine, mean * mask) * p / np.maximum(cover, mp)
+        np.testing.assert_allclose(D.accumulated_map(engine, g, mask, mp), want, rtol=1e-4,
+                                   atol=1e-5)  # fmt: skip
+        got = D.accumulated_score(engine, g, "peak", mask, mp)
+        np.testing.assert_allclose(got, want.max() / p, rtol=1e-4, atol=1e-6)
+    cb = _plain_map(engine, base.astype(np.float64))
+    want = _plain_map(engine, mean * mask) * p / np.maximum(cb, 3.0)
+    got = D.accumulated_map(engine, g, mask, 3.0, coverage=cb)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(  # nothing masked, or no normalization: the plain map
+        D.accumulated_map(engine, g, None, 3.0), _plain_map(engine, mean), rtol=1e-4, atol=1e-5
+    )
+    np.testing.assert_allclose(
+        D.accumulated_map(engine, g, mask, None), _plain_map(engine, mean * mask), rtol=1e-4,
+        atol=1e-5,
+    )  # fmt: skip
+    pool = rng.standard_normal((20, *g.shape[1:])).astype(np.float32) * 0.1
+    got = D.accumulated_nulls(engine, pool * base, (3,), 1, 4, width, np.random.default_rng(3),
+                              base_mask=base, min_pairs=3.0)  # fmt: skip
+    r = np.random.default_rng(3)
+    idx = np.argpartition(r.random((4, 20)), 2, axis=1)[:, :3]
+    for k in range(2):
+        masks = D.random_masks(engine, 4, k, width, r) * base
+        for j in range(4):
+            m = _plain_map(engine, (pool * base)[idx[j]].astype(np.float64).mean(0) * masks[j])
+            want = (m * p / np.maximum(cb, 3.0)).max() / p
+            np.testing.assert_allclose(got[0, k, j], want, rtol=1e-4)
+
+
+def test_pair_normalization_is_saved_and_an_old_detector_loads_without_it(engine):
+    """Detector.accumulated_min_pairs survives to_dict / from_dict; a dict saved before it
+    existed loads with None (the plain map its thresholds were calibrated on); bad values
+    are named."""
+    det = D.Detector(0.5, 0.01, "peak", "t", 100, accumulated_min_pairs=3.0)
+    assert D.Detector.from_dict(det.to_dict()) == det
+    old = det.to_dict()
+    del old["accumulated_min_pairs"]
+    assert D.Detector.from_dict(old).accumulated_min_pairs is None
+    for bad in (0.5, "x", True, float("nan")):
+        with pytest.raises(ValueError, match="bad value"):
+            D.Detector.from_dict(det.to_dict() | {"accumulated_min_pairs": bad})
+        with pytest.raises(ValueError, match="accumulated_min_pairs must be a number of pairs"):
+            D.calibrate_detector(MICS, FS, grid=GRID, engine=engine, accumulated_min_pairs=bad)
+    g = np.zeros((2, engine.num_pairs, engine.lags.size), np.float32)
+    with pytest.raises(ValueError, match="accumulated_min_pairs must be a number of pairs"):
+        D.accumulated_map(engine, g, g[0], 0.0)
+    with pytest.raises(ValueError, match="coverage must be"):
+        D.accumulated_map(engine, g, g[0], 3.0, coverage=np.ones(3))
+
+
 def test_accumulated_threshold_holds_its_rate_on_fresh_noise_windows(engine, detector, fresh):
     """Windows of 16 fresh noise frames pass the accumulated test at about its calibrated
     rate (5 % here, so that 125 windows measure it), and a weak static source that the

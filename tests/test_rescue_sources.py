@@ -246,7 +246,7 @@ def machine_setup(setup):
     one_src = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 0.0))
     at = jnp.full(W, math.radians(MACHINE_AZ))  # one talker in the machine's direction
     at_machine = np.asarray(sim(keys, at, at, 0.0))
-    return eng, det, az1, az2, two, one_src, at_machine
+    return eng, det, az1, az2, two, one_src, at_machine, rec
 
 
 def test_a_victim_in_the_machines_direction_unmasks_it(machine_setup):
@@ -273,7 +273,7 @@ def test_a_known_interferer_is_never_reported_and_both_talkers_are_found(machine
     talkers within 5 degrees in >= 11 of 12 windows, the machine never reported; one
     talker alone: a spurious second in at most 1 of 12 windows (stated 1 %: P(>= 2) is
     0.6 %). Without the learned machine (same recording, interferers=0) it is reported."""
-    eng, det, az1, az2, two, one_src, _ = machine_setup
+    eng, det, az1, az2, two, one_src = machine_setup[:6]
     assert len(det.interferers) >= 1
     assert abs(_az_err(det.interferers[0], math.radians(MACHINE_AZ))) <= 5.0
     both, machine = 0, 0
@@ -302,6 +302,63 @@ def test_a_known_interferer_is_never_reported_and_both_talkers_are_found(machine
         for k in range(W)
     )
     assert hits >= W - 1, hits
+
+
+def test_a_talker_whose_lobes_the_machines_suppression_cuts_is_found(machine_setup):
+    """Two talkers 60 degrees apart, the first 12 degrees from the known machine (its
+    suppression covers the first talker's TDOA in about half of the pairs), the relative
+    stop off (the accumulated test alone decides, with the per-frame tests): the
+    accumulated test's pair normalization (the map divided by the pairs the machine's
+    suppression leaves each direction, its nulls calibrated so: the default) finds both
+    within 5 degrees in >= 11 of 12 windows and one talker alone gives no spurious second
+    in more than 1; the same recording calibrated without it (accumulated_min_pairs=None,
+    the plain map as before) finds that talker in at most 8 (measured 12 against 7)."""
+    eng, det, rec = machine_setup[0], machine_setup[1], machine_setup[7]
+    assert det.accumulated_min_pairs == D.DEFAULT_ACCUMULATED_MIN_PAIRS
+    plain = D.calibrate_detector(
+        MICS, FS, grid=GRID, engine=eng, noise=rec.transpose(1, 0, 2).reshape(5, -1),
+        next_sources=2, window_frames=(8, F), window_draws=1000, interferers=2,
+        accumulated_min_pairs=None,
+    )  # fmt: skip
+    assert plain.accumulated_min_pairs is None and plain.interferers == det.interferers
+    az1 = math.radians(MACHINE_AZ + 12.0) + np.random.default_rng(5).uniform(-0.05, 0.05, W)
+    az2 = az1 + math.radians(60.0)
+    keys = jax.random.split(jax.random.PRNGKey(44), W)
+    sim = _talkers(noise_sources=MACHINE, noise_source_fraction=0.5)
+    two = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 1.0))
+    one_src = np.asarray(sim(keys, jnp.asarray(az1), jnp.asarray(az2), 0.0))
+    # the per-frame detection is the same for both detectors (never suppressed)
+    ev = _evidence(machine_setup, two)
+    ev1 = _evidence(machine_setup, one_src)
+    counts = {"normalized": [0, 0], "plain": [0, 0]}
+    rule = {"relative_stop": None}
+    for k in range(W):
+        win = (k * F * N / FS, (k + 1) * F * N / FS)
+        for name, d in (("normalized", det), ("plain", plain)):
+            f = S.find_sources(ev._replace(detector=d), win, k_max=4, bootstrap=0, **rule)
+            e1 = min((_az_err(s.estimate, az1[k]) for s in f), default=180.0)
+            e2 = min((_az_err(s.estimate, az2[k]) for s in f), default=180.0)
+            counts[name][0] += e1 <= 5.0 and e2 <= 5.0
+        counts["normalized"][1] += len(S.find_sources(ev1, win, k_max=4, bootstrap=0, **rule)) >= 2
+    assert counts["normalized"][0] >= W - 1 and counts["normalized"][1] <= 1, counts
+    assert counts["plain"][0] <= 8, counts
+
+
+def test_seen_pairs_are_the_pairs_whose_mask_keeps_the_points_lag(setup):
+    """seen_pairs against a plain transcription: per pair, the mask at the window lag
+    nearest to the point's TDOA; a point every pair masks gets every pair."""
+    eng = setup[0]
+    width = 1.0 / eng.fmax
+    machine = GRID[40]
+    mask = eng.suppression_mask(machine[None], width)
+    lag_t = eng.lags * eng.lag_seconds
+    for g in (GRID[40], GRID[47], GRID[55], GRID[130]):
+        tau = eng.pair_tdoas(g[None])[0]
+        want = [mask[p, int(np.argmin(np.abs(lag_t - tau[p])))] for p in range(eng.num_pairs)]
+        want = np.asarray(want, np.float32) if any(want) else np.ones(eng.num_pairs, np.float32)
+        np.testing.assert_array_equal(S.seen_pairs(eng, mask, g), want)
+    assert S.seen_pairs(eng, mask, GRID[40]).sum() == eng.num_pairs  # all masked: all pairs
+    assert 0 < S.seen_pairs(eng, mask, GRID[47]).sum() < eng.num_pairs
 
 
 def test_relative_stop_keeps_further_sources_near_the_first_ones_score(machine_setup):

@@ -132,6 +132,16 @@ OCCUPIED_RATE = 0.001
 #: the accumulated-window test's rate per window and source (find_sources gives the
 #: per-frame window tests the rest of its window_false_alarm, 1 %: Bonferroni)
 DEFAULT_ACCUMULATED_RATE = 0.005
+#: the accumulated-window statistic's PAIR NORMALIZATION (calibrate_detector's
+#: accumulated_min_pairs, :func:`accumulated_map`): each direction's accumulated map is
+#: divided by the number of pairs its suppressions leave it (the map of the mask), at
+#: least this many, so a source whose lobes a known interferer's or a found source's
+#: suppression cuts in some pairs is scored by the mean coherence of the pairs that still
+#: see it instead of being diluted by the cut ones; directions left fewer pairs are
+#: divided by this floor (their mean over few pairs is too noisy to trust). The nulls are
+#: calibrated with the same normalization. None: the plain map (as before). Measured in
+#: ``benchmarks/bench_two_speech.py`` (see :mod:`vinejax.rescue.sources`)
+DEFAULT_ACCUMULATED_MIN_PAIRS = 3.0
 
 
 class Detector(NamedTuple):
@@ -185,6 +195,10 @@ class Detector(NamedTuple):
         :meth:`occupied`), and find_sources does not suppress that machine in it (so
         such a victim is found at the machine's direction, as the louder peak, instead of
         being suppressed with it; a noise-only window unmasks a machine at this rate).
+      accumulated_min_pairs: the PAIR NORMALIZATION the accumulated thresholds were
+        calibrated with (:func:`accumulated_map`, :data:`DEFAULT_ACCUMULATED_MIN_PAIRS`):
+        :func:`vinejax.rescue.find_sources` scores a window's accumulated map the same
+        way; None: the plain map (a detector saved before the normalization loads so).
     """
 
     threshold: float
@@ -205,6 +219,7 @@ class Detector(NamedTuple):
     interferer_scores: tuple[float, ...] = ()
     occupied_rate: float | None = None
     occupied_thresholds: tuple[tuple[float, ...], ...] = ()
+    accumulated_min_pairs: float | None = None
 
     def interferer_mask(self, engine: EvidenceEngine, keep=None) -> np.ndarray | None:
         """``(P, W)`` float32 GCC mask suppressing the :attr:`interferers` (``suppress_s``
@@ -297,6 +312,9 @@ class Detector(NamedTuple):
             "interferer_scores": [float(v) for v in self.interferer_scores],
             "occupied_rate": None if self.occupied_rate is None else float(self.occupied_rate),
             "occupied_thresholds": [[float(v) for v in r] for r in self.occupied_thresholds],
+            "accumulated_min_pairs": (
+                None if self.accumulated_min_pairs is None else float(self.accumulated_min_pairs)
+            ),
         }
 
     @classmethod
@@ -324,6 +342,7 @@ class Detector(NamedTuple):
                 tuple(float(v) for v in d.get("interferer_scores", ())),
                 None if d.get("occupied_rate") is None else float(d["occupied_rate"]),
                 tuple(tuple(float(v) for v in r) for r in d.get("occupied_thresholds", ())),
+                _min_pairs(d.get("accumulated_min_pairs")),
             )
         except KeyError as e:
             raise ValueError(f"detector dict lacks {e.args[0]!r}") from None
@@ -504,6 +523,22 @@ def calibration_key(engine: EvidenceEngine) -> str:
     return h.hexdigest()[:32]
 
 
+def _min_pairs(value) -> float | None:
+    """``value`` as the pair normalization's floor (a finite number >= 1) or None; else a
+    ValueError naming ``accumulated_min_pairs``."""
+    if value is None:
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = math.nan
+    if isinstance(value, bool) or not (math.isfinite(v) and v >= 1.0):
+        raise ValueError(
+            f"accumulated_min_pairs must be a number of pairs >= 1 or None, got {value!r}"
+        )
+    return v
+
+
 def _check_rate(name: str, value) -> float:
     try:
         v = float(value)
@@ -637,25 +672,65 @@ def random_masks(engine: EvidenceEngine, count: int, k: int, width_s: float, rng
     return engine.suppression_masks(tau, width_s)
 
 
-def accumulated_score(
-    engine: EvidenceEngine, gccs, statistic: str = DEFAULT_STATISTIC, mask=None
-) -> float:
-    """Activity score of a window's ACCUMULATED map: ``statistic`` (:func:`activity_score`)
-    of the mean map of the window's frames, i.e. of the lookup of their mean GCC
-    ``gccs (n, P, W)`` (each times ``mask (P, W)``, e.g. the found sources suppressed).
+def normalized_maps(maps, coverage, num_pairs: int, min_pairs: float | None):
+    """Maps ``(B, G)`` (pair units) divided direction by direction by the pairs their
+    masks leave them, ``coverage (B, G)`` (the maps of the masks themselves: the lookup is
+    linear, so the map of a 0/1 mask counts the unmasked pairs at each direction), at
+    least ``min_pairs``, and scaled back to ``num_pairs`` pairs (:func:`accumulated_map`);
+    ``min_pairs`` None: the maps unchanged."""
+    if min_pairs is None:
+        return maps
+    return maps * (float(num_pairs) / np.maximum(coverage, float(min_pairs)))
 
-    A static source's coherence adds up over the frames while the diffuse noise's
-    fluctuation averages out, so the statistic's null (noise only) shrinks with ``n``
-    towards the coherence of the noise's own static directional sources: its thresholds
-    are calibrated per window length (:func:`accumulated_nulls`)."""
+
+def accumulated_map(
+    engine: EvidenceEngine, gccs, mask=None, min_pairs: float | None = None, coverage=None
+) -> np.ndarray:
+    """A window's ACCUMULATED map ``(G,)`` (pair units): the lookup of the mean GCC of its
+    frames ``gccs (n, P, W)``, each times ``mask (P, W)`` (e.g. the found sources
+    suppressed), with the PAIR NORMALIZATION ``min_pairs`` (:func:`normalized_maps`,
+    :data:`DEFAULT_ACCUMULATED_MIN_PAIRS`; None: the plain map): each direction's value is
+    divided by the pairs left to it, ``coverage (G,)`` (default the map of ``mask``
+    itself; :func:`vinejax.rescue.find_sources` gives the known interferers' mask's), at
+    least ``min_pairs``, times ``P``: the mean coherence of the pairs that still see a
+    source there, so a source whose TDOAs a suppression covers in some pairs is not
+    diluted by them."""
     g = np.asarray(gccs, np.float32)
     if g.ndim != 3 or g.shape[0] < 1 or g.shape[1:] != (engine.num_pairs, engine.lags.size):
         raise ValueError(
             f"gccs must be (n >= 1, {engine.num_pairs}, {engine.lags.size}) window GCCs, got"
             f" {g.shape}"
         )
+    mp = _min_pairs(min_pairs)
     mean = g.mean(axis=0) if mask is None else g.mean(axis=0) * np.asarray(mask, np.float32)
-    return float(activity_score(engine.maps(mean[None]), engine.num_pairs, statistic)[0])
+    if mp is None or (coverage is None and (mask is None or np.all(np.asarray(mask) == 1))):
+        return engine.maps(mean[None])[0]  # no normalization, or nothing masked
+    if coverage is None:
+        m, cover = engine.maps(np.stack([mean, np.asarray(mask, np.float32)]))
+    else:
+        m, cover = engine.maps(mean[None])[0], np.asarray(coverage, np.float64)
+        if cover.shape != m.shape:
+            raise ValueError(f"coverage must be ({m.size},) pairs per direction, got {cover.shape}")
+    return normalized_maps(m, cover, engine.num_pairs, mp)
+
+
+def accumulated_score(
+    engine: EvidenceEngine,
+    gccs,
+    statistic: str = DEFAULT_STATISTIC,
+    mask=None,
+    min_pairs: float | None = None,
+) -> float:
+    """Activity score of a window's ACCUMULATED map: ``statistic`` (:func:`activity_score`)
+    of :func:`accumulated_map` (the lookup of the mean GCC of the window's frames ``gccs
+    (n, P, W)``, each times ``mask (P, W)``; ``min_pairs``: its pair normalization).
+
+    A static source's coherence adds up over the frames while the diffuse noise's
+    fluctuation averages out, so the statistic's null (noise only) shrinks with ``n``
+    towards the coherence of the noise's own static directional sources: its thresholds
+    are calibrated per window length (:func:`accumulated_nulls`)."""
+    m = accumulated_map(engine, gccs, mask, min_pairs)
+    return float(activity_score(m[None], engine.num_pairs, statistic)[0])
 
 
 def accumulated_nulls(
@@ -668,12 +743,17 @@ def accumulated_nulls(
     rng,
     statistic: str = DEFAULT_STATISTIC,
     chunk: int = 128,
+    *,
+    base_mask=None,
+    min_pairs: float | None = None,
 ) -> np.ndarray:
     """Null samples ``(len(lengths), k_max + 1, draws)`` of :func:`accumulated_score` on
     noise-only frames' GCCs ``gccs (L, P, W)``: per window length ``n``, ``draws`` random
     windows of ``n`` distinct calibration frames (``n <= L``), each with the GCC suppressed
     around ``k = 0 .. k_max`` random directions (:func:`random_masks`, the same for all
-    the window's frames, as a found source's suppression is).
+    the window's frames, as a found source's suppression is) and by ``base_mask (P, W)``
+    (e.g. the known interferers' suppression; default none), scored with the pair
+    normalization ``min_pairs`` (None: none) of the whole mask, as in use.
 
     Random subsets of frames, not consecutive runs: the frames of simulated noise are
     independent, and subsets give many more nearly independent windows than a recording
@@ -681,7 +761,12 @@ def accumulated_nulls(
     machinery) is in every frame, so it accumulates in every draw as in use."""
     g = np.asarray(gccs, np.float32)
     n_all = g.shape[0]
+    mp = _min_pairs(min_pairs)
+    base = None if base_mask is None else np.asarray(base_mask, np.float32)
     out = np.empty((len(lengths), int(k_max) + 1, int(draws)), np.float64)
+    cover0 = None
+    if mp is not None and base is not None:  # the pairs the base mask leaves each direction
+        cover0 = engine.maps(base[None])[0][None]
     for a, n in enumerate(lengths):
         n = int(n)
         if not 1 <= n <= n_all:
@@ -690,7 +775,12 @@ def accumulated_nulls(
             b = min(chunk, int(draws) - i)
             mean = g[random_windows(rng, b, n_all, n)].mean(axis=1)  # (b, P, W)
             for k in range(int(k_max) + 1):
-                m = engine.maps(mean * random_masks(engine, b, k, width_s, rng))
+                masks = random_masks(engine, b, k, width_s, rng)
+                if base is not None:
+                    masks = masks * base
+                m = engine.maps(mean * masks)
+                if cover0 is not None:
+                    m = normalized_maps(m, cover0, engine.num_pairs, mp)
                 out[a, k, i : i + b] = activity_score(m, engine.num_pairs, statistic)
     return out
 
@@ -880,6 +970,7 @@ def calibrate_detector(
     window_frames=DEFAULT_WINDOW_FRAMES,
     window_draws: int = DEFAULT_WINDOW_DRAWS,
     interferers: int | None = None,
+    accumulated_min_pairs: float | None = DEFAULT_ACCUMULATED_MIN_PAIRS,
 ) -> Detector:
     """Threshold for a per-frame false-alarm rate on noise-only input: a recording of the
     site with nobody calling (``noise``) or, by default, simulated noise.
@@ -941,6 +1032,10 @@ def calibrate_detector(
         :func:`noise_frames` without directional sources). Simulated calibration noise
         has no site machinery to learn (its ducts are the simulation's assumption):
         None means 0 there and a positive value is an error.
+      accumulated_min_pairs: the accumulated test's PAIR NORMALIZATION
+        (:func:`accumulated_map`, :data:`DEFAULT_ACCUMULATED_MIN_PAIRS`): its nulls are
+        scored so, and :func:`vinejax.rescue.find_sources` scores windows so; None: the
+        plain map (as before).
 
     Returns:
       :class:`Detector`. Without a rise term its threshold is the ``1 - false_alarm``
@@ -981,6 +1076,7 @@ def calibrate_detector(
     width = 1.0 / engine.fmax if suppress_s is None else suppress_s
     if not (np.isscalar(width) and math.isfinite(width) and width > 0):
         raise ValueError(f"suppress_s must be a positive duration (s), got {suppress_s!r}")
+    min_pairs = _min_pairs(accumulated_min_pairs)
     if window_rate is not None:
         wr = _check_rate("window_rate", window_rate)
         if wr <= p:
@@ -1073,9 +1169,11 @@ def calibrate_detector(
     occ: tuple = (None, ())
     if accumulated_rate is not None:
         use = tuple(v for v in lengths if v <= int(ok.sum()))
+        base = engine.suppression_mask(np.asarray(known[0]), float(width)) if known[0] else None
         samples = accumulated_nulls(
             engine, gcal, use, int(next_sources), int(window_draws), float(width),
-            np.random.default_rng([int(seed), 47]), statistic,
+            np.random.default_rng([int(seed), 47]), statistic, base_mask=base,
+            min_pairs=min_pairs,
         )  # fmt: skip
         rows = tuple(
             tuple(quantile(x, float(accumulated_rate)) for x in per_k) for per_k in samples
@@ -1090,18 +1188,21 @@ def calibrate_detector(
                 OCCUPIED_RATE,
                 tuple(tuple(quantile(x, OCCUPIED_RATE) for x in per_j) for per_j in occ_null),
             )
+    mp_kept = min_pairs if accumulated_rate is not None else None
     if floor_s is None:
         threshold = quantile(scores[ok], p)
         return Detector(
-            threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc, *known, *occ
-        )
+            threshold, p, statistic, what, n, None, 0, nxt, sup, wrate, loose, *acc, *known, *occ,
+            accumulated_min_pairs=mp_kept,
+        )  # fmt: skip
     w = max(1, round(float(floor_s) * engine.fs / engine.frame))
     rises = level_rise(levels, w)
     threshold, rise_db, q = union_thresholds(scores[ok], rises[ok], p)
     what += f" or level rise over a {w}-frame floor (each at {q:.3g})"
     return Detector(
-        threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc, *known, *occ
-    )
+        threshold, p, statistic, what, n, rise_db, w, nxt, sup, wrate, loose, *acc, *known, *occ,
+        accumulated_min_pairs=mp_kept,
+    )  # fmt: skip
 
 
 def _chunked_scores(engine: EvidenceEngine, gccs, statistic: str, chunk: int = 256) -> np.ndarray:
@@ -1140,3 +1241,4 @@ __all__ += ["DEFAULT_WINDOW_FRAMES", "DEFAULT_WINDOW_DRAWS", "DEFAULT_ACCUMULATE
 __all__ += ["learn_interferers", "DEFAULT_INTERFERERS", "INTERFERER_FRAMES", "INTERFERER_RATE"]
 __all__ += ["INTERFERER_DRAWS", "INTERFERER_DIFFUSE_FRAMES", "OCCUPIED_RATE"]
 __all__ += ["interferer_regions", "occupancy_scores", "occupancy_nulls"]
+__all__ += ["accumulated_map", "normalized_maps", "DEFAULT_ACCUMULATED_MIN_PAIRS"]

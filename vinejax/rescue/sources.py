@@ -50,7 +50,27 @@ noise-only windows, and PHAT shares each bin's coherence among the sources, so a
 elsewhere lowers the machine direction's statistic (one-talker windows: 0.04-0.10 against
 thresholds of 0.10-0.13 at 16 frames) and a talker at the machine with another talker
 present often stays below the threshold. A statistic that does not depend on the other
-sources' share (calibrated anew) is the next step there.
+sources' share (calibrated anew) is the next step there (measured, sixth session: per
+frame, the count of frames above the machine's 99 % noise-only quantile does not separate
+them either: 2-10 of 21 frames with a talker 2 degrees from the machine, 0-5 with one
+talker 32 degrees away, whose lobe leaks into the machine's region).
+
+PAIR NORMALIZATION of the accumulated test (:data:`~vinejax.rescue.detect.
+DEFAULT_ACCUMULATED_MIN_PAIRS`): a talker 10-25 degrees from a known machine keeps only
+4-6 of the paper circle's 10 pairs outside the machine's suppression, so its plain
+accumulated score is diluted by the cut pairs. With a detector calibrated so, the test
+scores each direction by the mean coherence of the pairs the known interferers'
+suppression leaves it (at least 3; the nulls calibrated the same way), and a source found
+so is estimated from the pairs that still see it (:func:`seen_pairs`); the relative stop
+keeps comparing the plain scores its constant was calibrated on. Measured
+(``benchmarks/bench_two_speech.py --recalibrate '{}'`` on bench_rescue's speech scenes,
+site recordings): speech 13 dB both within 5 deg 63 -> 70 %, white 13 dB 83 -> 90 %, one
+source spurious second unchanged (1.7 %); the floor of 3 pairs is the smallest with the
+spurious rate unchanged (2: 5.0 %; 5 reads as 3). Normalizing the relative stop's ratio as
+well reads 75 % (70 % without :func:`seen_pairs`), but its held-out one-source seconds
+(``bench_two_heldout.py --one-only --base-seed 20000``) rise from 0 to 11 % (white 13 dB)
+and 6 % (speech 13 dB): the cut pairs' ambiguity (each pair's TDOA is shared by its mirror
+direction) amplifies reflections far from the machine as well.
 
 The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
 the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
@@ -70,9 +90,10 @@ import numpy as np
 
 from vinejax.rescue.detect import (
     Detector,
-    accumulated_score,
+    accumulated_map,
     activity_score,
     detect,
+    normalized_maps,
     window_test,
 )
 from vinejax.rescue.evidence import (
@@ -86,7 +107,7 @@ from vinejax.rescue.evidence import (
 )
 
 __all__ = ["SourceEstimate", "find_sources", "default_suppression", "DEFAULT_RELATIVE_STOP"]
-__all__ += ["reestimate_mask", "REESTIMATE_SEPARATION", "REESTIMATE_MIN_PAIRS"]
+__all__ += ["reestimate_mask", "REESTIMATE_SEPARATION", "REESTIMATE_MIN_PAIRS", "seen_pairs"]
 
 #: find_sources' relative stop rule: a further source's accumulated score must be at least
 #: this share of the first source's. Calibrated on held-out single-source scenes, none of
@@ -274,6 +295,10 @@ def find_sources(
         else detector.interferer_mask(eng, keep=~detector.occupied(eng, gccs))
     )
     mask = np.ones(gccs.shape[1:], np.float32) if known is None else known
+    # the pair normalization of the accumulated test: by the pairs the known interferers'
+    # suppression leaves each direction (its nulls were calibrated so), none without them
+    min_pairs = None if known is None else detector.accumulated_min_pairs
+    cover = None if min_pairs is None else eng.maps(known[None])[0]
     region_kw = {
         "level": level, "region": region, "bootstrap": bootstrap, "mic_sigma": mic_sigma,
         "inflation": inflation, "mic_model": mic_model, "n_max": idx.size,
@@ -283,7 +308,18 @@ def find_sources(
     carried: list[np.ndarray] = []  # per found source: the frames it was accumulated over
     for k in range(int(k_max)):
         acc_t = detector.accumulated_threshold(valid.size, k)
-        acc = None if acc_t is None else accumulated_score(eng, gccs, detector.statistic, mask)
+        acc = acc_map = acc_test = None
+        if acc_t is not None:
+            # the relative stop compares the plain scores (its constant was calibrated on
+            # them), the accumulated test the pair-normalized one (its nulls were)
+            acc_map = accumulated_map(eng, gccs, mask)
+            acc = float(activity_score(acc_map[None], eng.num_pairs, detector.statistic)[0])
+            acc_test = acc
+            if min_pairs is not None:
+                acc_map = normalized_maps(acc_map, cover, eng.num_pairs, min_pairs)
+                acc_test = float(
+                    activity_score(acc_map[None], eng.num_pairs, detector.statistic)[0]
+                )
         first_acc = out[0].accumulated_score if out else None
         if relative_stop is not None and k and acc is not None and first_acc is not None:
             if acc < float(relative_stop) * first_acc:
@@ -312,7 +348,7 @@ def find_sources(
             tests.append((np.isfinite(scores) & (scores > loose), detector.window_rate))
         frame_alpha = float(window_false_alarm) - (0.0 if acc_t is None else acc_rate)
         passed = window_test(tests, idx.size, frame_alpha)
-        acc_pass = acc is not None and acc > acc_t
+        acc_pass = acc_test is not None and acc_test > acc_t
         if not acc_pass and passed is None:
             break
         if not acc_pass:
@@ -323,7 +359,11 @@ def find_sources(
             det = tests[0][0] if k == 0 else tests[-1][0]
             det = det if det.any() else np.ones(valid.size, bool)
         n_det = int(det.sum())
-        est, reg, _ = estimate_window(eng, (gccs * mask)[det], rng=rng, **region_kw)
+        use = mask
+        if acc_pass and min_pairs is not None:
+            # the pair-normalized map's peak: estimated from the pairs that still see it
+            use = mask * seen_pairs(eng, mask, eng.grid[int(np.argmax(acc_map))])[:, None]
+        est, reg, _ = estimate_window(eng, (gccs * use)[det], rng=rng, **region_kw)
         out.append(
             SourceEstimate(est, reg, float(np.mean(scores)), True, int(idx.size), n_det, acc)
         )
@@ -375,3 +415,18 @@ def reestimate_mask(engine, points, j: int, width_s: float) -> np.ndarray:
         keep = np.zeros_like(keep)
         keep[np.argsort(-sep, kind="stable")[:REESTIMATE_MIN_PAIRS]] = True
     return engine.suppression_mask(others, float(width_s)) * keep[:, None].astype(np.float32)
+
+
+def seen_pairs(engine, mask, point) -> np.ndarray:
+    """``(P,)`` float32: 1 for the pairs in which GCC mask ``mask (P, W)`` keeps the lag
+    nearest to ``point (D,)``'s TDOA, 0 for those whose suppression covers it: the pairs
+    that still see a source there (:func:`find_sources` estimates a source found by the
+    pair-normalized accumulated map from them, so that the plain map it refines peaks
+    where the normalized one did)."""
+    tau = engine.pair_tdoas(np.asarray(point, np.float64)[None])[0]  # (P,)
+    lag_t = engine.lags * engine.lag_seconds
+    near = np.argmin(np.abs(lag_t[None, :] - tau[:, None]), axis=1)
+    seen = np.asarray(mask, np.float32)[np.arange(engine.num_pairs), near] > 0.5
+    if not seen.any():  # a direction with no pair left: every pair (the plain map)
+        seen[:] = True
+    return seen.astype(np.float32)
