@@ -1333,49 +1333,47 @@ def _markdown(res: dict) -> str:
                     f" {' / '.join(verdicts)} |"
                 )
             lines.append("")
-        rows_s = [r for r in tr["rows"] if r.get("score_noise")]
-        if rows_s:
-            ref = rows_s[0]["score_noise"]["reference"]
-            lk = [k for k in rows_s[0]["score_noise"] if k.startswith("lag_")]
-            lines += [
-                f"With `Tracker(score_noise={ref:.3f})` (the far-field detector's threshold):"
-                " a detection whose map peak score s is below it has the measurement sd 8 deg"
-                " x threshold / s. Ratios against the arrival direction (in brackets against"
-                " the scene's truth); switches of the matched track (filter), of the"
-                " fixed-lag and of the smoothed paths.",
-                "",
-                *table_head(
+
+        def variant_table(key: str, intro) -> None:
+            """The readings of one tracker variant's rows (``row[key]``), after ``intro``."""
+            rows_v = [r for r in tr["rows"] if r.get(key)]
+            if not rows_v:
+                return
+            lk = [k for k in rows_v[0][key] if k.startswith("lag_")]
+            lines.extend([intro(rows_v[0][key]), ""])
+            lines.extend(
+                table_head(
                     ["source", "microphones", "filter"],
                     [f"fixed lag {k[4:]}" for k in lk],
                     ["smoothed"],
                     ["switches: filter", *(k[4:] for k in lk), "smoothed"],
-                ),
-            ]
-            for r in rows_s:
-                cells = reading_cells(r["score_noise"], lk)
+                )
+            )
+            for r in rows_v:
+                cells = reading_cells(r[key], lk)
                 lines.append(f"| {r['kind']} | {mic_label(r.get('mic_sigma_m'))} | {cells} |")
             lines.append("")
-        rows_a = [r for r in tr["rows"] if r.get("adaptive")]
-        if rows_a:
-            lk = [k for k in rows_a[0]["adaptive"] if k.startswith("lag_")]
-            lines += [
+
+        variant_table(
+            "score_noise",
+            lambda v: (
+                f"With `Tracker(score_noise={v['reference']:.3f})` (the far-field detector's"
+                " threshold): a detection whose map peak score s is below it has the measurement sd"
+                " 8 deg x threshold / s. Ratios against the arrival direction (in brackets against"
+                " the scene's truth); switches of the matched track (filter), of the fixed-lag and"
+                " of the smoothed paths."
+            ),
+        )
+        variant_table(
+            "adaptive",
+            lambda v: (
                 "With `Tracker(score_noise=threshold, **rescue.track.ADAPTIVE_FAR)` (a named"
-                " option, off by default): a detection scoring at or above the threshold has"
-                " the sd 0.5 deg (below it 8 deg x threshold / s), the association gate keeps"
-                " 8 deg as its floor, the process noise is 1e-4 rad^2/s^3 and 1 while the"
-                " track's fading normalized innovation squared is above 2. Same readings.",
-                "",
-                *table_head(
-                    ["source", "microphones", "filter"],
-                    [f"fixed lag {k[4:]}" for k in lk],
-                    ["smoothed"],
-                    ["switches: filter", *(k[4:] for k in lk), "smoothed"],
-                ),
-            ]
-            for r in rows_a:
-                cells = reading_cells(r["adaptive"], lk)
-                lines.append(f"| {r['kind']} | {mic_label(r.get('mic_sigma_m'))} | {cells} |")
-            lines.append("")
+                " option, off by default): a detection scoring at or above the threshold has the sd"
+                " 0.5 deg (below it 8 deg x threshold / s), the association gate keeps 8 deg as its"
+                " floor, the process noise is 1e-4 rad^2/s^3 and 1 while the track's fading"
+                " normalized innovation squared is above 2. Same readings."
+            ),
+        )
     for c in (res.get("cost") or {}).values():
         b = c["best_s"]
         lines += [
