@@ -63,14 +63,19 @@ scores each direction by the mean coherence of the pairs the known interferers'
 suppression leaves it (at least 3; the nulls calibrated the same way), and a source found
 so is estimated from the pairs that still see it (:func:`seen_pairs`); the relative stop
 keeps comparing the plain scores its constant was calibrated on. Measured
-(``benchmarks/bench_two_speech.py --recalibrate '{}'`` on bench_rescue's speech scenes,
-site recordings): speech 13 dB both within 5 deg 63 -> 70 %, white 13 dB 83 -> 90 %, one
-source spurious second unchanged (1.7 %); the floor of 3 pairs is the smallest with the
-spurious rate unchanged (2: 5.0 %; 5 reads as 3). Normalizing the relative stop's ratio as
-well reads 75 % (70 % without :func:`seen_pairs`), but its held-out one-source seconds
-(``bench_two_heldout.py --one-only --base-seed 20000``) rise from 0 to 11 % (white 13 dB)
-and 6 % (speech 13 dB): the cut pairs' ambiguity (each pair's TDOA is shared by its mirror
-direction) amplifies reflections far from the machine as well.
+(``benchmarks/bench_two_speech.py --recalibrate '{}'`` on bench_rescue's scenes,
+site recordings, 60 windows each, plain -> normalized): both within 5 deg white 13 dB
+83 -> 90 %, white 0 dB 95 -> 88 %, speech 13 dB 63 -> 70 %, speech 0 dB 47 -> 47 %; one
+source spurious second 1.7 / 5.0 / 1.7 / 0 -> 1.7 / 0 / 1.7 / 1.7 % (the normalized
+nulls are higher: fewer weak seconds, true or not); held-out seeds 9000+ (24 windows each)
+96 / 54 / 71 / 8 -> 96 / 58 / 79 / 8 %, spurious 0 / 4.2 / 0 / 0 -> 0 %; held-out
+one-source seeds 20000+ (white 13 dB, 126 windows) 0 -> 2.4 % (results
+``two_*_s6*.md``). A relative stop of 0.40 instead reads speech 13 dB 67 %, white 13 dB
+85 %. Normalizing the relative stop's ratio as well reads speech 13 dB 75 % (70 % without
+:func:`seen_pairs`; floors of 3 and 5 pairs read the same, 2 raises the spurious rate to
+5 %), but its held-out one-source seconds (seeds 20000+) rise from 0 to 11 % (white
+13 dB) and 6 % (speech 13 dB): the cut pairs' ambiguity (each pair's TDOA is shared by
+its mirror direction) amplifies reflections far from the machine as well.
 
 The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
 the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
