@@ -75,7 +75,10 @@ one-source seeds 20000+ (white 13 dB, 126 windows) 0 -> 2.4 % (results
 :func:`seen_pairs`; floors of 3 and 5 pairs read the same, 2 raises the spurious rate to
 5 %), but its held-out one-source seconds (seeds 20000+) rise from 0 to 11 % (white
 13 dB) and 6 % (speech 13 dB): the cut pairs' ambiguity (each pair's TDOA is shared by
-its mirror direction) amplifies reflections far from the machine as well.
+its mirror direction) amplifies reflections far from the machine as well. At speech 0 dB
+the 1 s map is the limit, not the search: an oracle taking each talker's local map
+maximum within 15 degrees of its truth gets both within 5 degrees in 72 % of windows (83 %
+at 2 s; ``benchmarks/bench_two_ceiling.py``), the forced two peaks 47 %.
 
 The stop rule's null for the ``k``-th further source is "the ``k`` found sources and
 the noise": its per-frame threshold is :meth:`~vinejax.rescue.detect.Detector.
@@ -127,7 +130,11 @@ __all__ += ["reestimate_mask", "REESTIMATE_SEPARATION", "REESTIMATE_MIN_PAIRS", 
 #: it (``--relative 0.35,0.5 --tag two_heldout_final``) one one-source window of 96 has a
 #: second (ratio 0.43, not stopped), and 0.35 changes no held-out figure (0.5 costs white
 #: 0 dB both-found 54 -> 42 %); the benchmark's reading without it is
-#: ``bench_rescue.py --sections two``'s "no relative stop" row
+#: ``bench_rescue.py --sections two``'s "no relative stop" row. Sixth session, 252 more
+#: held-out one-talker windows (``bench_two_heldout.py --one-only --base-seed 20000
+#: --scenes 21``, white and speech 13 dB): white 0 of 126 above 0.35 (largest 0.348), but
+#: speech 8 of 126 (6.3 %; 99th percentile 0.70, largest 0.76, in 6 of 21 scenes), which
+#: no constant can stop without stopping two-talker seconds (ratios ~0.6-0.8): kept
 DEFAULT_RELATIVE_STOP = 0.35
 
 
