@@ -1195,7 +1195,16 @@ def _markdown(res: dict) -> str:
             " Once two or more sources are found, each is estimated again with the others"
             " suppressed, from the pairs that resolve it from them (find_sources'"
             " reestimate, the default; the stop decisions are the search's): every reading"
-            " but the two named 'no re-estimation' / 'before'.",
+            " but the two named 'no re-estimation' / 'before'."
+            + (
+                " With known interferers the accumulated test scores each direction by the"
+                " pairs their suppression leaves it (calibrate_detector's"
+                f" accumulated_min_pairs = {two['detector']['accumulated_min_pairs']:g}:"
+                " detect.accumulated_map; the relative stop keeps the plain scores); its"
+                " ablation is bench_two_speech.py --recalibrate (results/rescue/two_s6.md)."
+                if two.get("detector", {}).get("accumulated_min_pairs") is not None
+                else ""
+            ),
             "",
             "| sources | SNR | windows | calibration | both within 5 deg | sources found"
             " 0/1/2/3/4 | verdict | one source: found within 5 deg | one source: spurious"
