@@ -134,12 +134,14 @@ OCCUPIED_RATE = 0.001
 DEFAULT_ACCUMULATED_RATE = 0.005
 #: the accumulated-window statistic's PAIR NORMALIZATION (calibrate_detector's
 #: accumulated_min_pairs, :func:`accumulated_map`): each direction's accumulated map is
-#: divided by the number of pairs its suppressions leave it (the map of the mask), at
-#: least this many, so a source whose lobes a known interferer's or a found source's
-#: suppression cuts in some pairs is scored by the mean coherence of the pairs that still
-#: see it instead of being diluted by the cut ones; directions left fewer pairs are
-#: divided by this floor (their mean over few pairs is too noisy to trust). The nulls are
-#: calibrated with the same normalization. None: the plain map (as before). Measured in
+#: divided by the number of pairs the KNOWN INTERFERERS' suppression leaves it (the map of
+#: their mask), at least this many, so a source whose lobes a machine's suppression cuts
+#: in some pairs is scored by the mean coherence of the pairs that still see it instead of
+#: being diluted by the cut ones; directions left fewer pairs are divided by this floor
+#: (their mean over few pairs is too noisy to trust). The nulls are calibrated with the
+#: same normalization; without known interferers it changes nothing. The found sources'
+#: suppression is not counted (counting it amplified the first source's residue: spurious
+#: seconds 1.7 -> 18 %). None: the plain map (as before). Measured in
 #: ``benchmarks/bench_two_speech.py`` (see :mod:`vinejax.rescue.sources`)
 DEFAULT_ACCUMULATED_MIN_PAIRS = 3.0
 
@@ -753,7 +755,8 @@ def accumulated_nulls(
     around ``k = 0 .. k_max`` random directions (:func:`random_masks`, the same for all
     the window's frames, as a found source's suppression is) and by ``base_mask (P, W)``
     (e.g. the known interferers' suppression; default none), scored with the pair
-    normalization ``min_pairs`` (None: none) of the whole mask, as in use.
+    normalization ``min_pairs`` by the pairs ``base_mask`` leaves each direction (None:
+    none), as :func:`vinejax.rescue.find_sources` scores a window.
 
     Random subsets of frames, not consecutive runs: the frames of simulated noise are
     independent, and subsets give many more nearly independent windows than a recording
