@@ -1486,6 +1486,23 @@ def run_line(res: dict) -> str:
     )
 
 
+def short_machine(load0) -> dict:
+    """A short run record: the 1-min load averages at the start (``load0``) and now, the
+    cores and the HEAD commit (the two-sources benchmarks' ``machine``)."""
+    return {
+        "loadavg_start": list(load0),
+        "loadavg_end": list(os.getloadavg()),
+        "cpu_count": os.cpu_count(),
+        "git_head": _git("rev-parse", "--short", "HEAD"),
+    }
+
+
+def write_json(stem: str, res: dict) -> None:
+    """``benchmarks/results/rescue/stem.json`` (``res``; numpy values as plain numbers)."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=1, default=json_default))
+
+
 def write_results(folder, stem: str, res: dict, markdown) -> None:
     """``folder/stem.json`` (``res``) and ``folder/stem.md`` (``markdown(res)``)."""
     folder.mkdir(parents=True, exist_ok=True)

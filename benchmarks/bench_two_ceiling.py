@@ -109,15 +109,11 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(rows[-1]), flush=True)
     res = {
         "command": "python benchmarks/bench_two_ceiling.py " + " ".join(argv or sys.argv[1:]),
-        "machine": {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg()),
-                    "cpu_count": os.cpu_count(), "git_head": B._git("rev-parse", "--short",
-                                                                      "HEAD")},
+        "machine": B.short_machine(load0),
         "rows": rows,
         "seconds": time.perf_counter() - t0,
     }  # fmt: skip
-    dest = ROOT / "benchmarks" / "results" / "rescue"
-    dest.mkdir(parents=True, exist_ok=True)
-    (dest / f"{args.tag}.json").write_text(json.dumps(res, indent=1, default=B.json_default))
+    B.write_json(args.tag, res)
     lines = [
         "# bench_two_ceiling", "", f"Command: `{res['command']}`. Load {load0[0]:.1f} ->"
         f" {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores, {res['seconds']:.0f} s, HEAD"
@@ -132,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             f" {r['forced_share']:.0%} | {r['oracle_reestimate_share']:.0%} |"
             f" {r['oracle_local_share']:.0%} | {r['oracle_local_talker_windows_within_5deg']:.0%} |"
         )
-    (dest / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
+    (B.RESULTS / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -175,9 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         }
     res = {
         "command": "python benchmarks/bench_two_heldout.py " + " ".join(argv or sys.argv[1:]),
-        "machine": {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg()),
-                    "cpu_count": os.cpu_count(), "git_head": B._git("rev-parse", "--short",
-                                                                      "HEAD")},
+        "machine": B.short_machine(load0),
         "args": vars(args),
         "rooms": [list(d) + [t] for d, t in ROOMS],
         "rows": rows,
@@ -185,9 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         "one_source_ratios": {str(k): v for k, v in ratios.items()},
         "seconds": time.perf_counter() - t0,
     }  # fmt: skip
-    out = ROOT / "benchmarks" / "results" / "rescue"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.tag}.json").write_text(json.dumps(res, indent=1, default=B.json_default))
+    B.write_json(args.tag, res)
     lines = [
         "# bench_two_heldout", "", f"Command: `{res['command']}`. Load"
         f" {load0[0]:.1f} -> {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores,"
@@ -205,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
               " first's (0 when none was found), quantiles:", ""]  # fmt: skip
     for k, q in quant.items():
         lines.append(f"- interferers={k}: {q}")
-    (out / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
+    (B.RESULTS / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -300,16 +300,12 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(summ[-1]), flush=True)
     res = {
         "command": "python benchmarks/bench_two_speech.py " + " ".join(argv or sys.argv[1:]),
-        "machine": {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg()),
-                    "cpu_count": os.cpu_count(), "git_head": B._git("rev-parse", "--short",
-                                                                      "HEAD")},
+        "machine": B.short_machine(load0),
         "summary": summ,
         "windows": out,
         "seconds": time.perf_counter() - t0,
     }  # fmt: skip
-    dest = ROOT / "benchmarks" / "results" / "rescue"
-    dest.mkdir(parents=True, exist_ok=True)
-    (dest / f"{args.tag}.json").write_text(json.dumps(res, indent=1, default=B.json_default))
+    B.write_json(args.tag, res)
     lines = [
         "# bench_two_speech", "", f"Command: `{res['command']}`. Load {load0[0]:.1f} ->"
         f" {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores, {res['seconds']:.0f} s, HEAD"
@@ -333,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
             f" ({s['missed_talkers_near_machine']} near the machine) |"
             f" {s['one_source_spurious_second']:.1%} of {s['one_source_windows']} |"
         )
-    (dest / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
+    (B.RESULTS / f"{args.tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 
