@@ -134,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     res = {
         "command": "python benchmarks/bench_accumulation_paired.py"
         + ("" if args.scenes == 30 else f" --scenes {args.scenes}"),
-        "machine": bench_rescue._machine()
-        | {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg())},
+        "machine": bench_rescue.run_machine(load0),
         "total_s": time.perf_counter() - t0,
         "rows": rows,
         "pooled": {

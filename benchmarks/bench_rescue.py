@@ -1486,15 +1486,10 @@ def run_line(res: dict) -> str:
     )
 
 
-def short_machine(load0) -> dict:
-    """A short run record: the 1-min load averages at the start (``load0``) and now, the
-    cores and the HEAD commit (the two-sources benchmarks' ``machine``)."""
-    return {
-        "loadavg_start": list(load0),
-        "loadavg_end": list(os.getloadavg()),
-        "cpu_count": os.cpu_count(),
-        "git_head": _git("rev-parse", "--short", "HEAD"),
-    }
+def run_machine(load0) -> dict:
+    """A report's ``machine`` record: :func:`_machine` with the 1-min load averages at the
+    run's start (``load0``, ``os.getloadavg()`` then) and now (what :func:`run_line` reads)."""
+    return _machine() | {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg())}
 
 
 def write_json(stem: str, res: dict) -> None:

@@ -149,10 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             ),
             flush=True,
         )
-        res["machine"] = br._machine() | {
-            "loadavg_start": list(load0),
-            "loadavg_end": list(os.getloadavg()),
-        }
+        res["machine"] = br.run_machine(load0)
         res["total_s"] = time.perf_counter() - t0
         br.write_results(args.out, stem, res, markdown)
     print(markdown(res))

@@ -164,8 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             "command": "python benchmarks/bench_track_near_diag.py "
             + " ".join(argv or sys.argv[1:]),
             "rows": rows,
-            "machine": br._machine()
-            | {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg())},  # fmt: skip
+            "machine": br.run_machine(load0),
             "total_s": time.perf_counter() - t0,
         }
         br.write_results(args.out, "track_near_diag", res, markdown)

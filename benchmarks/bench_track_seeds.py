@@ -163,8 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         "seconds_per_scene": seconds,
         "settings": SETTING_TEXT,
         "rows": rows,
-        "machine": br._machine()
-        | {"loadavg_start": list(load0), "loadavg_end": list(os.getloadavg())},  # fmt: skip
+        "machine": br.run_machine(load0),
         "total_s": time.perf_counter() - t0,
     }
     stem = "track_seeds_quick" if args.quick else "track_seeds"

@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(rows[-1]), flush=True)
     res = {
         "command": "python benchmarks/bench_two_ceiling.py " + " ".join(argv or sys.argv[1:]),
-        "machine": B.short_machine(load0),
+        "machine": B.run_machine(load0),
         "rows": rows,
         "seconds": time.perf_counter() - t0,
     }  # fmt: skip

@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         }
     res = {
         "command": "python benchmarks/bench_two_heldout.py " + " ".join(argv or sys.argv[1:]),
-        "machine": B.short_machine(load0),
+        "machine": B.run_machine(load0),
         "args": vars(args),
         "rooms": [list(d) + [t] for d, t in ROOMS],
         "rows": rows,

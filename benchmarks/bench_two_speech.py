@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(summ[-1]), flush=True)
     res = {
         "command": "python benchmarks/bench_two_speech.py " + " ".join(argv or sys.argv[1:]),
-        "machine": B.short_machine(load0),
+        "machine": B.run_machine(load0),
         "summary": summ,
         "windows": out,
         "seconds": time.perf_counter() - t0,
